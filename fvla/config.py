@@ -1,0 +1,88 @@
+"""Typed configuration: frozen dataclasses with the paper's defaults, loaded from a JSON file
+and overridden on the command line with ``--set name=value``.
+
+Every stage keeps its settings in such a dataclass; nothing tunable hides in the code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+from fvla.errors import FvlaError
+
+C = TypeVar("C")
+
+
+def _coerce(name: str, value: Any, field_type: Any) -> Any:
+    """Convert a JSON or command-line value to the field's declared type."""
+    if field_type is bool:
+        if isinstance(value, str):
+            if value.lower() in ("1", "true", "yes", "on"):
+                return True
+            if value.lower() in ("0", "false", "no", "off"):
+                return False
+            raise FvlaError(f"setting {name!r} must be true or false, got {value!r}")
+        return bool(value)
+    if field_type in (int, float):
+        try:
+            converted = field_type(value)
+        except (TypeError, ValueError):
+            raise FvlaError(
+                f"setting {name!r} must be a number ({field_type.__name__}), got {value!r}"
+            ) from None
+        if field_type is int and isinstance(value, float) and value != converted:
+            raise FvlaError(f"setting {name!r} must be a whole number, got {value!r}")
+        return converted
+    if field_type is str:
+        return str(value)
+    return value
+
+
+def build_config(cls: type[C], values: dict[str, Any], source: str) -> C:
+    """Make ``cls`` from a mapping of field names to values, rejecting unknown names."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise FvlaError(
+            f"{source}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
+        )
+    kwargs = {name: _coerce(name, value, hints[name]) for name, value in values.items()}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise FvlaError(f"{source}: {exc}") from None
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, str]:
+    """Parse ``name=value`` strings from ``--set`` options."""
+    out: dict[str, str] = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise FvlaError(f"--set expects name=value, got {item!r}")
+        out[name.strip()] = value.strip()
+    return out
+
+
+def load_config(cls: type[C], path: str | Path | None = None,
+                overrides: list[str] | None = None) -> C:
+    """Defaults of ``cls``, then the JSON file at ``path`` (if any), then ``--set`` overrides."""
+    values: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            loaded = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise FvlaError(f"config file not found: {path}") from None
+        except json.JSONDecodeError as exc:
+            raise FvlaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        if not isinstance(loaded, dict):
+            raise FvlaError(f"{path}: expected a JSON object of settings")
+        values.update(loaded)
+    values.update(parse_overrides(overrides))
+    return build_config(cls, values, str(path) if path else "--set")

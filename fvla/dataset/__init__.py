@@ -1,0 +1,2 @@
+"""Datasets: pretraining shards, robot fine-tuning sets, loaders, LeRobot export (arrives with
+the dataset issue)."""

@@ -1,0 +1,111 @@
+"""The shared global/local renderer on the CPU (numpy + OpenCV).
+
+One fisheye frame becomes the policy's observation: the global view (the whole frame resized),
+one perspective local view per requested direction (the paper's Eq. 1, one inverse warp that
+crops and removes the distortion together), and a unit ray in the camera frame for every visual
+token of every view, so that the ray encoding can tell where each token looks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.errors import FvlaError
+from fvla.render.config import RenderConfig
+from fvla.render.views import VirtualView, token_centres_px
+from fvla.render.warp import source_map
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """What the policy sees of one frame; views and rays in the same order, global first."""
+
+    global_image: np.ndarray  # (S, S, C) uint8
+    local_images: tuple[np.ndarray, ...]  # n x (S, S, C) uint8
+    views: tuple[VirtualView, ...]  # the n local views' geometry
+    token_rays_cam: np.ndarray  # (1 + n, T, 3) unit rays, camera frame; T = (S / patch)²
+    token_valid: np.ndarray  # (1 + n, T) bool: the token's ray lies inside the valid field
+
+
+class Renderer:
+    """Renders views of frames from one calibrated fisheye; caches what does not move."""
+
+    def __init__(self, camera: FisheyeCamera, config: RenderConfig = RenderConfig()) -> None:
+        self.camera = camera
+        self.config = config
+        size = config.view_size_px
+        self._global_scale = np.array([camera.width / size, camera.height / size])
+        centres = token_centres_px(size, size, config.patch_px)
+        rays, valid = camera.unproject(self.global_to_source_px(centres))
+        self.global_token_rays_cam = rays
+        self.global_token_valid = valid
+
+    # -- the global view -------------------------------------------------------------------
+
+    def global_to_source_px(self, g_px: np.ndarray) -> np.ndarray:
+        """Global-view pixel coordinates (..., 2) to the fisheye pixels they sample
+        (``cv2.resize``'s pixel-centre convention: x_src = (x + 0.5) W / S - 0.5)."""
+        return (np.asarray(g_px, dtype=np.float64) + 0.5) * self._global_scale - 0.5
+
+    def source_to_global_px(self, src_px: np.ndarray) -> np.ndarray:
+        return (np.asarray(src_px, dtype=np.float64) + 0.5) / self._global_scale - 0.5
+
+    def global_view(self, image: np.ndarray) -> np.ndarray:
+        """The whole frame resized to S x S: bilinear as in the paper, or area-averaged."""
+        self.check_image(image)
+        size = self.config.view_size_px
+        interpolation = cv2.INTER_AREA if self.config.global_filter == "area" else cv2.INTER_LINEAR
+        return cv2.resize(image, (size, size), interpolation=interpolation)
+
+    # -- local views -----------------------------------------------------------------------
+
+    def view_maps(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
+        """The fixed-point ``cv2.remap`` maps of a view (OpenCV's 1/32-px interpolation table)."""
+        map_x, map_y = source_map(self.camera, view, self.config.map_knot_step_deg,
+                                  self.config.exact_map_min_focal_px)
+        return cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
+
+    def local_view(self, image: np.ndarray, view: VirtualView) -> np.ndarray:
+        """Sample the view bilinearly from the frame; pixels whose rays leave the valid field
+        or the image are black."""
+        self.check_image(image)
+        map_xy, map_frac = self.view_maps(view)
+        return cv2.remap(image, map_xy, map_frac, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
+        size = self.config.patch_px
+        rays = view.rays_cam(token_centres_px(view.width_px, view.height_px, size))
+        theta = np.arctan2(np.hypot(rays[:, 0], rays[:, 1]), rays[:, 2])
+        return rays, theta <= self.camera.theta_max_rad
+
+    # -- the observation -------------------------------------------------------------------
+
+    def observe(self, image: np.ndarray, views: Sequence[VirtualView]) -> Observation:
+        """Global view, one local view per entry of ``views``, and every token's ray."""
+        for view in views:
+            if (view.width_px, view.height_px) != (self.config.view_size_px,) * 2:
+                raise FvlaError(
+                    f"local views must be {self.config.view_size_px}x{self.config.view_size_px} "
+                    f"like the global view, got {view.width_px}x{view.height_px}"
+                )
+        global_image = self.global_view(image)
+        local_images = tuple(self.local_view(image, v) for v in views)
+        rays = [self.global_token_rays_cam]
+        valid = [self.global_token_valid]
+        for view in views:
+            r, ok = self.local_token_rays(view)
+            rays.append(r)
+            valid.append(ok)
+        return Observation(global_image, local_images, tuple(views), np.stack(rays), np.stack(valid))
+
+    def check_image(self, image: np.ndarray) -> None:
+        if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
+            raise FvlaError(f"expected an image array (H, W) or (H, W, C), got {type(image).__name__}")
+        self.camera.check_image_size(image.shape[1], image.shape[0])

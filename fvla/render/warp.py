@@ -1,0 +1,124 @@
+"""The inverse warp of a local view: for every output pixel u, the source pixel
+m(u) = P(r(u)) in the fisheye image (the paper's Eq. 1).
+
+Projecting every pixel's ray costs more than sampling the image, and the map is smooth, so it
+is computed exactly on a coarse grid of knots (one extra "ghost" knot beyond each edge) and
+filled in with separable Catmull-Rom cubics: a few small matrix products. The knots are spaced
+by angle (4° by default), since the cubic's error grows with the angle a cell spans; against
+the exact per-pixel map this errs by under 0.05 px for views up to about 86° wide (the tests
+and ``fvla-render bench`` measure it); wider views use the exact map.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.render.views import VirtualView, pixel_grid
+
+# Where a ray falls outside the valid field the map points here: off the image, so the
+# sampler's constant border (black) fills the pixel.
+OUTSIDE_PX = -64.0
+
+
+def knot_coordinates(n_px: int, knots: int) -> np.ndarray:
+    """Pixel coordinates of the knots along one axis, ghost knots included (knots + 2)."""
+    spacing = (n_px - 1) / (knots - 1)
+    return np.arange(-1, knots + 1, dtype=np.float64) * spacing
+
+
+@lru_cache(maxsize=64)
+def knot_offsets(width_px: int, height_px: int, knots: int) -> np.ndarray:
+    """(n, n, 3) knots as (u - cx, v - cy, 1) for a view of this size: divide the first two
+    by the focal and rotate to get their rays."""
+    ku = knot_coordinates(width_px, knots) - (width_px - 1) / 2.0
+    kv = knot_coordinates(height_px, knots) - (height_px - 1) / 2.0
+    u, v = np.meshgrid(ku, kv)
+    offsets = np.stack((u, v, np.ones_like(u)), axis=-1)
+    offsets.setflags(write=False)
+    return offsets
+
+
+@lru_cache(maxsize=32)
+def catmull_rom_matrix(n_px: int, knots: int) -> np.ndarray:
+    """(n_px, knots + 2) weights: row i interpolates the knot values at pixel i."""
+    spacing = (n_px - 1) / (knots - 1)
+    t = np.arange(n_px, dtype=np.float64) / spacing
+    cell = np.clip(np.floor(t).astype(int), 0, knots - 2)
+    f = t - cell
+    f2, f3 = f * f, f * f * f
+    weights = np.stack((
+        (-f3 + 2 * f2 - f) / 2,
+        (3 * f3 - 5 * f2 + 2) / 2,
+        (-3 * f3 + 4 * f2 + f) / 2,
+        (f3 - f2) / 2,
+    ), axis=-1)
+    W = np.zeros((n_px, knots + 2))
+    rows = np.arange(n_px)[:, None]
+    W[rows, cell[:, None] + np.arange(4)] = weights  # knot k sits in column k + 1
+    W = W.astype(np.float32)
+    W.setflags(write=False)
+    return W
+
+
+def exact_source_map(camera: FisheyeCamera, view: VirtualView) -> np.ndarray:
+    """The per-pixel map (H, W, 2), float64, the reference the coarse map is measured
+    against; pixels outside the valid field point off-image."""
+    uv, valid = camera.project(view.pixel_rays_cam())
+    uv[~valid] = OUTSIDE_PX
+    return uv
+
+
+def knots_for_view(view: VirtualView, knot_step_deg: float) -> int:
+    """Knots per side so that neighbouring knots are at most ``knot_step_deg`` apart."""
+    span_deg = max(view.hfov_deg, math.degrees(2.0 * math.atan(view.height_px / (2.0 * view.focal_px))))
+    return max(4, math.ceil(span_deg / knot_step_deg) + 1)
+
+
+def source_map(camera: FisheyeCamera, view: VirtualView, knot_step_deg: float = 4.0,
+               exact_min_focal_px: float = 120.0) -> tuple[np.ndarray, np.ndarray]:
+    """The view's source-pixel map as two (H, W) float32 arrays (x, y), for ``cv2.remap``.
+
+    Views wider than about 86° (f < ``exact_min_focal_px`` at 224 px) bend the map too hard
+    at their corners for the cubics, and get the exact per-pixel map instead.
+    """
+    if view.focal_px < exact_min_focal_px:
+        exact = exact_source_map(camera, view).astype(np.float32)
+        return exact[..., 0].copy(), exact[..., 1].copy()
+    knots = knots_for_view(view, knot_step_deg)
+    n = knots + 2
+    # Unnormalised rays suffice: the projection depends on direction only.
+    knot_rays = (knot_offsets(view.width_px, view.height_px, knots) / [view.focal_px, view.focal_px, 1.0]) @ view.R_cam_view.T
+    knot_px, _ = camera.project(knot_rays)
+    # float32 products are four times faster; centring the values keeps them exact to 1e-4 px.
+    centre = np.array([camera.width / 2.0, camera.height / 2.0])
+    knot_px = (knot_px - centre).astype(np.float32)
+    Wx = catmull_rom_matrix(view.width_px, knots)
+    Wy = catmull_rom_matrix(view.height_px, knots)
+    rows = Wy @ np.concatenate((knot_px[..., 0], knot_px[..., 1]), axis=1)  # (H, 2n)
+    both = np.concatenate((rows[:, :n], rows[:, n:])) @ Wx.T  # (2H, W): x above y
+    map_x, map_y = both[: view.height_px], both[view.height_px:]
+    map_x += np.float32(centre[0])
+    map_y += np.float32(centre[1])
+
+    # The valid-field test is per pixel, but only views that reach near the rim need it: no
+    # pixel lies more than a knot spacing's angle further out than its nearest knots.
+    cos_knots = knot_rays[..., 2] / np.linalg.norm(knot_rays, axis=-1)
+    if cos_knots.min() < math.cos(camera.theta_max_rad - 2.0 * math.radians(knot_step_deg)):
+        outside = view_cos_theta(view) < math.cos(camera.theta_max_rad)
+        map_x[outside] = OUTSIDE_PX
+        map_y[outside] = OUTSIDE_PX
+    return map_x, map_y
+
+
+def view_cos_theta(view: VirtualView) -> np.ndarray:
+    """cos of each output pixel's angle from the fisheye's optical axis, (H, W)."""
+    grid = pixel_grid(view.width_px, view.height_px)
+    c = [(view.width_px - 1) / 2.0, (view.height_px - 1) / 2.0]
+    xy = (grid - c) / view.focal_px
+    row = view.R_cam_view[2]  # z of U ū, and |U ū| = |ū|
+    z = xy[..., 0] * row[0] + xy[..., 1] * row[1] + row[2]
+    return z / np.sqrt(xy[..., 0] ** 2 + xy[..., 1] ** 2 + 1.0)

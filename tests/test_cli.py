@@ -1,0 +1,73 @@
+"""``fvla-render`` as a user runs it: the embedded default, real images, bad input, config."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import FISHEYE1
+from fvla.config import load_config
+from fvla.errors import FvlaError
+from fvla.render import RenderConfig
+from fvla.render.cli import main
+
+
+def test_default_sheet_is_written_whole(tmp_path, capsys):
+    out = tmp_path / "sheet.png"
+    assert main(["sheet", "--out", str(out)]) == 0
+    sheet = cv2.imread(str(out))
+    assert sheet is not None and sheet.shape[0] >= 448 and sheet.shape[1] >= 4 * 448
+    assert [p.name for p in tmp_path.iterdir()] == ["sheet.png"]  # no temporary left behind
+    assert "2 local views" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not FISHEYE1.exists(), reason="shared/data is not beside this checkout")
+def test_sheet_of_a_real_image(tmp_path):
+    out = tmp_path / "real.png"
+    assert main(["sheet", str(FISHEYE1 / "Fisheye1_1.jpg"), "--camera", str(FISHEYE1 / "opencv-camera.json"),
+                 "--front", "--direction=-1,0.2,0.4", "--random", "2", "--out", str(out)]) == 0
+    assert cv2.imread(str(out)).shape[1] >= 6 * 448
+
+
+@pytest.mark.parametrize("args, message", [
+    (["sheet", "IMAGE", "--out", "x.png"], "needs the camera"),
+    (["sheet", "IMAGE", "--camera", "CAM", "--out", "x.png"], "calibrated at 640x600"),
+    (["sheet", "--camera", "BADCAM", "--out", "x.png"], "missing 'K'"),
+    (["sheet", "--set", "patch_px=15", "--out", "x.png"], "multiple of patch_px"),
+    (["sheet", "--set", "tau=0.3", "--out", "x.png"], "unknown setting"),
+    (["sheet", "IMAGE", "--camera", "CAM2", "--out", "x.png"], "say what to look at"),
+])
+def test_bad_input_gives_one_line_errors(tmp_path, capsys, cam_small, args, message):
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), np.zeros((100, 120, 3), np.uint8))
+    cam = tmp_path / "camera.json"
+    cam_small.save(cam)
+    cam2 = tmp_path / "camera2.json"
+    cam_small.save(cam2)
+    cv2.imwrite(str(image.with_name("frame640.png")), np.zeros((600, 640, 3), np.uint8))
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({k: v for k, v in cam_small.to_dict().items() if k != "K"}))
+    subst = {"IMAGE": str(image), "CAM": str(cam), "BADCAM": str(bad), "x.png": str(tmp_path / "x.png")}
+    args = [subst.get(a, a) for a in args]
+    if "CAM2" in args:
+        args = [str(image.with_name("frame640.png")) if a == str(image) else str(cam2) if a == "CAM2" else a
+                for a in args]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and err.startswith("fvla-render: error:")
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_config_file_then_overrides(tmp_path):
+    path = tmp_path / "render.json"
+    path.write_text(json.dumps({"tau_s": 0.3, "global_filter": "area"}))
+    config = load_config(RenderConfig, path, ["beta=0.25", "view_size_px=448"])
+    assert (config.tau_s, config.beta, config.global_filter, config.view_size_px) == (0.3, 0.25, "area", 448)
+    assert load_config(RenderConfig) == RenderConfig()
+    with pytest.raises(FvlaError, match="must be a number"):
+        load_config(RenderConfig, None, ["tau_s=soon"])
+    with pytest.raises(FvlaError, match="global_filter"):
+        load_config(RenderConfig, None, ["global_filter=lanczos"])
