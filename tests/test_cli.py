@@ -33,32 +33,25 @@ def test_sheet_of_a_real_image(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["sheet", "IMAGE", "--out", "x.png"], "needs the camera"),
-    (["sheet", "IMAGE", "--camera", "CAM", "--out", "x.png"], "calibrated at 640x600"),
-    (["sheet", "--camera", "BADCAM", "--out", "x.png"], "missing 'K'"),
-    (["sheet", "--set", "patch_px=15", "--out", "x.png"], "multiple of patch_px"),
-    (["sheet", "--set", "tau=0.3", "--out", "x.png"], "unknown setting"),
-    (["sheet", "IMAGE", "--camera", "CAM2", "--out", "x.png"], "say what to look at"),
+    (["sheet", "SMALL_IMAGE", "--out", "OUT"], "needs the camera"),
+    (["sheet", "SMALL_IMAGE", "--camera", "CAMERA", "--out", "OUT"], "calibrated at 640x600"),
+    (["sheet", "IMAGE", "--camera", "CAMERA", "--out", "OUT"], "say what to look at"),
+    (["sheet", "--camera", "BAD_CAMERA", "--out", "OUT"], "missing 'K'"),
+    (["sheet", "--set", "patch_px=15", "--out", "OUT"], "multiple of patch_px"),
+    (["sheet", "--set", "tau=0.3", "--out", "OUT"], "unknown setting"),
 ])
 def test_bad_input_gives_one_line_errors(tmp_path, capsys, cam_small, args, message):
-    image = tmp_path / "frame.png"
-    cv2.imwrite(str(image), np.zeros((100, 120, 3), np.uint8))
-    cam = tmp_path / "camera.json"
-    cam_small.save(cam)
-    cam2 = tmp_path / "camera2.json"
-    cam_small.save(cam2)
-    cv2.imwrite(str(image.with_name("frame640.png")), np.zeros((600, 640, 3), np.uint8))
-    bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({k: v for k, v in cam_small.to_dict().items() if k != "K"}))
-    subst = {"IMAGE": str(image), "CAM": str(cam), "BADCAM": str(bad), "x.png": str(tmp_path / "x.png")}
-    args = [subst.get(a, a) for a in args]
-    if "CAM2" in args:
-        args = [str(image.with_name("frame640.png")) if a == str(image) else str(cam2) if a == "CAM2" else a
-                for a in args]
-    assert main(args) == 2
+    files = {"SMALL_IMAGE": tmp_path / "small.png", "IMAGE": tmp_path / "frame.png",
+             "CAMERA": tmp_path / "camera.json", "BAD_CAMERA": tmp_path / "bad.json",
+             "OUT": tmp_path / "out.png"}
+    cv2.imwrite(str(files["SMALL_IMAGE"]), np.zeros((100, 120, 3), np.uint8))
+    cv2.imwrite(str(files["IMAGE"]), np.zeros((600, 640, 3), np.uint8))
+    cam_small.save(files["CAMERA"])
+    files["BAD_CAMERA"].write_text(json.dumps({k: v for k, v in cam_small.to_dict().items() if k != "K"}))
+    assert main([str(files.get(a, a)) for a in args]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err and err.startswith("fvla-render: error:")
-    assert not (tmp_path / "x.png").exists()
+    assert not files["OUT"].exists()
 
 
 def test_config_file_then_overrides(tmp_path):

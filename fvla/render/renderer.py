@@ -80,8 +80,7 @@ class Renderer:
 
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
-        size = self.config.patch_px
-        rays = view.rays_cam(token_centres_px(view.width_px, view.height_px, size))
+        rays = view.rays_cam(token_centres_px(view.width_px, view.height_px, self.config.patch_px))
         theta = np.arctan2(np.hypot(rays[:, 0], rays[:, 1]), rays[:, 2])
         return rays, theta <= self.camera.theta_max_rad
 

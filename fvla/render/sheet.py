@@ -73,8 +73,10 @@ def contact_sheet(renderer: Renderer, obs: Observation, title: str = "") -> np.n
     """An RGB image (uint8) of the observation with geometry overlays."""
     camera = renderer.camera
     size = renderer.config.view_size_px * SCALE
-    up = lambda im: cv2.resize(im if im.ndim == 3 else cv2.cvtColor(im, cv2.COLOR_GRAY2RGB),
-                               (size, size), interpolation=cv2.INTER_NEAREST)
+
+    def up(image: np.ndarray) -> np.ndarray:
+        rgb = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+        return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_NEAREST)
 
     glob = up(obs.global_image)
     for k, view in enumerate(obs.views):
