@@ -67,8 +67,7 @@ class BatchedRenderer:
 
     def grid(self, view: VirtualView) -> torch.Tensor:
         """A view's sampling grid for ``grid_sample`` (align_corners=True), (S, S, 2)."""
-        map_x, map_y = source_map(self.camera, view, self.config.map_knot_step_deg,
-                                  self.config.exact_map_min_focal_px)
+        map_x, map_y = source_map(self.camera, view, self.config)
         steps = _OPENCV_SUBPIXEL_STEPS
         xy = np.stack((map_x, map_y), axis=-1).astype(np.float64)
         xy = np.round(xy * steps) / steps

@@ -66,7 +66,7 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
         global_ms = _median_ms(lambda: renderer.global_view(image), repeats)
     map_error = 0.0
     for view in views:
-        map_x, map_y = source_map(camera, view, config.map_knot_step_deg, config.exact_map_min_focal_px)
+        map_x, map_y = source_map(camera, view, config)
         exact = exact_source_map(camera, view)
         map_error = max(map_error, float(np.abs(np.stack((map_x, map_y), -1) - exact).max()))
     result = {

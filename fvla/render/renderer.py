@@ -66,8 +66,7 @@ class Renderer:
 
     def view_maps(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """The fixed-point ``cv2.remap`` maps of a view (OpenCV's 1/32-px interpolation table)."""
-        map_x, map_y = source_map(self.camera, view, self.config.map_knot_step_deg,
-                                  self.config.exact_map_min_focal_px)
+        map_x, map_y = source_map(self.camera, view, self.config)
         return cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
 
     def local_view(self, image: np.ndarray, view: VirtualView) -> np.ndarray:

@@ -17,6 +17,7 @@ from functools import lru_cache
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
+from fvla.render.config import RenderConfig
 from fvla.render.views import VirtualView, pixel_grid
 
 # Where a ray falls outside the valid field the map points here: off the image, so the
@@ -78,14 +79,15 @@ def knots_for_view(view: VirtualView, knot_step_deg: float) -> int:
     return max(4, math.ceil(span_deg / knot_step_deg) + 1)
 
 
-def source_map(camera: FisheyeCamera, view: VirtualView, knot_step_deg: float = 4.0,
-               exact_min_focal_px: float = 120.0) -> tuple[np.ndarray, np.ndarray]:
+def source_map(camera: FisheyeCamera, view: VirtualView,
+               config: RenderConfig = RenderConfig()) -> tuple[np.ndarray, np.ndarray]:
     """The view's source-pixel map as two (H, W) float32 arrays (x, y), for ``cv2.remap``.
 
-    Views wider than about 86° (f < ``exact_min_focal_px`` at 224 px) bend the map too hard
-    at their corners for the cubics, and get the exact per-pixel map instead.
+    Views wider than about 86° (f < ``config.exact_map_min_focal_px`` at 224 px) bend the map
+    too hard at their corners for the cubics, and get the exact per-pixel map instead.
     """
-    if view.focal_px < exact_min_focal_px:
+    knot_step_deg = config.map_knot_step_deg
+    if view.focal_px < config.exact_map_min_focal_px:
         exact = exact_source_map(camera, view).astype(np.float32)
         return exact[..., 0].copy(), exact[..., 1].copy()
     knots = knots_for_view(view, knot_step_deg)
