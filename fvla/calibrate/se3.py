@@ -41,3 +41,9 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Angle in radians between unit vectors along the last axis, accurate near 0 and π."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     return 2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
+
+
+def angle_from_axis(rays: np.ndarray) -> np.ndarray:
+    """θ, the angle (rad) of rays (..., 3) from the optical axis (0, 0, 1), right past 90°."""
+    r = np.asarray(rays, dtype=np.float64)
+    return np.arctan2(np.hypot(r[..., 0], r[..., 1]), r[..., 2])

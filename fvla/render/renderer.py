@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.se3 import angle_from_axis
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
 from fvla.render.views import VirtualView, token_centres_px
@@ -80,8 +81,7 @@ class Renderer:
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
         rays = view.rays_cam(token_centres_px(view.width_px, view.height_px, self.config.patch_px))
-        theta = np.arctan2(np.hypot(rays[:, 0], rays[:, 1]), rays[:, 2])
-        return rays, theta <= self.camera.theta_max_rad
+        return rays, angle_from_axis(rays) <= self.camera.theta_max_rad
 
     # -- the observation -------------------------------------------------------------------
 

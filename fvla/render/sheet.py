@@ -13,6 +13,7 @@ import math
 import cv2
 import numpy as np
 
+from fvla.calibrate.se3 import angle_from_axis
 from fvla.render.renderer import Observation, Renderer
 from fvla.render.views import VirtualView
 
@@ -39,7 +40,7 @@ def view_outline_rays(view: VirtualView, samples_per_edge: int = 32) -> np.ndarr
 
 def _polar_px(rays: np.ndarray, centre: float, radius: float, theta_max: float) -> np.ndarray:
     """Equidistant polar plot coordinates of rays (N, 3): radius ∝ θ, θmax on the rim."""
-    theta = np.arctan2(np.hypot(rays[:, 0], rays[:, 1]), rays[:, 2])
+    theta = angle_from_axis(rays)
     phi = np.arctan2(rays[:, 1], rays[:, 0])
     r = theta / theta_max * radius
     return np.stack((centre + r * np.cos(phi), centre + r * np.sin(phi)), axis=1)
@@ -64,7 +65,7 @@ def _label(panel: np.ndarray, lines: list[str], rgb: tuple[int, int, int]) -> np
 
 def _describe(view: VirtualView) -> str:
     d = view.direction_cam
-    theta = math.degrees(math.atan2(math.hypot(d[0], d[1]), d[2]))
+    theta = math.degrees(float(angle_from_axis(d)))
     phi = math.degrees(math.atan2(d[1], d[0]))
     return f"theta {theta:.1f} phi {phi:.0f} fov {view.hfov_deg:.1f} deg"  # Hershey fonts are ASCII
 

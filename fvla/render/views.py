@@ -15,7 +15,7 @@ from functools import lru_cache
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
-from fvla.calibrate.se3 import normalize, rotation_about_z, rotation_between
+from fvla.calibrate.se3 import angle_from_axis, normalize, rotation_about_z, rotation_between
 from fvla.errors import FvlaError
 
 OPTICAL_AXIS = np.array([0.0, 0.0, 1.0])
@@ -151,7 +151,7 @@ def clamp_to_field(direction_cam: np.ndarray, theta_limit_rad: float) -> np.ndar
     """Rotate a direction toward the optical axis, keeping its azimuth, until it lies at most
     ``theta_limit_rad`` off-axis (directions inside stay as they are)."""
     d = normalize(direction_cam)
-    theta = math.atan2(math.hypot(d[0], d[1]), d[2])
+    theta = float(angle_from_axis(d))
     if theta <= theta_limit_rad:
         return d
     rho = math.hypot(d[0], d[1])
