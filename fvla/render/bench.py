@@ -1,7 +1,8 @@
 """``fvla-render bench``: the observation's cost against the OpenCV route a user would write.
 
 Renders the full observation of a 1944x1944 frame (global view + two focal-tracked local views
-+ their token rays) on one CPU core, and, in the same run, the baseline for one local view:
++ their token rays) on one CPU core, and, interleaved with it in the same run, the baseline for
+one local view:
 ``cv2.fisheye.initUndistortRectifyMap`` with the view's rotation and intrinsics, then
 ``cv2.remap``. Maps are recomputed every frame, as they are when the views follow moving hands.
 Prints one JSON line.
@@ -33,13 +34,21 @@ BENCH_TOOLS = (((-0.25, 0.10, 0.60), (0.15, 0.10, -0.05)), ((0.35, -0.05, 0.62),
 
 
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm caches and lazy initialisation
-    times = []
+    return _interleaved_median_ms({"fn": fn}, repeats)["fn"]
+
+
+def _interleaved_median_ms(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median ms of each function, timed in turn within every repeat, so that the machine's
+    drift (other load, clock changes) falls on all of them alike and their ratios hold."""
+    for fn in fns.values():
+        fn()  # warm caches and lazy initialisation
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(t) * 1e3 for name, t in times.items()}
 
 
 def opencv_local_view(camera: FisheyeCamera, image: np.ndarray, view: VirtualView) -> np.ndarray:
@@ -60,10 +69,13 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
     views = bench_views(camera, config)
     with threadpool_limits(limits=1):
         cv2.setNumThreads(1)
-        obs_ms = _median_ms(lambda: renderer.observe(image, views), repeats)
-        local_ms = _median_ms(lambda: renderer.local_view(image, views[0]), repeats)
-        base_ms = _median_ms(lambda: opencv_local_view(camera, image, views[0]), repeats)
-        global_ms = _median_ms(lambda: renderer.global_view(image), repeats)
+        ms = _interleaved_median_ms({
+            "observation": lambda: renderer.observe(image, views),
+            "local": lambda: renderer.local_view(image, views[0]),
+            "baseline": lambda: opencv_local_view(camera, image, views[0]),
+            "global": lambda: renderer.global_view(image),
+        }, repeats)
+    obs_ms, local_ms, base_ms, global_ms = (ms[k] for k in ("observation", "local", "baseline", "global"))
     map_error = 0.0
     for view in views:
         map_x, map_y = source_map(camera, view, config)
