@@ -47,3 +47,90 @@ def angle_from_axis(rays: np.ndarray) -> np.ndarray:
     """θ, the angle (rad) of rays (..., 3) from the optical axis (0, 0, 1), right past 90°."""
     r = np.asarray(rays, dtype=np.float64)
     return np.arctan2(np.hypot(r[..., 0], r[..., 1]), r[..., 2])
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation by |w| radians about w / |w|."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3) + skew(w)
+    k = skew(w / angle)
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def rotvec_from_rotation(R: np.ndarray) -> np.ndarray:
+    """The axis-angle vector of R (angle in [0, π]), through the quaternion for accuracy."""
+    q = quat_from_rotation(R)
+    if q[3] < 0:
+        q = -q
+    s = float(np.linalg.norm(q[:3]))
+    if s < 1e-12:
+        return 2.0 * q[:3]
+    return q[:3] / s * 2.0 * np.arctan2(s, q[3])
+
+
+def quat_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (qx, qy, qz, qw), scalar last, of a rotation matrix (Shepperd's method)."""
+    R = np.asarray(R, dtype=np.float64)
+    trace = np.trace(R)
+    if trace > 0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        q = [0.0, 0.0, 0.0, (R[k, j] - R[j, k]) / s]
+        q[i] = s / 4
+        q[j] = (R[j, i] + R[i, j]) / s
+        q[k] = (R[k, i] + R[i, k]) / s
+    q = np.asarray(q)
+    return q / np.linalg.norm(q)
+
+
+def rotation_from_quat(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = normalize(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The 4x4 matrix of rotation R and translation t."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return transform(R.T, -R.T @ t)
+
+
+def matrix_from_pose7(pose: np.ndarray) -> np.ndarray:
+    """4x4 matrix from the file format's seven numbers ``x, y, z, qx, qy, qz, qw``."""
+    p = np.asarray(pose, dtype=np.float64)
+    if p.shape != (7,) or not np.all(np.isfinite(p)) or np.linalg.norm(p[3:]) < 1e-9:
+        raise ValueError(f"a pose is seven finite numbers x, y, z, qx, qy, qz, qw; got {pose!r}")
+    return transform(rotation_from_quat(p[3:]), p[:3])
+
+
+def pose7_from_matrix(T: np.ndarray) -> np.ndarray:
+    """The seven numbers ``x, y, z, qx, qy, qz, qw`` of a 4x4 pose (qw >= 0)."""
+    q = quat_from_rotation(T[:3, :3])
+    if q[3] < 0:
+        q = -q
+    return np.concatenate((T[:3, 3], q))
+
+
+def slerp(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
+    """The rotation a fraction ``s`` of the way from R0 to R1 along the shortest arc."""
+    return R0 @ rotation_from_rotvec(s * rotvec_from_rotation(R0.T @ R1))

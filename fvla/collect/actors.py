@@ -1,0 +1,106 @@
+"""What moves in the synthetic world: a handheld gripper with its tags, fingers, hand and
+forearm; the objects it picks and places; occluders that cross the line of sight."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.gripper import BoxBody, Gripper
+from fvla.collect.primitives import Box, Capsule, Ellipsoid, Quad, Shape
+from fvla.collect.textures import tag_albedo
+
+
+@dataclass(frozen=True)
+class HandheldGripper:
+    """A rigid gripper of ``gripper.json`` with the shapes that make it visible.
+
+    ``body`` is the box under the tags (``None``: the box around the tags' plates, which fits
+    any layout whose tags sit on the faces of a box); a pistol grip under the body's -y face is
+    held by a hand, whose forearm leaves toward ``forearm_dir_gripper``.
+    """
+
+    gripper: Gripper
+    body: BoxBody | None = None
+    body_rgb: tuple[float, float, float] = (0.22, 0.23, 0.25)
+    finger_rgb: tuple[float, float, float] = (0.12, 0.12, 0.13)
+    skin_rgb: tuple[float, float, float] = (0.80, 0.60, 0.48)
+    sleeve_rgb: tuple[float, float, float] = (0.25, 0.32, 0.55)
+    grip_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the hand's shift on the grip
+    forearm_dir_gripper: tuple[float, float, float] = (0.0, -0.77, -0.64)
+    forearm_length_m: float = 0.26
+    finger_thickness_m: float = 0.012
+    _plates: tuple = field(init=False, repr=False, compare=False, default=())
+
+    def __post_init__(self) -> None:
+        g = self.gripper
+        plates = tuple(tag_albedo(g.tag_family, i) for i in g.tag_ids)
+        object.__setattr__(self, "_plates", plates)
+
+    def body_box_gripper(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centre, half extents) of the body in the gripper frame."""
+        if self.body is not None:
+            return self.body.centre_gripper(self.gripper.jaw), self.body.half_extents_m()
+        corners = np.concatenate([c * 1.25 - c.mean(0) * 0.25
+                                  for c in self.gripper.tag_corners_gripper().values()])
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        return (lo + hi) / 2, np.maximum((hi - lo) / 2 - 0.001, 0.005)
+
+    def shapes(self, T_cam_gripper: np.ndarray, gap_m: float) -> tuple[list[Shape], list[Quad]]:
+        """The shapes at a pose with the fingers ``gap_m`` apart, and the tag plates among them
+        (in the order of ``gripper.tag_ids``)."""
+        g = self.gripper
+        T = np.asarray(T_cam_gripper, dtype=np.float64)
+
+        def at(centre_g, R_g=np.eye(3)):
+            return T @ se3.transform(R_g, centre_g)
+
+        def point(p_g):
+            return T[:3, :3] @ np.asarray(p_g) + T[:3, 3]
+
+        centre, half = self.body_box_gripper()
+        plates = [Quad(T @ T_tag, g.tag_size_m * 10 / 16, g.tag_size_m * 10 / 16, img)
+                  for T_tag, img in zip(g.T_gripper_tag, self._plates)]
+        fl, th = g.jaw.finger_length_m, self.finger_thickness_m
+        front = centre[2] + half[2]  # the body's face toward the fingers
+        shapes: list[Shape] = [Box(at(centre), half, self.body_rgb)]
+        rail_half = (g.jaw.open_width_m / 2 + th, 0.011, 0.006)
+        shapes.append(Box(at([0.0, 0.0, front + 0.006]), rail_half, self.finger_rgb))
+        for side in (-1.0, 1.0):
+            shapes.append(Box(at([side * (gap_m / 2 + th / 2), 0.0, (front + 0.012) / 2]),
+                              (th / 2, 0.01, (-(front + 0.012)) / 2), self.finger_rgb))
+        grip_top = centre + np.array([0.0, -half[1], 0.0])
+        grip_len = 0.09
+        grip_centre = grip_top + np.array([0.0, -grip_len / 2, 0.0])
+        shapes.append(Box(at(grip_centre), (0.014, grip_len / 2, 0.02), self.body_rgb))
+        hand = grip_centre + np.asarray(self.grip_offset_m)
+        shapes.append(Ellipsoid(at(hand), (0.042, 0.05, 0.046), self.skin_rgb))
+        wrist = grip_top + np.array([0.0, -grip_len, 0.0])
+        elbow = wrist + se3.normalize(np.asarray(self.forearm_dir_gripper)) * self.forearm_length_m
+        shapes.append(Capsule(point(wrist), point(elbow), 0.033, self.sleeve_rgb))
+        return shapes + plates, plates
+
+
+@dataclass(frozen=True)
+class Occluder:
+    """A pole (a capsule) swept through the scene between ``t0_s`` and ``t1_s``: a passer-by's
+    arm, a tool, anything that hides the gripper from the lens for a while."""
+
+    t0_s: float
+    t1_s: float
+    start_cam: tuple[float, float, float]
+    end_cam: tuple[float, float, float]
+    axis_cam: tuple[float, float, float]
+    half_length_m: float = 0.3
+    radius_m: float = 0.04
+    rgb: tuple[float, float, float] = (0.35, 0.3, 0.28)
+
+    def shape(self, t_s: float) -> Shape:
+        s = float(np.clip((t_s - self.t0_s) / (self.t1_s - self.t0_s), 0.0, 1.0))
+        c = (1 - s) * np.asarray(self.start_cam) + s * np.asarray(self.end_cam)
+        if not 0.0 < s < 1.0:  # parked far outside the scene when idle
+            c = np.array([0.0, 0.0, -50.0])
+        a = se3.normalize(np.asarray(self.axis_cam)) * self.half_length_m
+        return Capsule(c - a, c + a, self.radius_m, self.rgb)

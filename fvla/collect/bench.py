@@ -1,0 +1,95 @@
+"""``fvla-collect bench``: how fast the synthetic world renders, on one core.
+
+Per frame: the moving shapes cast over the cached background (with edge supersampling and
+motion blur), the sensor model, and the H.264 encoder, each timed separately over the frames of
+a generated episode. Baseline, in the same run: one frame made from scratch, as a ray caster
+without the background cache would: every pixel's ray unprojected and cast through the whole
+scene, static and moving shapes, at one ray per pixel (edges sampled once more).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from fvla.calibrate.camera import FisheyeCamera, paper_camera
+from fvla.calibrate.gripper import BoxBody
+from fvla.collect.actors import HandheldGripper
+from fvla.collect.furniture import Tabletop, room
+from fvla.collect.sensor import Sensor, SensorConfig
+from fvla.collect.synth import (SynthConfig, default_grippers, exposure_instants,
+                                plan_episode, scaled_camera)
+from fvla.collect.video import VideoWriter
+from fvla.collect.world import World
+
+
+def bench_synth(camera: FisheyeCamera | None = None, config: SynthConfig = SynthConfig(),
+                frames: int = 60) -> dict:
+    cam = scaled_camera(camera or paper_camera(), config.scale)
+    top = Tabletop(camera_height_m=config.camera_height_m)
+    with threadpool_limits(1):
+        t = time.perf_counter()
+        static = room(top, np.random.default_rng([config.seed, 0]))
+        world = World(cam, static, supersample=config.supersample)
+        background_s = time.perf_counter() - t
+        actors = [HandheldGripper(g, BoxBody()) for g in default_grippers(config.tag_size_m)]
+        # two hands and no occluder: the benchmark times the harder, steadier case
+        two_hands = replace(config, hands=2, occluder_prob=0.0)
+        episode = plan_episode("bench", np.random.default_rng([config.seed, 1, 0]), two_hands,
+                               top, actors)
+        world = world.with_static(episode.static)
+        sensor = Sensor(SensorConfig(noise_sigma=config.noise_sigma), cam.width, cam.height,
+                        episode.duration_s, np.random.default_rng(0))
+        times = np.linspace(0.0, episode.duration_s, frames)
+
+        def tool_points(t_s: float) -> np.ndarray:
+            return np.array([h.plan.pose(t_s)[:3, 3] for h in episode.hands])
+
+        render_ms, sensor_ms, encode_ms, instants = [], [], [], []
+        with tempfile.TemporaryDirectory() as tmp:
+            with VideoWriter(Path(tmp) / "bench.mp4", cam.width, cam.height, config.fps,
+                             config.crf, config.preset) as video:
+                for k, ts in enumerate(times):
+                    t0 = time.perf_counter()
+                    at = exposure_instants(cam, float(ts), tool_points, config)
+                    frame = world.render([episode.shapes(ti)[0] for ti in at])
+                    t1 = time.perf_counter()
+                    frame = sensor.apply(frame, float(ts))
+                    t2 = time.perf_counter()
+                    video.write(frame, int(ts * 1e9))
+                    t3 = time.perf_counter()
+                    render_ms.append((t1 - t0) * 1e3)
+                    sensor_ms.append((t2 - t1) * 1e3)
+                    encode_ms.append((t3 - t2) * 1e3)
+                    instants.append(len(at))
+        t = time.perf_counter()
+        everything = list(static) + list(episode.static) + episode.shapes(float(times[len(times) // 2]))[0]
+        World(cam, everything, supersample=1)
+        naive_ms = (time.perf_counter() - t) * 1e3
+    frame_ms = float(np.median(np.add(render_ms, sensor_ms)))
+    return {
+        "bench": "synth", "width": cam.width, "height": cam.height, "threads": 1,
+        "frames": frames, "hands": len(episode.hands),
+        "render_ms": round(float(np.median(render_ms)), 1),
+        "sensor_ms": round(float(np.median(sensor_ms)), 1),
+        "encode_ms": round(float(np.median(encode_ms)), 1),
+        "frames_per_s": round(1e3 / frame_ms, 1),
+        "frames_per_s_with_encoding": round(1e3 / float(np.median(np.add(np.add(render_ms, sensor_ms), encode_ms))), 1),
+        "blur_instants_mean": round(float(np.mean(instants)), 2),
+        "background_s": round(background_s, 1),
+        "baseline_full_cast_ms": round(naive_ms, 1),
+        "speedup_vs_full_cast": round(naive_ms / float(np.median(render_ms)), 1),
+        "target_frames_per_s": 10.0,
+    }
+
+
+def main_bench(camera: FisheyeCamera | None, config: SynthConfig, frames: int) -> dict:
+    result = bench_synth(camera, config, frames)
+    print(json.dumps(result))
+    return result

@@ -1,0 +1,448 @@
+"""``fvla-collect synth``: recordings of the synthetic world, exactly as a real session writes
+them (DESIGN.md's raw folder), with the ground truth beside them.
+
+Layout of ``--out DIR``::
+
+    DIR/handheld/              a raw folder: ep000.mp4, ep000.frames.csv, episodes.csv,
+                               camera.json, left.gripper.json, right.gripper.json,
+                               truth/ep000.truth.csv
+    DIR/calibration/aprilgrid/     calib.mp4, calib.frames.csv, target.json, camera.json,
+    DIR/calibration/checkerboard/  truth/calib.truth.csv (T_cam_target per frame)
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import io
+import json
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import FisheyeCamera, paper_camera
+from fvla.calibrate.gripper import BoxBody, Gripper, box_tag_layout
+from fvla.calibrate.target import AprilGrid, Checkerboard, Target
+from fvla.collect.actors import HandheldGripper, Occluder
+from fvla.collect.furniture import REGIONS_M, Tabletop, printed_box, room
+from fvla.collect.motion import HandPlan, Waypoint, grasp_rotation
+from fvla.collect.primitives import Box, Ellipsoid, Quad, Shape
+from fvla.collect.sensor import Sensor, SensorConfig
+from fvla.collect.textures import aprilgrid_image, checkerboard_image, clutter_image
+from fvla.collect.video import VideoWriter
+from fvla.collect.world import World
+from fvla.errors import FvlaError
+from fvla.files import write_text_atomic
+
+TRUTH_COLUMNS = ["frame", "t_ns", "gripper", "x", "y", "z", "qx", "qy", "qz", "qw", "status",
+                 "open", "n_tags", "reproj_px", "visible_tags", "visible_ids"]
+EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01: synthetic sessions start on this day
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    episodes: int = 2
+    seconds: float = 0.0  # 0: each episode lasts as long as its task takes
+    seed: int = 0
+    fps: float = 30.0
+    scale: float = 1.0  # image size relative to the camera's (0.33: 640² for quick sessions)
+    hands: int = 0  # grippers per episode: 1, 2, or 0 to draw it per episode
+    region: str = "R2"  # the paper's placement extent the tool points cover: R1, R2, R3
+    camera_height_m: float = 0.65
+    peak_speed_min_mps: float = 0.2
+    peak_speed_max_mps: float = 0.5
+    exposure_s: float = 1.0 / 120.0  # motion blur integrates over this (0: none)
+    blur_max_instants: int = 6
+    occluder_prob: float = 0.5  # per episode: a pole crosses the line of sight to a gripper
+    leave_field_prob: float = 0.3  # per hand: it leaves the field of view for a while
+    supersample: int = 3  # sub-pixel rays per edge pixel: supersample²
+    noise_sigma: float = 2.0
+    gain_step: float = 0.15
+    crf: int = 18
+    preset: str = "veryfast"
+    stamp_jitter_s: float = 0.0002  # capture time stamps jitter like a real camera's
+    calibration_frames: int = 90  # per target; 0: no calibration recordings
+    tag_size_m: float = 0.03
+
+    def __post_init__(self) -> None:
+        if self.episodes < 0 or self.seconds < 0 or self.fps <= 0:
+            raise FvlaError("synth: episodes and seconds must be >= 0 and fps > 0")
+        if self.region not in REGIONS_M:
+            raise FvlaError(f"synth: region must be one of {', '.join(REGIONS_M)}, not {self.region!r}")
+        if self.hands not in (0, 1, 2):
+            raise FvlaError(f"synth: hands must be 1, 2 or 0 (drawn per episode), not {self.hands}")
+        if not 0.05 <= self.scale <= 4:
+            raise FvlaError(f"synth: scale must lie in [0.05, 4], not {self.scale}")
+
+
+def scaled_camera(camera: FisheyeCamera, scale: float) -> FisheyeCamera:
+    """The same lens on a sensor about ``scale`` times the size (rounded to even sizes, which
+    H.264's 4:2:0 needs): focal lengths scale, and the principal point scales about the image
+    corner (pixel centres, OpenCV's convention)."""
+    if scale == 1.0:
+        return camera
+    w, h = (2 * int(round(n * scale / 2)) for n in (camera.width, camera.height))  # H.264 4:2:0: even
+    sx, sy = w / camera.width, h / camera.height
+    (fx, skew, cx), (_, fy, cy) = np.asarray(camera.K, dtype=np.float64)[:2]
+    K = [[fx * sx, skew * sx, (cx + 0.5) * sx - 0.5], [0.0, fy * sy, (cy + 0.5) * sy - 0.5],
+         [0.0, 0.0, 1.0]]
+    return FisheyeCamera(width=w, height=h, K=K, D=list(camera.D), max_fov_deg=camera.max_fov_deg)
+
+
+# -- episodes ---------------------------------------------------------------------------------
+
+@dataclass
+class HeldObject:
+    shape_at: Callable[[np.ndarray], Shape]  # T_cam_object -> shape
+    T_cam_object: np.ndarray  # where it rests before the grasp
+    radius_m: float
+
+
+@dataclass
+class Hand:
+    actor: HandheldGripper
+    plan: HandPlan
+    obj: HeldObject
+    grasp_s: float = 0.0
+    release_s: float = 0.0
+    T_gripper_object: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def object_pose(self, t_s: float) -> np.ndarray:
+        if t_s < self.grasp_s:
+            return self.obj.T_cam_object
+        if t_s < self.release_s:
+            return self.plan.pose(t_s) @ self.T_gripper_object
+        return self.plan.pose(self.release_s) @ self.T_gripper_object
+
+    def gap_m(self, t_s: float) -> float:
+        jaw = self.actor.gripper.jaw
+        gap = jaw.width_m(self.plan.open_fraction(t_s))
+        near = np.linalg.norm(self.object_pose(t_s)[:3, 3] - self.plan.pose(t_s)[:3, 3]) < 0.01
+        return max(gap, 2 * self.obj.radius_m) if near else gap
+
+
+@dataclass
+class Episode:
+    name: str
+    instruction: str
+    duration_s: float
+    hands: list[Hand]
+    static: list[Shape]
+    occluders: list[Occluder]
+
+    def shapes(self, t_s: float) -> tuple[list[Shape], list[list[Quad]]]:
+        """Every moving shape at time t, and each hand's tag plates among them."""
+        shapes: list[Shape] = []
+        plates = []
+        for hand in self.hands:
+            s, p = hand.actor.shapes(hand.plan.pose(t_s), hand.gap_m(t_s))
+            shapes += s
+            plates.append(p)
+            shapes.append(hand.obj.shape_at(hand.object_pose(t_s)))
+        shapes += [o.shape(t_s) for o in self.occluders]
+        return shapes, plates
+
+
+FRUITS = {"orange": (0.93, 0.52, 0.12), "apple": (0.75, 0.12, 0.12), "lime": (0.45, 0.72, 0.20),
+          "plum": (0.38, 0.14, 0.40)}
+
+
+def plan_episode(name: str, rng: np.random.Generator, config: SynthConfig, top: Tabletop,
+                 actors: Sequence[HandheldGripper]) -> Episode:
+    """A pick-and-place task per hand: reach the fruit, grasp, carry it onto the box, release,
+    retreat; optionally a detour out of the field of view and a pole that crosses the view."""
+    n_hands = config.hands or int(rng.integers(1, 3))
+    width, depth = REGIONS_M[config.region]
+    hands, static, verbs = [], [], []
+    sides = [1.0, -1.0] if n_hands == 2 else [float(rng.choice([-1.0, 1.0]))]
+    for k, side in enumerate(sides):
+        actor = actors[0 if side < 0 or len(actors) == 1 else 1]
+        fruit = list(FRUITS)[rng.integers(len(FRUITS))]
+        radius = float(rng.uniform(0.022, 0.03))
+
+        def spot(lo: float, hi: float) -> tuple[float, float]:
+            x = side * rng.uniform(lo, hi) * width / 2
+            y = top.region_centre_y_m + rng.uniform(-0.45, 0.45) * depth
+            return float(x), float(y)
+
+        px, py = spot(0.15, 1.0)
+        for _ in range(20):
+            qx, qy = spot(0.1, 1.0)
+            if np.hypot(qx - px, qy - py) > 0.2:
+                break
+        box_half = np.array([0.07, 0.06, rng.uniform(0.02, 0.06)])
+        box_R = se3.rotation_about_z(rng.uniform(0, np.pi))
+        static.append(Box(se3.transform(box_R, top.on_table(qx, qy, box_half[2])), box_half,
+                          texture=printed_box(clutter_image(rng, 32), box_half)))
+        colour = FRUITS[fruit]
+        obj = HeldObject(lambda T, r=radius, c=colour: Ellipsoid(T, (r, r, r * 0.95), c),
+                         se3.transform(np.eye(3), top.on_table(px, py, radius)), radius)
+
+        def waypoint(p, open_fraction=1.0, dwell=0.0):
+            R = grasp_rotation(np.radians(rng.uniform(15, 40)), np.radians(rng.uniform(-35, 35)),
+                               np.radians(side * rng.uniform(0, 20)))
+            return Waypoint(np.asarray(p, float), R, open_fraction, dwell)
+
+        rest = top.on_table(side * rng.uniform(0.2, 0.35), rng.uniform(0.0, 0.12), 0.28)
+        grasp = top.on_table(px, py, radius)
+        place = top.on_table(qx, qy, 2 * box_half[2] + radius + 0.003)
+        wps = [waypoint(rest, dwell=rng.uniform(0.2, 0.6)),
+               waypoint(grasp + [0, 0, -0.10]), waypoint(grasp, 0.0, 0.15),
+               waypoint(grasp + [0, 0, -0.12], 0.0), waypoint(place + [0, 0, -0.10], 0.0),
+               waypoint(place, 1.0, 0.15), waypoint(place + [0, 0, -0.10])]
+        if rng.random() < config.leave_field_prob:  # the arm swings up past the lens's rim
+            out = np.array([side * rng.uniform(0.55, 0.7), rng.uniform(0.1, 0.3), -rng.uniform(0.25, 0.35)])
+            wps.append(waypoint(out, dwell=rng.uniform(0.5, 1.2)))
+        wps.append(waypoint(rest, dwell=0.3))
+        # the tool point's ends keep its orientation while the jaw works
+        for i in (2, 5):
+            wps[i] = replace(wps[i], R_cam_gripper=wps[i - 1].R_cam_gripper)
+        speeds = list(rng.uniform(config.peak_speed_min_mps, config.peak_speed_max_mps, len(wps) - 1))
+        plan = HandPlan(wps, speeds, up_cam=np.array([0.0, 0.0, -1.0]),
+                        start_s=k * float(rng.uniform(0.0, 0.8)))
+        hand = Hand(actor, plan, obj)
+        (t_close, _, _), (t_open, _, _) = plan.jaw_events[:2]
+        hand.grasp_s = t_close + plan.jaw_time_s / 2
+        hand.release_s = t_open + plan.jaw_time_s / 2
+        hand.T_gripper_object = se3.invert(plan.pose(hand.grasp_s)) @ obj.T_cam_object
+        hands.append(hand)
+        verbs.append(f"put the {fruit} on the {'left' if side < 0 else 'right'} box")
+    duration = config.seconds or max(h.plan.end_s for h in hands)
+    occluders = []
+    if rng.random() < config.occluder_prob:
+        hand = hands[int(rng.integers(len(hands)))]
+        t_mid = float(rng.uniform(0.25, 0.75) * duration)
+        target = hand.plan.pose(t_mid)[:3, 3]
+        centre = target * rng.uniform(0.45, 0.65)
+        across = se3.normalize(np.cross(target, [0.0, 0.0, 1.0]) + [1e-6, 0, 0])
+        half_t = float(rng.uniform(0.5, 0.9)) / 2
+        occluders.append(Occluder(t_mid - half_t, t_mid + half_t,
+                                  tuple(centre - across * 0.35), tuple(centre + across * 0.35),
+                                  tuple(se3.normalize(np.cross(across, target)))))
+    return Episode(name, " and ".join(verbs), float(duration), hands, static, occluders)
+
+# -- rendering ----------------------------------------------------------------------------------
+
+def frame_times_s(duration_s: float, fps: float, jitter_s: float, rng: np.random.Generator) -> np.ndarray:
+    """Capture times (mid-exposure) of the frames of a recording ``duration_s`` long."""
+    n = int(np.floor(duration_s * fps + 1e-9)) + 1
+    t = np.arange(n) / fps
+    if jitter_s > 0:
+        t = t + np.clip(rng.normal(0.0, jitter_s, n), -0.25 / fps, 0.25 / fps)
+    return t
+
+
+def exposure_instants(camera: FisheyeCamera, t_s: float, points_at: Callable[[float], np.ndarray],
+                      config: SynthConfig) -> list[float]:
+    """Instants over the exposure that motion blur averages: enough that the fastest tracked
+    point moves at most about a pixel between two of them."""
+    if config.exposure_s <= 0:
+        return [t_s]
+    a, b = t_s - config.exposure_s / 2, t_s + config.exposure_s / 2
+    uv_a, ok_a = camera.project(points_at(a))
+    uv_b, ok_b = camera.project(points_at(b))
+    ok = ok_a & ok_b
+    motion = float(np.linalg.norm(uv_b - uv_a, axis=1)[ok].max()) if ok.any() else 0.0
+    n = int(np.clip(np.ceil(motion), 1, config.blur_max_instants))
+    return [t_s] if n == 1 else list(np.linspace(a, b, n))
+
+
+def visible_tags(world: World, hand: Hand, T_cam_gripper: np.ndarray, moving: Sequence[Shape],
+                 plates: Sequence[Quad]) -> list[int]:
+    """Tags the lens sees whole: facing the camera, inside the valid field, and with their
+    centre and four (slightly inset) corners hidden by nothing, moving or static."""
+    g = hand.actor.gripper
+    corners = g.tag_corners_gripper()
+    seen = []
+    for tag_id, T_gripper_tag, plate in zip(g.tag_ids, g.T_gripper_tag, plates):
+        T = T_cam_gripper @ T_gripper_tag
+        if T[:3, 3] @ T[:3, 2] <= 0:  # seen from behind
+            continue
+        c = corners[tag_id] @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
+        points = np.vstack((c.mean(axis=0), 0.9 * c + 0.1 * c.mean(axis=0)))
+        uv, ok = world.camera.project(points)
+        if not ok.all():
+            continue
+        dist = np.linalg.norm(points, axis=1)
+        rays = points / dist[:, None]
+        others = [s for s in moving if s is not plate]
+        px = np.clip(np.round(uv).astype(int), 0, [world.camera.width - 1, world.camera.height - 1])
+        background = world.background_depth[px[:, 1], px[:, 0]]
+        if np.all(world.depth_along(rays, others) > dist - 1e-4) and np.all(background > dist):
+            seen.append(tag_id)
+    return seen
+
+
+def render_episode(world: World, episode: Episode, config: SynthConfig, video_path: Path,
+                   t0_ns: int, rng: np.random.Generator) -> list[list]:
+    """Render and encode one episode; returns its truth rows (TRUTH_COLUMNS)."""
+    cam = world.camera
+    world = world.with_static(episode.static)
+    sensor = Sensor(SensorConfig(noise_sigma=config.noise_sigma, gain_step=config.gain_step),
+                    cam.width, cam.height, episode.duration_s, rng)
+    times = frame_times_s(episode.duration_s, config.fps, config.stamp_jitter_s, rng)
+
+    def tool_points(t: float) -> np.ndarray:
+        return np.array([h.plan.pose(t)[:3, 3] for h in episode.hands])
+
+    rows = []
+    with VideoWriter(video_path, cam.width, cam.height, config.fps, config.crf, config.preset) as video:
+        for k, t in enumerate(times):
+            instants = exposure_instants(cam, float(t), tool_points, config)
+            frame = world.render([episode.shapes(ti)[0] for ti in instants])
+            t_ns = t0_ns + int(round(t * 1e9))
+            video.write(sensor.apply(frame, float(t)), t_ns)
+            moving, plates = episode.shapes(float(t))
+            for hand, hand_plates in zip(episode.hands, plates):
+                T = hand.plan.pose(float(t))
+                seen = visible_tags(world, hand, T, moving, hand_plates)
+                pose = se3.pose7_from_matrix(T)
+                rows.append([k, t_ns, hand.actor.gripper.name, *(f"{v:.9f}" for v in pose),
+                             "measured", int(hand.plan.is_open(float(t))), len(seen), "0.0",
+                             len(seen), ";".join(map(str, seen))])
+    return rows
+
+
+def _csv_text(header: Sequence[str], rows: Sequence[Sequence]) -> str:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+# -- calibration recordings ---------------------------------------------------------------------
+
+def board_quad(target: Target, px_per_m: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(albedo image, T_target_quad, half width, half height) of a printed target."""
+    if isinstance(target, AprilGrid):
+        image, margin = aprilgrid_image(target, px_per_m)
+    else:
+        image, margin = checkerboard_image(target, px_per_m)
+    w, h = target.size_m()
+    T_target_quad = se3.transform(np.eye(3), [w / 2, h / 2, 0.0])
+    return image, T_target_quad, w / 2 + margin, h / 2 + margin
+
+
+def board_poses(camera: FisheyeCamera, target: Target, n_key: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Key poses T_cam_target that together cover the field: directions spread by solid angle
+    out to 95% of the rim, distances where the board spans a fair part of the view, tilts up
+    to 50° so that the focal length and distortion separate."""
+    w, h = target.size_m()
+    poses = []
+    for k in range(n_key):
+        cos_max = np.cos(0.95 * camera.theta_max_rad)
+        u = (k + rng.uniform()) / n_key  # stratified in cos θ: even cover of the image circle
+        theta = np.arccos(1 - u * (1 - cos_max))
+        phi = rng.uniform(0, 2 * np.pi)
+        d = np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+        dist = rng.uniform(1.3, 2.2) * max(w, h)
+        z = se3.normalize(d + se3.normalize(rng.normal(size=3)) * np.tan(np.radians(rng.uniform(0, 50))))
+        R = se3.rotation_between([0.0, 0.0, 1.0], z) @ se3.rotation_about_z(rng.uniform(0, 2 * np.pi))
+        centre = d * dist
+        poses.append(se3.transform(R, centre - R @ np.array([w / 2, h / 2, 0.0])))
+    return poses
+
+
+def record_calibration(world: World, target: Target, config: SynthConfig, folder: Path,
+                       rng: np.random.Generator) -> int:
+    """A board waved in front of the lens: it dwells at key poses (sharp frames) and moves
+    between them (blurred frames). Writes the raw folder and truth/calib.truth.csv."""
+    cam = world.camera
+    image, T_target_quad, half_w, half_h = board_quad(target, px_per_m=cam.K[0][0] * 4)
+    n_key = max(config.calibration_frames // 15, 2)
+    keys = board_poses(cam, target, n_key, rng)
+    period = config.calibration_frames / config.fps / n_key  # per key: dwell, then move
+    times = frame_times_s((config.calibration_frames - 1) / config.fps, config.fps, 0.0, rng)
+
+    def pose_at(t: float) -> np.ndarray:
+        k = min(int(t // period), n_key - 1)
+        s = float(np.clip((t - k * period) / period * 2 - 1, 0.0, 1.0))  # first half dwells
+        b = keys[min(k + 1, n_key - 1)]
+        m = s * s * s * (10 - 15 * s + 6 * s * s)
+        R = se3.slerp(keys[k][:3, :3], b[:3, :3], m)
+        return se3.transform(R, keys[k][:3, 3] * (1 - m) + b[:3, 3] * m)
+
+    def shape_at(t: float) -> Shape:
+        return Quad(pose_at(t) @ T_target_quad, half_w, half_h, image)
+
+    def corners_at(t: float) -> np.ndarray:
+        T = pose_at(t)
+        return np.array([T[:3, 3], T[:3, 3] + T[:3, :3] @ [2 * half_w, 2 * half_h, 0]])
+
+    sensor = Sensor(SensorConfig(noise_sigma=config.noise_sigma, gain_step=0.0),
+                    cam.width, cam.height, times[-1] + 1, rng)
+    rows = []
+    with VideoWriter(folder / "calib.mp4", cam.width, cam.height, config.fps, config.crf, config.preset) as video:
+        for k, t in enumerate(times):
+            instants = exposure_instants(cam, float(t), corners_at, config)
+            frame = world.render([[shape_at(ti)] for ti in instants])
+            t_ns = EPOCH_NS + int(round(t * 1e9))
+            video.write(sensor.apply(frame, float(t)), t_ns)
+            rows.append([k, t_ns, *(f"{v:.9f}" for v in se3.pose7_from_matrix(pose_at(float(t))))])
+    write_text_atomic(folder / "target.json", json.dumps(target.to_dict()) + "\n")
+    cam.save(folder / "camera.json")
+    write_text_atomic(folder / "truth" / "calib.truth.csv",
+                      _csv_text(["frame", "t_ns", "x", "y", "z", "qx", "qy", "qz", "qw"], rows))
+    return len(rows)
+
+
+# -- the session ----------------------------------------------------------------------------------
+
+def default_grippers(tag_size_m: float) -> tuple[Gripper, Gripper]:
+    """Two GN01-like grippers with disjoint tag ids (0-5 left, 6-11 right)."""
+    return box_tag_layout("left", 0, tag_size_m), box_tag_layout("right", 6, tag_size_m)
+
+
+def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
+          camera: FisheyeCamera | None = None, log: Callable[[str], None] = print) -> dict:
+    """Write a synthetic session under ``out_dir`` (layout in the module docstring); returns a
+    summary. Each file is written atomically; running again overwrites the session."""
+    start = time.perf_counter()
+    out = Path(out_dir)
+    cam = scaled_camera(camera or paper_camera(), config.scale)
+    top = Tabletop(camera_height_m=config.camera_height_m)
+    world = World(cam, room(top, np.random.default_rng([config.seed, 0])), supersample=config.supersample)
+    log(f"synth: {cam.width}x{cam.height} {cam.max_fov_deg:.0f}° camera; background cast in "
+        f"{time.perf_counter() - start:.1f} s")
+    grippers = default_grippers(config.tag_size_m)
+    body = BoxBody()
+    actors = [HandheldGripper(g, body) for g in grippers]
+    handheld = out / "handheld"
+    cam.save(handheld / "camera.json")
+    for g in grippers:
+        g.save(handheld / f"{g.name}.gripper.json")
+    episode_rows, frames = [], 0
+    t0_ns = EPOCH_NS
+    for e in range(config.episodes):
+        rng = np.random.default_rng([config.seed, 1, e])
+        name = f"ep{e:03d}"
+        episode = plan_episode(name, rng, config, top, actors)
+        t = time.perf_counter()
+        rows = render_episode(world, episode, config, handheld / f"{name}.mp4", t0_ns, rng)
+        write_text_atomic(handheld / "truth" / f"{name}.truth.csv", _csv_text(TRUTH_COLUMNS, rows))
+        n = len({r[0] for r in rows})
+        frames += n
+        episode_rows.append([name, episode.instruction, "human"])
+        log(f"synth: {name}: {n} frames, {len(episode.hands)} gripper(s), "
+            f"{len(episode.occluders)} occluder(s), {n / (time.perf_counter() - t):.1f} frames/s")
+        t0_ns += int((episode.duration_s + 5.0) * 1e9)
+    write_text_atomic(handheld / "episodes.csv",
+                      _csv_text(["episode", "instruction", "domain"], episode_rows))
+    calib = {}
+    if config.calibration_frames > 0:
+        empty = World(cam, room(top, np.random.default_rng([config.seed, 0])), supersample=config.supersample)
+        for target in (AprilGrid(), Checkerboard(rows=6, cols=8, square_m=0.04)):
+            kind = "aprilgrid" if isinstance(target, AprilGrid) else "checkerboard"
+            rng = np.random.default_rng([config.seed, 2, len(calib)])
+            calib[kind] = record_calibration(empty, target, config, out / "calibration" / kind, rng)
+            log(f"synth: calibration/{kind}: {calib[kind]} frames")
+    summary = {"out": str(out), "episodes": config.episodes, "frames": frames,
+               "calibration_frames": calib, "seconds": round(time.perf_counter() - start, 1)}
+    write_text_atomic(out / "synth.json", json.dumps({"config": config.__dict__, "summary": summary},
+                                                     indent=1) + "\n")
+    return summary

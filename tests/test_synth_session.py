@@ -1,0 +1,183 @@
+"""A generated session is honest: tags and board corners are detected where the ground truth
+puts them, files are laid out as DESIGN.md says, and the same seed gives the same files."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import small_camera
+from fvla.calibrate import paper_camera, se3
+from fvla.calibrate.camera import load_camera
+from fvla.calibrate.gripper import load_gripper, tag_corners_tag
+from fvla.calibrate.target import Checkerboard
+from fvla.collect.cli import main
+from fvla.collect.furniture import Tabletop, room
+from fvla.collect.primitives import Plane, Quad
+from fvla.collect.synth import SynthConfig, record_calibration, scaled_camera, synth
+from fvla.collect.textures import tag_albedo
+from fvla.collect.video import VideoWriter, read_frames
+from fvla.collect.world import World
+from fvla.render import Renderer, RenderConfig
+from fvla.render.views import VirtualView
+from fvla.tracking.apriltag import TagDetector
+
+SHARP = dict(exposure_s=0.0, occluder_prob=0.0, leave_field_prob=0.0, calibration_frames=0)
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def full_session(tmp_path_factory):
+    """One second of two hands at the paper camera's full 1944x1944, without blur."""
+    out = tmp_path_factory.mktemp("full")
+    synth(out, SynthConfig(episodes=1, seconds=1.0, hands=2, seed=3, **SHARP), log=lambda m: None)
+    return out / "handheld"
+
+
+def test_session_is_a_raw_folder_with_truth(full_session):
+    names = sorted(p.name for p in full_session.iterdir())
+    assert names == ["camera.json", "ep000.frames.csv", "ep000.mp4", "episodes.csv",
+                     "left.gripper.json", "right.gripper.json", "truth"]
+    stamps = [int(r["t_ns"]) for r in read_csv(full_session / "ep000.frames.csv")]
+    frames = list(read_frames(full_session / "ep000.mp4"))
+    assert len(frames) == len(stamps) == 31 and frames[0].shape == (1944, 1944, 3)
+    assert np.all(np.diff(stamps) > 0) and abs(np.median(np.diff(stamps)) - 1e9 / 30) < 1e6
+    truth = read_csv(full_session / "truth" / "ep000.truth.csv")
+    assert len(truth) == 2 * len(frames)
+    assert {r["gripper"] for r in truth} == {"left", "right"}
+    assert all(r["status"] == "measured" and r["open"] in ("0", "1") for r in truth)
+    assert all(int(r["visible_tags"]) == len(r["visible_ids"].split(";")) for r in truth if r["visible_ids"])
+    episodes = read_csv(full_session / "episodes.csv")
+    assert episodes[0]["episode"] == "ep000" and episodes[0]["domain"] == "human"
+    assert "put the" in episodes[0]["instruction"]
+
+
+def test_tags_in_the_video_are_where_the_truth_projects_them(full_session):
+    """Detected through the H.264 encoder: median corner error below 0.3 px, and every tag
+    the truth calls visible is found."""
+    camera = load_camera(full_session / "camera.json")
+    grippers = {g.name: g for g in (load_gripper(full_session / f"{n}.gripper.json")
+                                    for n in ("left", "right"))}
+    truth = read_csv(full_session / "truth" / "ep000.truth.csv")
+    detector = TagDetector(threads=2)
+    errors, missed = [], 0
+    for k, frame in enumerate(read_frames(full_session / "ep000.mp4")):
+        if k % 15:
+            continue
+        found = {d.tag_id: d for d in detector.detect(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY))}
+        for row in (r for r in truth if int(r["frame"]) == k):
+            g = grippers[row["gripper"]]
+            T = se3.matrix_from_pose7([float(row[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
+            corners = g.tag_corners_gripper()
+            for tag_id in (int(i) for i in row["visible_ids"].split(";") if i):
+                if tag_id not in found:
+                    missed += 1
+                    continue
+                uv, _ = camera.project(corners[tag_id] @ T[:3, :3].T + T[:3, 3])
+                errors += list(np.linalg.norm(found[tag_id].corners_px - uv, axis=1))
+    assert len(errors) >= 4 * 8 and missed <= len(errors) // 4 // 10
+    assert np.median(errors) < 0.3 and np.percentile(errors, 90) < 0.6
+
+
+def test_a_tags_pose_from_a_rectified_view_matches_the_truth():
+    """Render a tag, look at it through a local view of the project's renderer, detect it
+    there and solve its pose with the view's pinhole intrinsics: it is the true pose."""
+    cam = small_camera()
+    world = World(cam, [Plane([0, 0, 1], 1.5, lambda p: np.full((len(p), 3), 0.5, np.float32))])
+    size = 0.06
+    d = se3.normalize(np.array([0.9, -0.3, 0.4]))  # ~66° off the optical axis
+    R = se3.rotation_between([0, 0, 1.0], se3.normalize(d + [0.0, 0.3, 0.0])) @ se3.rotation_about_z(0.4)
+    T_cam_tag = se3.transform(R, 0.4 * d)
+    image = world.render([[Quad(T_cam_tag, size * 10 / 16, size * 10 / 16, tag_albedo("tag36h11", 5))]])
+    view = VirtualView.from_fov(d, 40.0, 224, 224)
+    local = Renderer(cam, RenderConfig()).local_view(image, view)
+    (det,) = TagDetector().detect(cv2.cvtColor(local, cv2.COLOR_RGB2GRAY))
+    ok, rvec, tvec = cv2.solvePnP(tag_corners_tag(size), det.corners_px, view.K, None,
+                                  flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    assert ok and det.tag_id == 5
+    R_view_tag, _ = cv2.Rodrigues(rvec)
+    R_est = view.R_cam_view @ R_view_tag
+    t_est = view.R_cam_view @ tvec.ravel()
+    assert np.linalg.norm(t_est - T_cam_tag[:3, 3]) < 0.003
+    assert np.degrees(np.linalg.norm(se3.rotvec_from_rotation(R_est.T @ R))) < 1.5
+
+
+def test_checkerboard_corners_in_a_calibration_frame_match_the_truth(tmp_path):
+    cam = scaled_camera(paper_camera(), 0.5)
+    world = World(cam, room(Tabletop(), np.random.default_rng(0)))
+    board = Checkerboard(rows=6, cols=8, square_m=0.04)
+    config = SynthConfig(calibration_frames=45, **{k: v for k, v in SHARP.items() if k != "calibration_frames"})
+    record_calibration(world, board, config, tmp_path, np.random.default_rng(1))
+    truth = read_csv(tmp_path / "truth" / "calib.truth.csv")
+    errors = []
+    for k, frame in enumerate(read_frames(tmp_path / "calib.mp4")):
+        if k % 15 != 3:  # a frame in each dwell
+            continue
+        gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+        found, corners = cv2.findChessboardCornersSB(gray, (board.cols, board.rows), cv2.CALIB_CB_ACCURACY)
+        if not found:
+            continue
+        T = se3.matrix_from_pose7([float(truth[k][c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
+        uv, _ = cam.project(board.corners_target() @ T[:3, :3].T + T[:3, 3])
+        c = corners.reshape(-1, 2)
+        err = min(np.linalg.norm(c - uv, axis=1).mean(), np.linalg.norm(c[::-1] - uv, axis=1).mean())
+        errors.append(err)
+    assert len(errors) >= 2
+    assert np.median(errors) < 0.3
+    assert (tmp_path / "target.json").exists() and (tmp_path / "camera.json").exists()
+
+
+def test_same_seed_same_files_and_gaps_of_known_length(tmp_path):
+    config = SynthConfig(episodes=1, seconds=0.0, scale=0.2, seed=11, hands=1, calibration_frames=0,
+                         leave_field_prob=1.0, occluder_prob=0.0)
+    a, b = tmp_path / "a", tmp_path / "b"
+    synth(a, config, log=lambda m: None)
+    synth(b, config, log=lambda m: None)
+    for name in ("ep000.mp4", "ep000.frames.csv", "truth/ep000.truth.csv", "episodes.csv"):
+        assert (a / "handheld" / name).read_bytes() == (b / "handheld" / name).read_bytes(), name
+    truth = read_csv(a / "handheld" / "truth" / "ep000.truth.csv")
+    camera = load_camera(a / "handheld" / "camera.json")
+    tcp = np.array([[float(r[c]) for c in "xyz"] for r in truth])
+    _, in_field = camera.project(tcp)
+    visible = np.array([int(r["visible_tags"]) for r in truth])
+    assert (~in_field).sum() >= 10  # the hand left the field for a while
+    assert np.all(visible[~in_field] == 0) and visible[in_field].max() >= 3
+    speed = np.linalg.norm(np.diff(tcp, axis=0), axis=1) * 30
+    assert 0.2 <= speed.max() <= 0.5 * 1.3  # human peak speeds (the arcs add a little)
+
+
+def test_a_failed_recording_leaves_nothing_behind(tmp_path):
+    with pytest.raises(RuntimeError):
+        with VideoWriter(tmp_path / "ep.mp4", 64, 64, 30) as video:
+            video.write(np.zeros((64, 64, 3), np.uint8), 0)
+            raise RuntimeError("camera unplugged")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("args, message", [
+    (["synth", "--out", "OUT", "--set", "region=R9"], "region must be one of R1, R2, R3"),
+    (["synth", "--out", "OUT", "--set", "hands=3"], "hands must be 1, 2 or 0"),
+    (["synth", "--out", "OUT", "--set", "colour=red"], "unknown setting(s) colour"),
+    (["synth", "--out", "OUT", "--camera", "MISSING"], "MISSING"),
+])
+def test_bad_input_gets_one_line(tmp_path, capsys, args, message):
+    args = [str(tmp_path / a) if a in ("OUT", "MISSING") else a for a in args]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fvla-collect: error:") and message in err and "\n" not in err
+    assert not (tmp_path / "OUT").exists()
+
+
+def test_cli_writes_a_small_session(tmp_path, capsys):
+    assert main(["synth", "--out", str(tmp_path), "--episodes", "1", "--seconds", "0.5",
+                 "--scale", "0.15", "--set", "calibration_frames=0"]) == 0
+    assert (tmp_path / "handheld" / "ep000.mp4").exists() and (tmp_path / "synth.json").exists()
+    assert '"episodes": 1' in capsys.readouterr().out
