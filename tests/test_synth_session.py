@@ -62,7 +62,7 @@ def test_session_is_a_raw_folder_with_truth(full_session):
 
 def test_tags_in_the_video_are_where_the_truth_projects_them(full_session):
     """Detected through the H.264 encoder: median corner error below 0.3 px, and every tag
-    the truth calls visible is found."""
+    the truth calls visible and that faces the lens within 60° is found."""
     camera = load_camera(full_session / "camera.json")
     grippers = {g.name: g for g in (load_gripper(full_session / f"{n}.gripper.json")
                                     for n in ("left", "right"))}
@@ -78,12 +78,15 @@ def test_tags_in_the_video_are_where_the_truth_projects_them(full_session):
             T = se3.matrix_from_pose7([float(row[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
             corners = g.tag_corners_gripper()
             for tag_id in (int(i) for i in row["visible_ids"].split(";") if i):
+                points = corners[tag_id] @ T[:3, :3].T + T[:3, 3]
+                T_tag = T @ g.T_gripper_tag[g.tag_ids.index(tag_id)]
+                facing = se3.normalize(T_tag[:3, 3]) @ T_tag[:3, 2]  # cos of the viewing angle
                 if tag_id not in found:
-                    missed += 1
+                    missed += facing > 0.5  # grazing views may go unseen; a tag within 60° may not
                     continue
-                uv, _ = camera.project(corners[tag_id] @ T[:3, :3].T + T[:3, 3])
+                uv, _ = camera.project(points)
                 errors += list(np.linalg.norm(found[tag_id].corners_px - uv, axis=1))
-    assert len(errors) >= 4 * 8 and missed <= len(errors) // 4 // 10
+    assert len(errors) >= 4 * 8 and missed == 0
     assert np.median(errors) < 0.3 and np.percentile(errors, 90) < 0.6
 
 
@@ -128,10 +131,11 @@ def test_checkerboard_corners_in_a_calibration_frame_match_the_truth(tmp_path):
         T = se3.matrix_from_pose7([float(truth[k][c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
         uv, _ = cam.project(board.corners_target() @ T[:3, :3].T + T[:3, 3])
         c = corners.reshape(-1, 2)
-        err = min(np.linalg.norm(c - uv, axis=1).mean(), np.linalg.norm(c[::-1] - uv, axis=1).mean())
-        errors.append(err)
+        if np.linalg.norm(c[::-1] - uv, axis=1).mean() < np.linalg.norm(c - uv, axis=1).mean():
+            c = c[::-1]  # OpenCV may number the corners from the other end of the board
+        errors.append(np.linalg.norm(c - uv, axis=1))
     assert len(errors) >= 2
-    assert np.median(errors) < 0.3
+    assert np.median(np.concatenate(errors)) < 0.3
     assert (tmp_path / "target.json").exists() and (tmp_path / "camera.json").exists()
 
 

@@ -1,8 +1,8 @@
 """``fvla-collect bench``: how fast the synthetic world renders, on one core.
 
 Per frame: the moving shapes cast over the cached background (with edge supersampling and
-motion blur), the sensor model, and the H.264 encoder, each timed separately over the frames of
-a generated episode. Baseline, in the same run: one frame made from scratch, as a ray caster
+motion blur) and the sensor model, medians over consecutive frames of a generated two-handed
+episode; the H.264 encoder's mean (it buffers frames and works in bursts). Baseline, in the same run: one frame made from scratch, as a ray caster
 without the background cache would: every pixel's ray unprojected and cast through the whole
 scene, static and moving shapes, at one ray per pixel (edges sampled once more).
 """
@@ -46,28 +46,32 @@ def bench_synth(camera: FisheyeCamera | None = None, config: SynthConfig = Synth
         world = world.with_static(episode.static)
         sensor = Sensor(SensorConfig(noise_sigma=config.noise_sigma), cam.width, cam.height,
                         episode.duration_s, np.random.default_rng(0))
-        times = np.linspace(0.0, episode.duration_s, frames)
+        # consecutive frames from the reach on, as a recording has them (the encoder cares)
+        times = 1.0 + np.arange(frames) / config.fps
 
         def tool_points(t_s: float) -> np.ndarray:
             return np.array([h.plan.pose(t_s)[:3, 3] for h in episode.hands])
 
-        render_ms, sensor_ms, encode_ms, instants = [], [], [], []
+        render_ms, sensor_ms, instants, encode_s = [], [], [], 0.0
         with tempfile.TemporaryDirectory() as tmp:
-            with VideoWriter(Path(tmp) / "bench.mp4", cam.width, cam.height, config.fps,
-                             config.crf, config.preset) as video:
-                for k, ts in enumerate(times):
-                    t0 = time.perf_counter()
-                    at = exposure_instants(cam, float(ts), tool_points, config)
-                    frame = world.render([episode.shapes(ti)[0] for ti in at])
-                    t1 = time.perf_counter()
-                    frame = sensor.apply(frame, float(ts))
-                    t2 = time.perf_counter()
-                    video.write(frame, int(ts * 1e9))
-                    t3 = time.perf_counter()
-                    render_ms.append((t1 - t0) * 1e3)
-                    sensor_ms.append((t2 - t1) * 1e3)
-                    encode_ms.append((t3 - t2) * 1e3)
-                    instants.append(len(at))
+            video = VideoWriter(Path(tmp) / "bench.mp4", cam.width, cam.height, config.fps,
+                                config.crf, config.preset, threads=1)  # one core, like the rest
+            for ts in times:
+                t0 = time.perf_counter()
+                at = exposure_instants(cam, float(ts), tool_points, config)
+                frame = world.render([episode.shapes(ti)[0] for ti in at])
+                t1 = time.perf_counter()
+                frame = sensor.apply(frame, float(ts))
+                t2 = time.perf_counter()
+                video.write(frame, int(ts * 1e9))
+                encode_s += time.perf_counter() - t2
+                render_ms.append((t1 - t0) * 1e3)
+                sensor_ms.append((t2 - t1) * 1e3)
+                instants.append(len(at))
+            t2 = time.perf_counter()
+            video.close()  # the encoder's look-ahead frames are flushed here: count them
+            encode_s += time.perf_counter() - t2
+        encode_ms = encode_s * 1e3 / frames
         t = time.perf_counter()
         everything = list(static) + list(episode.static) + episode.shapes(float(times[len(times) // 2]))[0]
         World(cam, everything, supersample=1)
@@ -78,9 +82,9 @@ def bench_synth(camera: FisheyeCamera | None = None, config: SynthConfig = Synth
         "frames": frames, "hands": len(episode.hands),
         "render_ms": round(float(np.median(render_ms)), 1),
         "sensor_ms": round(float(np.median(sensor_ms)), 1),
-        "encode_ms": round(float(np.median(encode_ms)), 1),
+        "encode_ms": round(encode_ms, 1),  # mean: the encoder works in bursts
         "frames_per_s": round(1e3 / frame_ms, 1),
-        "frames_per_s_with_encoding": round(1e3 / float(np.median(np.add(np.add(render_ms, sensor_ms), encode_ms))), 1),
+        "frames_per_s_with_encoding": round(1e3 / (frame_ms + encode_ms), 1),
         "blur_instants_mean": round(float(np.mean(instants)), 2),
         "background_s": round(background_s, 1),
         "baseline_full_cast_ms": round(naive_ms, 1),

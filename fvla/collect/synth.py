@@ -37,9 +37,9 @@ from fvla.collect.video import VideoWriter
 from fvla.collect.world import World
 from fvla.errors import FvlaError
 from fvla.files import write_text_atomic
+from fvla.trackfile import TRACK_COLUMNS
 
-TRUTH_COLUMNS = ["frame", "t_ns", "gripper", "x", "y", "z", "qx", "qy", "qz", "qw", "status",
-                 "open", "n_tags", "reproj_px", "visible_tags", "visible_ids"]
+TRUTH_COLUMNS = [*TRACK_COLUMNS, "visible_tags", "visible_ids"]
 EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01: synthetic sessions start on this day
 
 
@@ -63,9 +63,9 @@ class SynthConfig:
     noise_sigma: float = 2.0
     gain_step: float = 0.15
     crf: int = 18
-    preset: str = "veryfast"
+    preset: str = "superfast"  # x264's speed/size trade-off
     stamp_jitter_s: float = 0.0002  # capture time stamps jitter like a real camera's
-    calibration_frames: int = 90  # per target; 0: no calibration recordings
+    calibration_frames: int = 60  # per target; 0: no calibration recordings
     tag_size_m: float = 0.03
 
     def __post_init__(self) -> None:
@@ -187,7 +187,7 @@ def plan_episode(name: str, rng: np.random.Generator, config: SynthConfig, top: 
                                np.radians(side * rng.uniform(0, 20)))
             return Waypoint(np.asarray(p, float), R, open_fraction, dwell)
 
-        rest = top.on_table(side * rng.uniform(0.2, 0.35), rng.uniform(0.0, 0.12), 0.28)
+        rest = top.on_table(side * rng.uniform(0.2, 0.35), rng.uniform(0.0, 0.12), rng.uniform(0.15, 0.22))
         grasp = top.on_table(px, py, radius)
         place = top.on_table(qx, qy, 2 * box_half[2] + radius + 0.003)
         wps = [waypoint(rest, dwell=rng.uniform(0.2, 0.6)),
@@ -435,11 +435,10 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
                       _csv_text(["episode", "instruction", "domain"], episode_rows))
     calib = {}
     if config.calibration_frames > 0:
-        empty = World(cam, room(top, np.random.default_rng([config.seed, 0])), supersample=config.supersample)
         for target in (AprilGrid(), Checkerboard(rows=6, cols=8, square_m=0.04)):
             kind = "aprilgrid" if isinstance(target, AprilGrid) else "checkerboard"
             rng = np.random.default_rng([config.seed, 2, len(calib)])
-            calib[kind] = record_calibration(empty, target, config, out / "calibration" / kind, rng)
+            calib[kind] = record_calibration(world, target, config, out / "calibration" / kind, rng)
             log(f"synth: calibration/{kind}: {calib[kind]} frames")
     summary = {"out": str(out), "episodes": config.episodes, "frames": frames,
                "calibration_frames": calib, "seconds": round(time.perf_counter() - start, 1)}

@@ -21,10 +21,12 @@ class VideoWriter:
     The video goes to a temporary file and is renamed into place only when the writer closes
     without an error, together with the frames.csv; a failed recording leaves nothing behind.
     No B-frames and parameter sets in every keyframe, so that Foxglove and Rerun can play it.
+    ``threads`` is fixed rather than automatic because x264's output depends on it: the same
+    frames give the same bytes on any machine.
     """
 
     def __init__(self, path: str | Path, width: int, height: int, fps: float,
-                 crf: int = 18, preset: str = "veryfast", threads: int = 1):
+                 crf: int = 18, preset: str = "superfast", threads: int = 2):
         if width % 2 or height % 2:
             raise FvlaError(f"{path}: H.264 (4:2:0) needs an even image size, not {width}x{height}")
         self.path = Path(path)
@@ -78,8 +80,11 @@ class VideoWriter:
 
 
 def read_frames(path: str | Path):
-    """Decoded RGB frames (H, W, 3) of a video, in order (for tests and previews; the collect
-    stage's reader with validation arrives with ingest)."""
-    with av.open(str(path)) as container:
-        for frame in container.decode(video=0):
-            yield frame.to_ndarray(format="rgb24")
+    """Decoded RGB frames (H, W, 3) of a video, in order (for previews and tests; ingest's
+    reader, with validation and a report of what is usable, arrives with the ingest stage)."""
+    try:
+        with av.open(str(path)) as container:
+            for frame in container.decode(video=0):
+                yield frame.to_ndarray(format="rgb24")
+    except av.error.FFmpegError as exc:
+        raise FvlaError(f"cannot decode video {path}: {exc}; is it a complete video file?") from None

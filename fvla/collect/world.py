@@ -5,7 +5,9 @@ Each pixel's ray comes from ``FisheyeCamera.unproject`` (no rasterise-then-warp)
 colour differs from a neighbour's by more than ``edge_contrast`` is re-rendered from
 ``supersample``² sub-pixel rays on a sheared grid (every sub-sample has its own row and column,
 so straight edges at any angle are resolved to 1/supersample² of a pixel). Motion blur averages
-the moving shapes over several instants of the exposure.
+the moving shapes over several instants of the exposure, the sub-pixel samples shared out among
+them (each instant takes every n-th), as a distributed ray tracer samples space and time
+together: a blurred frame costs little more than a sharp one.
 """
 
 from __future__ import annotations
@@ -77,10 +79,11 @@ class World:
         for rect in _merge([b for b in boxes if b is not None]):
             x0, x1, y0, y1 = rect
             acc = np.zeros((y1 - y0, x1 - x0, 3), np.float32)
-            for shapes in instants:
+            for i, shapes in enumerate(instants):
                 picked = [(s, b) for s, b in zip(shapes, boxes) if b is not None and _overlap(b, rect)]
                 acc += self._region(picked, rect, self.background_rgb[y0:y1, x0:x1],
-                                    self.background_depth[y0:y1, x0:x1])
+                                    self.background_depth[y0:y1, x0:x1],
+                                    offsets=self.offsets[i::len(instants)])
             frame[y0:y1, x0:x1] = to_u8(acc / len(instants))
         return frame
 
@@ -170,7 +173,7 @@ class World:
         return colour, depth
 
     def _region(self, picked, rect: Box, base_rgb: np.ndarray, base_depth: np.ndarray,
-                with_depth: bool = False):
+                with_depth: bool = False, offsets: np.ndarray | None = None):
         """Render one rectangle: one ray per pixel (each shape tested only inside its own
         pixel box), then sub-pixel rays at the edges."""
         x0, x1, y0, y1 = rect
@@ -196,7 +199,8 @@ class World:
         py, px = np.nonzero(edge)
         if len(py):
             img[py, px] = self._supersample(picked, winner, px, py, x0, y0, base_rgb[py, px],
-                                            base_depth[py, px])
+                                            base_depth[py, px],
+                                            self.offsets if offsets is None else offsets)
         if with_depth:
             return img, depth
         return img
@@ -207,7 +211,7 @@ class World:
             normal @ self._to_light, 0.0, 1.0)
         return albedo * lit[:, None]
 
-    def _sub_rays(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    def _sub_rays(self, px: np.ndarray, py: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """Rays through sub-pixel offsets, from the ray table's first-order Taylor expansion
         (its error is below 1e-3 px here: the ray field is smooth at the pixel scale)."""
         H, W = self.camera.height, self.camera.width
@@ -216,11 +220,12 @@ class World:
         yu, yd = np.maximum(py - 1, 0), np.minimum(py + 1, H - 1)
         ru = (self.rays[py, xr] - self.rays[py, xl]) / (xr - xl)[:, None]
         rv = (self.rays[yd, px] - self.rays[yu, px]) / (yd - yu)[:, None]
-        sub = (r0[None] + self.offsets[:, 0, None, None] * ru[None]
-               + self.offsets[:, 1, None, None] * rv[None])
+        sub = (r0[None] + offsets[:, 0, None, None] * ru[None]
+               + offsets[:, 1, None, None] * rv[None])
         return sub / np.linalg.norm(sub, axis=2, keepdims=True)
 
-    def _supersample(self, picked, winner, px, py, x0, y0, base_rgb, base_depth) -> np.ndarray:
+    def _supersample(self, picked, winner, px, py, x0, y0, base_rgb, base_depth,
+                     offsets: np.ndarray) -> np.ndarray:
         """Mean colour over sub-pixel rays of the pixels (px, py) of a region. A sub-ray can
         only meet what the pixel's own ray or its four neighbours' met (shapes thinner than a
         pixel stay aliased), so each shape is tested at those pixels alone."""
@@ -235,7 +240,7 @@ class World:
         pairs = np.unique(shape_of[keep] * m + pixel[keep])
         pair_shape, pair_pixel = np.divmod(pairs, m)
         ends = np.searchsorted(pair_shape, np.arange(len(picked) + 1))
-        sub = self._sub_rays(px + x0, py + y0)  # (S, m, 3)
+        sub = self._sub_rays(px + x0, py + y0, offsets)  # (S, m, 3)
         s = sub.shape[0]
         depth = np.tile(base_depth, (s, 1))
         hit_by = np.full((s, m), -1, np.int32)

@@ -1,6 +1,7 @@
 """``fvla-render``: render what the policy sees of a frame, and time it.
 
-    fvla-render sheet [IMAGE --camera camera.json] [--point X,Y,Z ...] [--direction X,Y,Z ...]
+    fvla-render sheet [IMAGE|VIDEO --camera camera.json [--frame N] [--track track.csv]]
+                      [--point X,Y,Z ...] [--direction X,Y,Z ...]
                       [--front] [--random N] [--fov-deg F] [--config render.json]
                       [--set name=value ...] --out sheet.png
     fvla-render bench [--camera camera.json] [--repeats N] [--torch-device cpu|cuda]
@@ -20,6 +21,7 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera, load_camera, paper_camera
 from fvla.collect.scene import Sphere, TabletopScene, render_fisheye
+from fvla.collect.video import read_frames
 from fvla.config import load_config
 from fvla.errors import FvlaError
 from fvla.files import write_bytes_atomic
@@ -29,6 +31,7 @@ from fvla.render.focal import lead_view
 from fvla.render.renderer import Renderer
 from fvla.render.sheet import COLOURS, contact_sheet
 from fvla.render.views import VirtualView, front_camera_view, random_view
+from fvla.trackfile import read_track, tool_points_at
 
 PROG = "fvla-render"
 
@@ -52,7 +55,24 @@ def default_frame(camera: FisheyeCamera) -> tuple[np.ndarray, list[np.ndarray]]:
     return render_fisheye(camera, scene.shade), points
 
 
-def read_image(path: Path, camera: FisheyeCamera) -> np.ndarray:
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".avi", ".webm", ".m4v")
+
+
+def read_image(path: Path, camera: FisheyeCamera, frame: int = 0) -> np.ndarray:
+    """An RGB frame: the image at ``path``, or frame ``frame`` of the video at ``path``."""
+    if path.suffix.lower() in VIDEO_SUFFIXES:
+        if not path.exists():
+            raise FvlaError(f"cannot read video {path}: no such file")
+        image, count = None, 0
+        for decoded in read_frames(path):
+            if count == frame:
+                image = decoded
+                break
+            count += 1
+        if image is None:
+            raise FvlaError(f"{path} has no frame {frame} (it has {count}); pick --frame below that")
+        camera.check_image_size(image.shape[1], image.shape[0], what=f"video {path}")
+        return image
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise FvlaError(f"cannot read image {path}: not found or not an image format OpenCV reads")
@@ -63,9 +83,11 @@ def read_image(path: Path, camera: FisheyeCamera) -> np.ndarray:
 def render_sheet(out: Path, image_path: Path | None = None, camera_path: Path | None = None,
                  points: list[np.ndarray] = (), directions: list[np.ndarray] = (),
                  front: bool = False, n_random: int = 0, seed: int = 0,
-                 fov_deg: float | None = None, config: RenderConfig = RenderConfig()) -> list[VirtualView]:
-    """Render the global view and local views of a frame to a PNG contact sheet; returns the
-    local views drawn."""
+                 fov_deg: float | None = None, config: RenderConfig = RenderConfig(),
+                 frame: int = 0, track_path: Path | None = None) -> list[VirtualView]:
+    """Render the global view and local views of a frame (an image, or frame ``frame`` of a
+    video) to a PNG contact sheet; returns the local views drawn. A track.csv adds a view at
+    each tracked gripper's tool point in that frame."""
     if image_path is not None and camera_path is None:
         raise FvlaError(f"{image_path} needs the camera that took it: pass --camera camera.json")
     camera = load_camera(camera_path) if camera_path else paper_camera()
@@ -75,7 +97,12 @@ def render_sheet(out: Path, image_path: Path | None = None, camera_path: Path | 
         if not (points or directions or front or n_random):
             points = default_points
     else:
-        image = read_image(image_path, camera)
+        image = read_image(image_path, camera, frame)
+        if track_path is not None:
+            tracked = tool_points_at(read_track(track_path), frame)
+            if not tracked:
+                raise FvlaError(f"{track_path} has no gripper with a pose in frame {frame}")
+            points += list(tracked.values())
         if not (points or directions or front or n_random):
             raise FvlaError("say what to look at: --point X,Y,Z, --direction X,Y,Z, --front or --random N")
     fov = fov_deg if fov_deg is not None else config.nominal_fov_deg
@@ -89,7 +116,12 @@ def render_sheet(out: Path, image_path: Path | None = None, camera_path: Path | 
     views += [random_view(camera, rng, fov, size) for _ in range(n_random)]
     renderer = Renderer(camera, config)
     obs = renderer.observe(image, views)
-    title = image_path.name if image_path else "synthetic tabletop, paper camera"
+    if image_path is None:
+        title = "synthetic tabletop, paper camera"
+    elif image_path.suffix.lower() in VIDEO_SUFFIXES:
+        title = f"{image_path.name}, frame {frame}"
+    else:
+        title = image_path.name
     sheet = contact_sheet(renderer, obs, title)
     ok, png = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
     if not ok:
@@ -103,7 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     sheet = sub.add_parser("sheet", help="render a frame's views to a PNG contact sheet")
-    sheet.add_argument("image", nargs="?", type=Path, help="fisheye frame (default: synthetic)")
+    sheet.add_argument("image", nargs="?", type=Path,
+                       help="fisheye image or video (default: a synthetic frame)")
+    sheet.add_argument("--frame", type=int, default=0, help="which frame of a video (default 0)")
+    sheet.add_argument("--track", type=Path, help="track.csv: a local view per tracked tool point")
     sheet.add_argument("--camera", type=Path, help="camera.json of the camera that took IMAGE")
     sheet.add_argument("--point", type=parse_vector, action="append", default=[],
                        help="3D tool point X,Y,Z (m, camera frame) to centre a local view on")
@@ -132,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config(RenderConfig, args.config, args.set)
         if args.command == "sheet":
             views = render_sheet(args.out, args.image, args.camera, args.point, args.direction,
-                                 args.front, args.random, args.seed, args.fov_deg, config)
+                                 args.front, args.random, args.seed, args.fov_deg, config,
+                                 args.frame, args.track)
             print(f"{PROG}: wrote {args.out} (global view + {len(views)} local views)")
         else:
             camera = load_camera(args.camera) if args.camera else paper_camera()

@@ -1,0 +1,44 @@
+"""``track.csv`` (DESIGN.md): one row per video frame and gripper, ``T_cam_gripper`` and its
+status. The tracker writes it, the synthetic world writes its truth in the same columns, and
+datasets, tests and the renderer's sheets read it."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from fvla.errors import FvlaError
+
+TRACK_COLUMNS = ("frame", "t_ns", "gripper", "x", "y", "z", "qx", "qy", "qz", "qw", "status",
+                 "open", "n_tags", "reproj_px")
+STATUSES = ("measured", "interpolated", "lost")
+
+
+def read_track(path: str | Path) -> list[dict[str, str]]:
+    """The rows of a track.csv (or truth.csv), checked for the columns and statuses."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in TRACK_COLUMNS if c not in (reader.fieldnames or [])]
+            if missing:
+                raise FvlaError(f"{path}: not a track.csv, missing column(s) {', '.join(missing)}")
+            rows = list(reader)
+    except FileNotFoundError:
+        raise FvlaError(f"{path}: no such track file") from None
+    for k, row in enumerate(rows):
+        if row["status"] not in STATUSES:
+            raise FvlaError(f"{path}, row {k + 2}: status {row['status']!r} is not one of "
+                            f"{', '.join(STATUSES)}")
+    return rows
+
+
+def tool_points_at(rows: list[dict[str, str]], frame: int) -> dict[str, np.ndarray]:
+    """Each gripper's TCP position (camera frame) at a frame, for the grippers with a pose."""
+    out = {}
+    for row in rows:
+        if int(row["frame"]) == frame and row["status"] != "lost":
+            out[row["gripper"]] = np.array([float(row[c]) for c in ("x", "y", "z")])
+    return out
