@@ -26,7 +26,8 @@ from fvla.render import Renderer, RenderConfig
 from fvla.render.views import VirtualView
 from fvla.tracking.apriltag import TagDetector
 
-SHARP = dict(exposure_s=0.0, occluder_prob=0.0, leave_field_prob=0.0, calibration_frames=0)
+SHARP = dict(exposure_s=0.0, occluder_prob=0.0, leave_field_prob=0.0, calibration_frames=0,
+             robot_episodes=0)
 
 
 def read_csv(path):
@@ -117,7 +118,7 @@ def test_checkerboard_corners_in_a_calibration_frame_match_the_truth(tmp_path):
     cam = scaled_camera(paper_camera(), 0.5)
     world = World(cam, room(Tabletop(), np.random.default_rng(0)))
     board = Checkerboard(rows=6, cols=8, square_m=0.04)
-    config = SynthConfig(calibration_frames=45, **{k: v for k, v in SHARP.items() if k != "calibration_frames"})
+    config = replace(SynthConfig(**SHARP), calibration_frames=45)
     record_calibration(world, board, config, tmp_path, np.random.default_rng(1))
     truth = read_csv(tmp_path / "truth" / "calib.truth.csv")
     errors = []
@@ -145,8 +146,9 @@ def test_same_seed_same_files_and_gaps_of_known_length(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     synth(a, config, log=lambda m: None)
     synth(b, config, log=lambda m: None)
-    for name in ("ep000.mp4", "ep000.frames.csv", "truth/ep000.truth.csv", "episodes.csv"):
-        assert (a / "handheld" / name).read_bytes() == (b / "handheld" / name).read_bytes(), name
+    for name in ("handheld/ep000.mp4", "handheld/ep000.frames.csv", "handheld/truth/ep000.truth.csv",
+                 "handheld/episodes.csv", "robot/ep000.mp4", "robot/ep000.mcap", "robot/truth/arms.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
     truth = read_csv(a / "handheld" / "truth" / "ep000.truth.csv")
     camera = load_camera(a / "handheld" / "camera.json")
     tcp = np.array([[float(r[c]) for c in "xyz"] for r in truth])
@@ -185,3 +187,35 @@ def test_cli_writes_a_small_session(tmp_path, capsys):
                  "--scale", "0.15", "--set", "calibration_frames=0"]) == 0
     assert (tmp_path / "handheld" / "ep000.mp4").exists() and (tmp_path / "synth.json").exists()
     assert '"episodes": 1' in capsys.readouterr().out
+
+
+def test_robot_session_logs_end_effector_poses_that_match_the_truth(tmp_path):
+    from mcap.reader import make_reader
+    import json as _json
+    synth(tmp_path, SynthConfig(episodes=0, robot_episodes=1, seconds=1.0, scale=0.2,
+                                calibration_frames=0, seed=5), log=lambda m: None)
+    robot = tmp_path / "robot"
+    assert read_csv(robot / "episodes.csv")[0]["domain"] == "robot"
+    bases = {k: se3.matrix_from_pose7(v["T_cam_base"])
+             for k, v in _json.loads((robot / "truth" / "arms.json").read_text()).items()}
+    truth = read_csv(robot / "truth" / "ep000.truth.csv")
+    with open(robot / "ep000.mcap", "rb") as f:
+        messages = [(c.topic, s.name, m.log_time, _json.loads(m.data))
+                    for s, c, m in make_reader(f).iter_messages()]
+    topics = {t for t, *_ in messages}
+    assert {"/camera/calibration", "/left/ee_pose", "/right/ee_pose", "/left/gripper"} <= topics
+    (cal,) = [m for t, _, _, m in messages if t == "/camera/calibration"]
+    assert cal["distortion_model"] == "kannala_brandt" and cal["width"] == 388
+    poses = [(t_ns, m) for t, s, t_ns, m in messages if t == "/left/ee_pose"]
+    assert all(s == "foxglove.PoseInFrame" for t, s, *_ in messages if t.endswith("ee_pose"))
+    stamps = np.array([t for t, _ in poses])
+    assert abs(np.median(np.diff(stamps)) - 1e9 / 30) < 1e3
+    rows = [r for r in truth if r["gripper"] == "left"]
+    t_truth = np.array([int(r["t_ns"]) for r in rows])
+    for t_ns, msg in poses[::7]:
+        p = msg["pose"]["position"]
+        p_cam = bases["left"][:3, :3] @ [p["x"], p["y"], p["z"]] + bases["left"][:3, 3]
+        k = int(np.argmin(np.abs(t_truth - t_ns)))
+        tcp = np.array([float(rows[k][c]) for c in "xyz"])
+        # the robot's clock is offset from the camera's by under a frame: peak 0.5 m/s x 17 ms
+        assert np.linalg.norm(p_cam - tcp) < 0.5 * abs(t_truth[k] - t_ns) * 1e-9 + 1e-6

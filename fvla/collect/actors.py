@@ -15,7 +15,8 @@ from fvla.collect.textures import tag_albedo
 
 @dataclass(frozen=True)
 class HandheldGripper:
-    """A rigid gripper of ``gripper.json`` with the shapes that make it visible.
+    """A rigid gripper of ``gripper.json`` with the shapes that make it visible (a robot's
+    gripper too, with ``held_by_hand`` off).
 
     ``body`` is the box under the tags (``None``: the box around the tags' plates, which fits
     any layout whose tags sit on the faces of a box); a pistol grip under the body's -y face is
@@ -32,6 +33,7 @@ class HandheldGripper:
     forearm_dir_gripper: tuple[float, float, float] = (0.0, -0.77, -0.64)
     forearm_length_m: float = 0.26
     finger_thickness_m: float = 0.012
+    held_by_hand: bool = True  # False: a robot's gripper, mounted on its flange (no grip, hand, arm)
     _plates: tuple = field(init=False, repr=False, compare=False, default=())
 
     def __post_init__(self) -> None:
@@ -71,6 +73,8 @@ class HandheldGripper:
         for side in (-1.0, 1.0):
             shapes.append(Box(at([side * (gap_m / 2 + th / 2), 0.0, (front + 0.012) / 2]),
                               (th / 2, 0.01, (-(front + 0.012)) / 2), self.finger_rgb))
+        if not self.held_by_hand:
+            return shapes + plates, plates
         grip_top = centre + np.array([0.0, -half[1], 0.0])
         grip_len = 0.09
         grip_centre = grip_top + np.array([0.0, -grip_len / 2, 0.0])
@@ -104,3 +108,34 @@ class Occluder:
             c = np.array([0.0, 0.0, -50.0])
         a = se3.normalize(np.asarray(self.axis_cam)) * self.half_length_m
         return Capsule(c - a, c + a, self.radius_m, self.rgb)
+
+
+@dataclass(frozen=True)
+class Arm:
+    """A robot arm as the lens sees it: a column on its base, an upper arm and a forearm
+    (capsules) reaching the gripper's flange, the elbow bent upward (two-link inverse
+    kinematics). ``T_cam_base`` is the base frame in the camera frame (z up the column)."""
+
+    T_cam_base: np.ndarray
+    column_m: float = 0.25
+    upper_m: float = 0.45
+    fore_m: float = 0.45
+    radius_m: float = 0.045
+    rgb: tuple[float, float, float] = (0.82, 0.83, 0.85)
+
+    def shapes(self, flange_cam: np.ndarray) -> list[Shape]:
+        base = self.T_cam_base[:3, 3]
+        up = self.T_cam_base[:3, 2]
+        shoulder = base + up * self.column_m
+        reach = np.asarray(flange_cam, dtype=np.float64) - shoulder
+        dist = float(np.clip(np.linalg.norm(reach), 1e-6, self.upper_m + self.fore_m - 1e-6))
+        axis = reach / np.linalg.norm(reach)
+        bend = up - axis * (up @ axis)
+        bend = bend / max(np.linalg.norm(bend), 1e-9)
+        along = (self.upper_m**2 - self.fore_m**2 + dist**2) / (2 * dist)
+        height = np.sqrt(max(self.upper_m**2 - along**2, 0.0))
+        elbow = shoulder + axis * along + bend * height
+        wrist = shoulder + axis * dist
+        r = self.radius_m
+        return [Capsule(base, shoulder, r * 1.2, self.rgb), Capsule(shoulder, elbow, r, self.rgb),
+                Capsule(elbow, wrist, r * 0.85, self.rgb)]

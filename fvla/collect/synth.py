@@ -6,6 +6,9 @@ Layout of ``--out DIR``::
     DIR/handheld/              a raw folder: ep000.mp4, ep000.frames.csv, episodes.csv,
                                camera.json, left.gripper.json, right.gripper.json,
                                truth/ep000.truth.csv
+    DIR/robot/                 ep000.mp4, ep000.frames.csv, ep000.mcap (end-effector poses and
+                               gripper commands, 30 Hz), episodes.csv, camera.json, gripper files,
+                               truth/ep000.truth.csv, truth/arms.json (T_cam_base per arm)
     DIR/calibration/aprilgrid/     calib.mp4, calib.frames.csv, target.json, camera.json,
     DIR/calibration/checkerboard/  truth/calib.truth.csv (T_cam_target per frame)
 """
@@ -27,10 +30,11 @@ from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera, paper_camera
 from fvla.calibrate.gripper import BoxBody, Gripper, box_tag_layout
 from fvla.calibrate.target import AprilGrid, Checkerboard, Target
-from fvla.collect.actors import HandheldGripper, Occluder
+from fvla.collect.actors import Arm, HandheldGripper, Occluder
 from fvla.collect.furniture import REGIONS_M, Tabletop, printed_box, room
 from fvla.collect.motion import HandPlan, Waypoint, grasp_rotation
 from fvla.collect.primitives import Box, Ellipsoid, Quad, Shape
+from fvla.collect.robot_log import RobotLog
 from fvla.collect.sensor import Sensor, SensorConfig
 from fvla.collect.textures import aprilgrid_image, checkerboard_image, clutter_image
 from fvla.collect.video import VideoWriter
@@ -66,11 +70,12 @@ class SynthConfig:
     preset: str = "superfast"  # x264's speed/size trade-off
     stamp_jitter_s: float = 0.0002  # capture time stamps jitter like a real camera's
     calibration_frames: int = 60  # per target; 0: no calibration recordings
+    robot_episodes: int = 1  # two-arm robot episodes with their MCAP logs
     tag_size_m: float = 0.03
 
     def __post_init__(self) -> None:
-        if self.episodes < 0 or self.seconds < 0 or self.fps <= 0:
-            raise FvlaError("synth: episodes and seconds must be >= 0 and fps > 0")
+        if min(self.episodes, self.robot_episodes, self.calibration_frames) < 0 or self.seconds < 0 or self.fps <= 0:
+            raise FvlaError("synth: episode and frame counts and seconds must be >= 0, fps > 0")
         if self.region not in REGIONS_M:
             raise FvlaError(f"synth: region must be one of {', '.join(REGIONS_M)}, not {self.region!r}")
         if self.hands not in (0, 1, 2):
@@ -133,16 +138,22 @@ class Episode:
     hands: list[Hand]
     static: list[Shape]
     occluders: list[Occluder]
+    arms: list[Arm] = field(default_factory=list)  # robot episodes: one arm per hand
 
     def shapes(self, t_s: float) -> tuple[list[Shape], list[list[Quad]]]:
         """Every moving shape at time t, and each hand's tag plates among them."""
         shapes: list[Shape] = []
         plates = []
-        for hand in self.hands:
-            s, p = hand.actor.shapes(hand.plan.pose(t_s), hand.gap_m(t_s))
+        for k, hand in enumerate(self.hands):
+            T = hand.plan.pose(t_s)
+            s, p = hand.actor.shapes(T, hand.gap_m(t_s))
             shapes += s
             plates.append(p)
             shapes.append(hand.obj.shape_at(hand.object_pose(t_s)))
+            if self.arms:
+                centre, half = hand.actor.body_box_gripper()
+                flange = T[:3, :3] @ (centre - [0.0, 0.0, half[2] + 0.01]) + T[:3, 3]
+                shapes += self.arms[k].shapes(flange)
         shapes += [o.shape(t_s) for o in self.occluders]
         return shapes, plates
 
@@ -391,6 +402,60 @@ def record_calibration(world: World, target: Target, config: SynthConfig, folder
     return len(rows)
 
 
+# -- robot recordings ------------------------------------------------------------------------------
+
+def arm_bases(top: Tabletop, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """T_cam_base of the two arms: on the table's camera-side edge either side of the lens,
+    z up (toward the camera's -z), x forward across the table (the camera's -y)."""
+    R = np.column_stack(([0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]))  # right-handed
+    bases = {}
+    for name, side in (("left", -1.0), ("right", 1.0)):
+        yaw = se3.rotation_about_z(rng.uniform(-0.1, 0.1))
+        p = top.on_table(side * rng.uniform(0.33, 0.4), rng.uniform(0.18, 0.24))
+        bases[name] = se3.transform(R @ yaw, p)
+    return bases
+
+
+def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],
+                 folder: Path, log: Callable[[str], None]) -> int:
+    """Two-arm robot episodes: the grippers (same tags, no hand) on arms, the video, the
+    end-effector poses and gripper commands at the robot's 30 Hz in an MCAP beside it, and the
+    true base-to-camera transforms in truth/arms.json."""
+    cam = world.camera
+    bases = arm_bases(top, np.random.default_rng([config.seed, 3]))
+    actors = [HandheldGripper(g, BoxBody(), held_by_hand=False) for g in grippers]
+    robot_config = replace(config, hands=config.hands or 2, leave_field_prob=0.0)
+    cam.save(folder / "camera.json")
+    for g in grippers:
+        g.save(folder / f"{g.name}.gripper.json")
+    write_text_atomic(folder / "truth" / "arms.json", json.dumps(
+        {name: {"T_cam_base": [round(float(v), 9) for v in se3.pose7_from_matrix(T)]}
+         for name, T in bases.items()}, indent=1) + "\n")
+    rows_out, frames, t0_ns = [], 0, EPOCH_NS + 10**12
+    for e in range(config.robot_episodes):
+        rng = np.random.default_rng([config.seed, 4, e])
+        name = f"ep{e:03d}"
+        episode = plan_episode(name, rng, robot_config, top, actors)
+        episode.arms = [Arm(bases[h.actor.gripper.name]) for h in episode.hands]
+        rows = render_episode(world, episode, config, folder / f"{name}.mp4", t0_ns, rng)
+        robot_log = RobotLog(cam, [h.actor.gripper.name for h in episode.hands])
+        offset_s = float(rng.uniform(0.0, 1.0 / config.fps))  # the robot's own 30 Hz clock
+        for t in np.arange(offset_s, episode.duration_s, 1.0 / 30.0):
+            for hand in episode.hands:
+                T_base_ee = se3.invert(bases[hand.actor.gripper.name]) @ hand.plan.pose(float(t))
+                command = hand.plan.open_fraction(float(t))
+                robot_log.add(hand.actor.gripper.name, t0_ns + int(round(t * 1e9)), T_base_ee,
+                              command, hand.gap_m(float(t)))
+        robot_log.write(folder / f"{name}.mcap")
+        write_text_atomic(folder / "truth" / f"{name}.truth.csv", _csv_text(TRUTH_COLUMNS, rows))
+        rows_out.append([name, episode.instruction, "robot"])
+        frames += len({r[0] for r in rows})
+        log(f"synth: robot/{name}: {len({r[0] for r in rows})} frames, {len(episode.hands)} arm(s)")
+        t0_ns += int((episode.duration_s + 5.0) * 1e9)
+    write_text_atomic(folder / "episodes.csv", _csv_text(["episode", "instruction", "domain"], rows_out))
+    return frames
+
+
 # -- the session ----------------------------------------------------------------------------------
 
 def default_grippers(tag_size_m: float) -> tuple[Gripper, Gripper]:
@@ -433,6 +498,9 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
         t0_ns += int((episode.duration_s + 5.0) * 1e9)
     write_text_atomic(handheld / "episodes.csv",
                       _csv_text(["episode", "instruction", "domain"], episode_rows))
+    robot_frames = 0
+    if config.robot_episodes > 0:
+        robot_frames = record_robot(world, config, top, grippers, out / "robot", log)
     calib = {}
     if config.calibration_frames > 0:
         for target in (AprilGrid(), Checkerboard(rows=6, cols=8, square_m=0.04)):
@@ -441,6 +509,7 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
             calib[kind] = record_calibration(world, target, config, out / "calibration" / kind, rng)
             log(f"synth: calibration/{kind}: {calib[kind]} frames")
     summary = {"out": str(out), "episodes": config.episodes, "frames": frames,
+               "robot_episodes": config.robot_episodes, "robot_frames": robot_frames,
                "calibration_frames": calib, "seconds": round(time.perf_counter() - start, 1)}
     write_text_atomic(out / "synth.json", json.dumps({"config": config.__dict__, "summary": summary},
                                                      indent=1) + "\n")
