@@ -219,3 +219,30 @@ def test_robot_session_logs_end_effector_poses_that_match_the_truth(tmp_path):
         tcp = np.array([float(rows[k][c]) for c in "xyz"])
         # the robot's clock is offset from the camera's by under a frame: peak 0.5 m/s x 17 ms
         assert np.linalg.norm(p_cam - tcp) < 0.5 * abs(t_truth[k] - t_ns) * 1e-9 + 1e-6
+
+
+def test_a_users_own_gripper_layout_is_drawn_where_its_truth_says(tmp_path):
+    """A gripper.json that is not the nominal layout (smaller tags, other ids, a body fitted
+    around them) renders, and its tags land where the truth projects them."""
+    from fvla.calibrate.gripper import BoxBody, Jaw, box_tag_layout
+    mine = box_tag_layout("mine", 40, tag_size_m=0.028, body=BoxBody(0.09, 0.05, 0.06),
+                          jaw=Jaw(0.07, 0.01, 0.06))
+    mine.save(tmp_path / "mine.json")
+    out = tmp_path / "s"
+    assert main(["synth", "--out", str(out), "--episodes", "1", "--seconds", "0.2",
+                 "--gripper", str(tmp_path / "mine.json"), "--set", "calibration_frames=0",
+                 "--set", "robot_episodes=0", "--set", "exposure_s=0"]) == 0
+    truth = read_csv(out / "handheld" / "truth" / "ep000.truth.csv")
+    assert {r["gripper"] for r in truth} == {"mine"}
+    camera = load_camera(out / "handheld" / "camera.json")
+    frame = next(read_frames(out / "handheld" / "ep000.mp4"))
+    found = {d.tag_id: d for d in TagDetector().detect(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY))}
+    T = se3.matrix_from_pose7([float(truth[0][c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
+    corners = mine.tag_corners_gripper()
+    checked = 0
+    for tag_id in (int(i) for i in truth[0]["visible_ids"].split(";") if i):
+        if tag_id in found:
+            uv, _ = camera.project(corners[tag_id] @ T[:3, :3].T + T[:3, 3])
+            assert np.median(np.linalg.norm(found[tag_id].corners_px - uv, axis=1)) < 0.3
+            checked += 1
+    assert checked >= 1 and set(found) <= set(range(40, 46))

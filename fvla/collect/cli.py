@@ -1,7 +1,8 @@
 """``fvla-collect``: recordings in.
 
     fvla-collect synth --out DIR [--episodes N] [--seconds S] [--seed K] [--scale X]
-                       [--camera camera.json] [--config synth.json] [--set name=value ...]
+                       [--camera camera.json] [--gripper G.json ...] [--config synth.json]
+                       [--set name=value ...]
     fvla-collect bench [--camera camera.json] [--frames N] [--set name=value ...]
 
 ``synth`` writes a synthetic session (handheld episodes and calibration recordings, with
@@ -16,6 +17,7 @@ import sys
 from pathlib import Path
 
 from fvla.calibrate.camera import load_camera
+from fvla.calibrate.gripper import load_gripper
 from fvla.collect.bench import main_bench
 from fvla.collect.synth import SynthConfig, synth
 from fvla.config import load_config
@@ -33,6 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, help="episode length (default: as long as the task)")
     s.add_argument("--seed", type=int, help="random seed: same seed, same files")
     s.add_argument("--scale", type=float, help="image size relative to the camera's (e.g. 0.33)")
+    s.add_argument("--gripper", type=Path, action="append", default=[],
+                   help="gripper.json to draw instead of the nominal ones (once or twice)")
     b = sub.add_parser("bench", help="time the synthetic world's renderer on one core")
     b.add_argument("--frames", type=int, default=60)
     for p in (s, b):
@@ -53,7 +57,9 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config(SynthConfig, args.config, overrides)
         camera = load_camera(args.camera) if args.camera else None
         if args.command == "synth":
-            summary = synth(args.out, config, camera, log=lambda m: print(f"{PROG} {m}", flush=True))
+            grippers = [load_gripper(p) for p in args.gripper]
+            summary = synth(args.out, config, camera, log=lambda m: print(f"{PROG} {m}", flush=True),
+                            grippers=grippers)
             print(f"{PROG}: {json.dumps(summary)}")
         else:
             main_bench(camera, config, args.frames)

@@ -417,13 +417,14 @@ def arm_bases(top: Tabletop, rng: np.random.Generator) -> dict[str, np.ndarray]:
 
 
 def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],
-                 folder: Path, log: Callable[[str], None]) -> int:
+                 body: BoxBody | None, folder: Path, log: Callable[[str], None]) -> int:
     """Two-arm robot episodes: the grippers (same tags, no hand) on arms, the video, the
     end-effector poses and gripper commands at the robot's 30 Hz in an MCAP beside it, and the
     true base-to-camera transforms in truth/arms.json."""
     cam = world.camera
-    bases = arm_bases(top, np.random.default_rng([config.seed, 3]))
-    actors = [HandheldGripper(g, BoxBody(), held_by_hand=False) for g in grippers]
+    sides = arm_bases(top, np.random.default_rng([config.seed, 3]))
+    bases = {g.name: sides[side] for g, side in zip(grippers, ("left", "right"))}
+    actors = [HandheldGripper(g, body, held_by_hand=False) for g in grippers]
     robot_config = replace(config, hands=config.hands or 2, leave_field_prob=0.0)
     cam.save(folder / "camera.json")
     for g in grippers:
@@ -464,9 +465,22 @@ def default_grippers(tag_size_m: float) -> tuple[Gripper, Gripper]:
 
 
 def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
-          camera: FisheyeCamera | None = None, log: Callable[[str], None] = print) -> dict:
+          camera: FisheyeCamera | None = None, log: Callable[[str], None] = print,
+          grippers: Sequence[Gripper] | None = None) -> dict:
     """Write a synthetic session under ``out_dir`` (layout in the module docstring); returns a
-    summary. Each file is written atomically; running again overwrites the session."""
+    summary. Each file is written atomically; running again overwrites the session.
+
+    ``grippers``: one or two of the user's own gripper.json layouts (default: two nominal
+    GN01-like ones); their body is drawn as the box around their tags' plates.
+    """
+    if grippers:
+        if len(grippers) > 2:
+            raise FvlaError(f"synth draws one or two grippers, not {len(grippers)}")
+        ids = [i for g in grippers for i in g.tag_ids]
+        if len(set(ids)) != len(ids) or len({g.name for g in grippers}) != len(grippers):
+            raise FvlaError("two grippers in one scene need different names and disjoint tag ids")
+        if len(grippers) == 1:
+            config = replace(config, hands=1)
     start = time.perf_counter()
     out = Path(out_dir)
     cam = scaled_camera(camera or paper_camera(), config.scale)
@@ -474,8 +488,8 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
     world = World(cam, room(top, np.random.default_rng([config.seed, 0])), supersample=config.supersample)
     log(f"synth: {cam.width}x{cam.height} {cam.max_fov_deg:.0f}° camera; background cast in "
         f"{time.perf_counter() - start:.1f} s")
-    grippers = default_grippers(config.tag_size_m)
-    body = BoxBody()
+    body = None if grippers else BoxBody()
+    grippers = list(grippers or default_grippers(config.tag_size_m))
     actors = [HandheldGripper(g, body) for g in grippers]
     handheld = out / "handheld"
     cam.save(handheld / "camera.json")
@@ -500,7 +514,7 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
                       _csv_text(["episode", "instruction", "domain"], episode_rows))
     robot_frames = 0
     if config.robot_episodes > 0:
-        robot_frames = record_robot(world, config, top, grippers, out / "robot", log)
+        robot_frames = record_robot(world, config, top, grippers, body, out / "robot", log)
     calib = {}
     if config.calibration_frames > 0:
         for target in (AprilGrid(), Checkerboard(rows=6, cols=8, square_m=0.04)):
