@@ -16,7 +16,6 @@ from fvla.collect.scene import great_circle_shader, render_fisheye
 from fvla.errors import FvlaError
 from fvla.render import Renderer, RenderConfig, VirtualView, front_camera_view, point_view, random_view
 from fvla.render.batched import BatchedRenderer
-from fvla.render.bench import opencv_local_view
 from fvla.render.warp import OUTSIDE_PX, exact_source_map, source_map, view_cos_theta
 
 DARK, LIGHT = 0.1, 0.9

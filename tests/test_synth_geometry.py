@@ -10,11 +10,11 @@ import pytest
 
 from conftest import small_camera
 from fvla.calibrate import se3
-from fvla.calibrate.gripper import Gripper, box_tag_layout, load_gripper, tag_corners_tag
+from fvla.calibrate.gripper import box_tag_layout, load_gripper
 from fvla.calibrate.target import AprilGrid, Checkerboard, load_target
 from fvla.collect.motion import MIN_JERK_PEAK, HandPlan, Waypoint, min_jerk
 from fvla.collect.primitives import Capsule, Plane, Quad
-from fvla.collect.textures import tag_albedo, tag_cells
+from fvla.collect.textures import tag_cells
 from fvla.collect.world import World
 from fvla.errors import FvlaError
 from fvla.tracking.apriltag import TagDetector

@@ -65,7 +65,7 @@ class HandheldGripper:
         centre, half = self.body_box_gripper()
         plates = [Quad(T @ T_tag, g.tag_size_m * 10 / 16, g.tag_size_m * 10 / 16, img)
                   for T_tag, img in zip(g.T_gripper_tag, self._plates)]
-        fl, th = g.jaw.finger_length_m, self.finger_thickness_m
+        th = self.finger_thickness_m
         front = centre[2] + half[2]  # the body's face toward the fingers
         shapes: list[Shape] = [Box(at(centre), half, self.body_rgb)]
         rail_half = (g.jaw.open_width_m / 2 + th, 0.011, 0.006)

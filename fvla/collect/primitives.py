@@ -8,7 +8,6 @@ casts rays only at the pixels where the shape can be.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Callable, Optional, Protocol
 
 import numpy as np

@@ -15,7 +15,6 @@ Layout of ``--out DIR``::
 
 from __future__ import annotations
 
-import copy
 import csv
 import io
 import json
@@ -244,7 +243,7 @@ def frame_times_s(duration_s: float, fps: float, jitter_s: float, rng: np.random
     t = np.arange(n) / fps
     if jitter_s > 0:
         t = t + np.clip(rng.normal(0.0, jitter_s, n), -0.25 / fps, 0.25 / fps)
-    return t
+    return np.maximum(t, 0.0)  # the recording starts at its first frame
 
 
 def exposure_instants(camera: FisheyeCamera, t_s: float, points_at: Callable[[float], np.ndarray],
