@@ -6,6 +6,7 @@ Every stage keeps its settings in such a dataclass; nothing tunable hides in the
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import typing
@@ -86,3 +87,9 @@ def load_config(cls: type[C], path: str | Path | None = None,
         values.update(loaded)
     values.update(parse_overrides(overrides))
     return build_config(cls, values, str(path) if path else "--set")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, settings: str) -> None:
+    """The ``--config FILE`` and ``--set name=value`` options every stage's commands take."""
+    parser.add_argument("--config", type=Path, help=f"JSON file of {settings} settings")
+    parser.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a setting")

@@ -22,7 +22,7 @@ from fvla.calibrate.camera import FisheyeCamera, paper_camera
 from fvla.calibrate.gripper import BoxBody
 from fvla.collect.actors import HandheldGripper
 from fvla.collect.furniture import Tabletop, room
-from fvla.collect.sensor import Sensor, SensorConfig
+from fvla.collect.sensor import Sensor
 from fvla.collect.synth import (SynthConfig, default_grippers, exposure_instants,
                                 plan_episode, scaled_camera)
 from fvla.collect.video import VideoWriter
@@ -44,13 +44,10 @@ def bench_synth(camera: FisheyeCamera | None = None, config: SynthConfig = Synth
         episode = plan_episode("bench", np.random.default_rng([config.seed, 1, 0]), two_hands,
                                top, actors)
         world = world.with_static(episode.static)
-        sensor = Sensor(SensorConfig(noise_sigma=config.noise_sigma), cam.width, cam.height,
-                        episode.duration_s, np.random.default_rng(0))
+        sensor = Sensor(config.sensor(), cam.width, cam.height, episode.duration_s,
+                        np.random.default_rng(0))
         # consecutive frames from the reach on, as a recording has them (the encoder cares)
         times = 1.0 + np.arange(frames) / config.fps
-
-        def tool_points(t_s: float) -> np.ndarray:
-            return np.array([h.plan.pose(t_s)[:3, 3] for h in episode.hands])
 
         render_ms, sensor_ms, instants, encode_s = [], [], [], 0.0
         with tempfile.TemporaryDirectory() as tmp:
@@ -58,7 +55,7 @@ def bench_synth(camera: FisheyeCamera | None = None, config: SynthConfig = Synth
                                 config.crf, config.preset, threads=1)  # one core, like the rest
             for ts in times:
                 t0 = time.perf_counter()
-                at = exposure_instants(cam, float(ts), tool_points, config)
+                at = exposure_instants(cam, float(ts), episode.tool_points, config)
                 frame = world.render([episode.shapes(ti)[0] for ti in at])
                 t1 = time.perf_counter()
                 frame = sensor.apply(frame, float(ts))

@@ -20,8 +20,8 @@ from fvla.calibrate.camera import load_camera
 from fvla.calibrate.gripper import load_gripper
 from fvla.collect.bench import main_bench
 from fvla.collect.synth import SynthConfig, synth
-from fvla.config import load_config
-from fvla.errors import FvlaError
+from fvla.config import add_config_arguments, load_config
+from fvla.errors import run_command
 
 PROG = "fvla-collect"
 
@@ -41,32 +41,30 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, default=60)
     for p in (s, b):
         p.add_argument("--camera", type=Path, help="camera.json (default: the paper's camera)")
-        p.add_argument("--config", type=Path, help="JSON file of SynthConfig settings")
-        p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a setting")
+        add_config_arguments(p, "SynthConfig")
     return parser
+
+
+def run(args: argparse.Namespace) -> None:
+    overrides = list(args.set or [])
+    for name in ("episodes", "seconds", "seed", "scale"):
+        value = getattr(args, name, None)
+        if value is not None:
+            overrides.append(f"{name}={value}")
+    config = load_config(SynthConfig, args.config, overrides)
+    camera = load_camera(args.camera) if args.camera else None
+    if args.command == "synth":
+        grippers = [load_gripper(p) for p in args.gripper]
+        summary = synth(args.out, config, camera, log=lambda m: print(f"{PROG} {m}", flush=True),
+                        grippers=grippers)
+        print(f"{PROG}: {json.dumps(summary)}")
+    else:
+        main_bench(camera, config, args.frames)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        overrides = list(args.set or [])
-        for name in ("episodes", "seconds", "seed", "scale"):
-            value = getattr(args, name, None)
-            if value is not None:
-                overrides.append(f"{name}={value}")
-        config = load_config(SynthConfig, args.config, overrides)
-        camera = load_camera(args.camera) if args.camera else None
-        if args.command == "synth":
-            grippers = [load_gripper(p) for p in args.gripper]
-            summary = synth(args.out, config, camera, log=lambda m: print(f"{PROG} {m}", flush=True),
-                            grippers=grippers)
-            print(f"{PROG}: {json.dumps(summary)}")
-        else:
-            main_bench(camera, config, args.frames)
-    except FvlaError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(PROG, lambda: run(args))
 
 
 if __name__ == "__main__":

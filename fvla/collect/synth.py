@@ -31,7 +31,7 @@ from fvla.calibrate.gripper import BoxBody, Gripper, box_tag_layout
 from fvla.calibrate.target import AprilGrid, Checkerboard, Target
 from fvla.collect.actors import Arm, HandheldGripper, Occluder
 from fvla.collect.furniture import REGIONS_M, Tabletop, printed_box, room
-from fvla.collect.motion import HandPlan, Waypoint, grasp_rotation
+from fvla.collect.motion import HandPlan, Waypoint, grasp_rotation, min_jerk
 from fvla.collect.primitives import Box, Ellipsoid, Quad, Shape
 from fvla.collect.robot_log import RobotLog
 from fvla.collect.sensor import Sensor, SensorConfig
@@ -71,6 +71,9 @@ class SynthConfig:
     calibration_frames: int = 60  # per target; 0: no calibration recordings
     robot_episodes: int = 1  # two-arm robot episodes with their MCAP logs
     tag_size_m: float = 0.03
+
+    def sensor(self) -> SensorConfig:
+        return SensorConfig(noise_sigma=self.noise_sigma, gain_step=self.gain_step)
 
     def __post_init__(self) -> None:
         if min(self.episodes, self.robot_episodes, self.calibration_frames) < 0 or self.seconds < 0 or self.fps <= 0:
@@ -138,6 +141,10 @@ class Episode:
     static: list[Shape]
     occluders: list[Occluder]
     arms: list[Arm] = field(default_factory=list)  # robot episodes: one arm per hand
+
+    def tool_points(self, t_s: float) -> np.ndarray:
+        """(hands, 3) TCP positions at time t: what motion blur follows."""
+        return np.array([h.plan.pose(t_s)[:3, 3] for h in self.hands])
 
     def shapes(self, t_s: float) -> tuple[list[Shape], list[list[Quad]]]:
         """Every moving shape at time t, and each hand's tag plates among them."""
@@ -287,33 +294,43 @@ def visible_tags(world: World, hand: Hand, T_cam_gripper: np.ndarray, moving: Se
     return seen
 
 
+def record_video(world: World, config: SynthConfig, path: Path, times_s: np.ndarray, t0_ns: int,
+                 shapes_at: Callable[[float], Sequence[Shape]],
+                 points_at: Callable[[float], np.ndarray], sensor: Sensor,
+                 on_frame: Callable[[int, float, int], None]) -> None:
+    """Render, expose and encode a frame per capture time; ``on_frame(k, t_s, t_ns)`` follows
+    each (for its truth). ``points_at`` gives the points whose motion sets the blur."""
+    cam = world.camera
+    with VideoWriter(path, cam.width, cam.height, config.fps, config.crf, config.preset) as video:
+        for k, t in enumerate(float(t) for t in times_s):
+            instants = exposure_instants(cam, t, points_at, config)
+            frame = world.render([shapes_at(ti) for ti in instants])
+            t_ns = t0_ns + int(round(t * 1e9))
+            video.write(sensor.apply(frame, t), t_ns)
+            on_frame(k, t, t_ns)
+
+
 def render_episode(world: World, episode: Episode, config: SynthConfig, video_path: Path,
                    t0_ns: int, rng: np.random.Generator) -> list[list]:
     """Render and encode one episode; returns its truth rows (TRUTH_COLUMNS)."""
     cam = world.camera
     world = world.with_static(episode.static)
-    sensor = Sensor(SensorConfig(noise_sigma=config.noise_sigma, gain_step=config.gain_step),
-                    cam.width, cam.height, episode.duration_s, rng)
+    sensor = Sensor(config.sensor(), cam.width, cam.height, episode.duration_s, rng)
     times = frame_times_s(episode.duration_s, config.fps, config.stamp_jitter_s, rng)
-
-    def tool_points(t: float) -> np.ndarray:
-        return np.array([h.plan.pose(t)[:3, 3] for h in episode.hands])
-
     rows = []
-    with VideoWriter(video_path, cam.width, cam.height, config.fps, config.crf, config.preset) as video:
-        for k, t in enumerate(times):
-            instants = exposure_instants(cam, float(t), tool_points, config)
-            frame = world.render([episode.shapes(ti)[0] for ti in instants])
-            t_ns = t0_ns + int(round(t * 1e9))
-            video.write(sensor.apply(frame, float(t)), t_ns)
-            moving, plates = episode.shapes(float(t))
-            for hand, hand_plates in zip(episode.hands, plates):
-                T = hand.plan.pose(float(t))
-                seen = visible_tags(world, hand, T, moving, hand_plates)
-                pose = se3.pose7_from_matrix(T)
-                rows.append([k, t_ns, hand.actor.gripper.name, *(f"{v:.9f}" for v in pose),
-                             "measured", int(hand.plan.is_open(float(t))), len(seen), "0.0",
-                             len(seen), ";".join(map(str, seen))])
+
+    def truth(k: int, t: float, t_ns: int) -> None:
+        moving, plates = episode.shapes(t)
+        for hand, hand_plates in zip(episode.hands, plates):
+            T = hand.plan.pose(t)
+            seen = visible_tags(world, hand, T, moving, hand_plates)
+            pose = se3.pose7_from_matrix(T)
+            rows.append([k, t_ns, hand.actor.gripper.name, *(f"{v:.9f}" for v in pose),
+                         "measured", int(hand.plan.is_open(t)), len(seen), "0.0",
+                         len(seen), ";".join(map(str, seen))])
+
+    record_video(world, config, video_path, times, t0_ns, lambda t: episode.shapes(t)[0],
+                 episode.tool_points, sensor, truth)
     return rows
 
 
@@ -373,32 +390,72 @@ def record_calibration(world: World, target: Target, config: SynthConfig, folder
         k = min(int(t // period), n_key - 1)
         s = float(np.clip((t - k * period) / period * 2 - 1, 0.0, 1.0))  # first half dwells
         b = keys[min(k + 1, n_key - 1)]
-        m = s * s * s * (10 - 15 * s + 6 * s * s)
+        m = float(min_jerk(np.array(s)))
         R = se3.slerp(keys[k][:3, :3], b[:3, :3], m)
         return se3.transform(R, keys[k][:3, 3] * (1 - m) + b[:3, 3] * m)
 
-    def shape_at(t: float) -> Shape:
-        return Quad(pose_at(t) @ T_target_quad, half_w, half_h, image)
+    def shapes_at(t: float) -> list[Shape]:
+        return [Quad(pose_at(t) @ T_target_quad, half_w, half_h, image)]
 
     def corners_at(t: float) -> np.ndarray:
         T = pose_at(t)
         return np.array([T[:3, 3], T[:3, 3] + T[:3, :3] @ [2 * half_w, 2 * half_h, 0]])
 
-    sensor = Sensor(SensorConfig(noise_sigma=config.noise_sigma, gain_step=0.0),
-                    cam.width, cam.height, times[-1] + 1, rng)
+    sensor = Sensor(replace(config.sensor(), gain_step=0.0), cam.width, cam.height,
+                    times[-1] + 1, rng)
     rows = []
-    with VideoWriter(folder / "calib.mp4", cam.width, cam.height, config.fps, config.crf, config.preset) as video:
-        for k, t in enumerate(times):
-            instants = exposure_instants(cam, float(t), corners_at, config)
-            frame = world.render([[shape_at(ti)] for ti in instants])
-            t_ns = EPOCH_NS + int(round(t * 1e9))
-            video.write(sensor.apply(frame, float(t)), t_ns)
-            rows.append([k, t_ns, *(f"{v:.9f}" for v in se3.pose7_from_matrix(pose_at(float(t))))])
+
+    def truth(k: int, t: float, t_ns: int) -> None:
+        rows.append([k, t_ns, *(f"{v:.9f}" for v in se3.pose7_from_matrix(pose_at(t)))])
+
+    record_video(world, config, folder / "calib.mp4", times, EPOCH_NS, shapes_at, corners_at,
+                 sensor, truth)
     write_text_atomic(folder / "target.json", json.dumps(target.to_dict()) + "\n")
     cam.save(folder / "camera.json")
     write_text_atomic(folder / "truth" / "calib.truth.csv",
                       _csv_text(["frame", "t_ns", "x", "y", "z", "qx", "qy", "qz", "qw"], rows))
     return len(rows)
+
+
+# -- handheld and robot recordings ---------------------------------------------------------------
+
+def write_rig(folder: Path, camera: FisheyeCamera, grippers: Sequence[Gripper]) -> None:
+    """The files a raw folder carries beside its videos: camera.json and the gripper files."""
+    camera.save(folder / "camera.json")
+    for g in grippers:
+        g.save(folder / f"{g.name}.gripper.json")
+
+
+def write_episode(world: World, episode: Episode, config: SynthConfig, folder: Path, t0_ns: int,
+                  rng: np.random.Generator) -> int:
+    """An episode's video, frames.csv and truth; returns its frame count."""
+    rows = render_episode(world, episode, config, folder / f"{episode.name}.mp4", t0_ns, rng)
+    write_text_atomic(folder / "truth" / f"{episode.name}.truth.csv", _csv_text(TRUTH_COLUMNS, rows))
+    return len({r[0] for r in rows})
+
+
+def write_index(folder: Path, rows: Sequence[Sequence[str]]) -> None:
+    write_text_atomic(folder / "episodes.csv", _csv_text(["episode", "instruction", "domain"], rows))
+
+
+def record_handheld(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],
+                    body: BoxBody | None, folder: Path, log: Callable[[str], None]) -> int:
+    """Handheld episodes: a person's hands holding the grippers. Returns the frames written."""
+    actors = [HandheldGripper(g, body) for g in grippers]
+    write_rig(folder, world.camera, grippers)
+    index, frames, t0_ns = [], 0, EPOCH_NS
+    for e in range(config.episodes):
+        rng = np.random.default_rng([config.seed, 1, e])
+        episode = plan_episode(f"ep{e:03d}", rng, config, top, actors)
+        t = time.perf_counter()
+        n = write_episode(world, episode, config, folder, t0_ns, rng)
+        frames += n
+        index.append([episode.name, episode.instruction, "human"])
+        log(f"synth: {episode.name}: {n} frames, {len(episode.hands)} gripper(s), "
+            f"{len(episode.occluders)} occluder(s), {n / (time.perf_counter() - t):.1f} frames/s")
+        t0_ns += int((episode.duration_s + 5.0) * 1e9)
+    write_index(folder, index)
+    return frames
 
 
 # -- robot recordings ------------------------------------------------------------------------------
@@ -425,19 +482,17 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
     bases = {g.name: sides[side] for g, side in zip(grippers, ("left", "right"))}
     actors = [HandheldGripper(g, body, held_by_hand=False) for g in grippers]
     robot_config = replace(config, hands=config.hands or 2, leave_field_prob=0.0)
-    cam.save(folder / "camera.json")
-    for g in grippers:
-        g.save(folder / f"{g.name}.gripper.json")
+    write_rig(folder, cam, grippers)
     write_text_atomic(folder / "truth" / "arms.json", json.dumps(
         {name: {"T_cam_base": [round(float(v), 9) for v in se3.pose7_from_matrix(T)]}
          for name, T in bases.items()}, indent=1) + "\n")
-    rows_out, frames, t0_ns = [], 0, EPOCH_NS + 10**12
+    index, frames, t0_ns = [], 0, EPOCH_NS + 10**12
     for e in range(config.robot_episodes):
         rng = np.random.default_rng([config.seed, 4, e])
         name = f"ep{e:03d}"
         episode = plan_episode(name, rng, robot_config, top, actors)
         episode.arms = [Arm(bases[h.actor.gripper.name]) for h in episode.hands]
-        rows = render_episode(world, episode, config, folder / f"{name}.mp4", t0_ns, rng)
+        n = write_episode(world, episode, config, folder, t0_ns, rng)
         robot_log = RobotLog(cam, [h.actor.gripper.name for h in episode.hands])
         offset_s = float(rng.uniform(0.0, 1.0 / config.fps))  # the robot's own 30 Hz clock
         for t in np.arange(offset_s, episode.duration_s, 1.0 / 30.0):
@@ -447,12 +502,11 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
                 robot_log.add(hand.actor.gripper.name, t0_ns + int(round(t * 1e9)), T_base_ee,
                               command, hand.gap_m(float(t)))
         robot_log.write(folder / f"{name}.mcap")
-        write_text_atomic(folder / "truth" / f"{name}.truth.csv", _csv_text(TRUTH_COLUMNS, rows))
-        rows_out.append([name, episode.instruction, "robot"])
-        frames += len({r[0] for r in rows})
-        log(f"synth: robot/{name}: {len({r[0] for r in rows})} frames, {len(episode.hands)} arm(s)")
+        index.append([name, episode.instruction, "robot"])
+        frames += n
+        log(f"synth: robot/{name}: {n} frames, {len(episode.hands)} arm(s)")
         t0_ns += int((episode.duration_s + 5.0) * 1e9)
-    write_text_atomic(folder / "episodes.csv", _csv_text(["episode", "instruction", "domain"], rows_out))
+    write_index(folder, index)
     return frames
 
 
@@ -489,28 +543,7 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
         f"{time.perf_counter() - start:.1f} s")
     body = None if grippers else BoxBody()
     grippers = list(grippers or default_grippers(config.tag_size_m))
-    actors = [HandheldGripper(g, body) for g in grippers]
-    handheld = out / "handheld"
-    cam.save(handheld / "camera.json")
-    for g in grippers:
-        g.save(handheld / f"{g.name}.gripper.json")
-    episode_rows, frames = [], 0
-    t0_ns = EPOCH_NS
-    for e in range(config.episodes):
-        rng = np.random.default_rng([config.seed, 1, e])
-        name = f"ep{e:03d}"
-        episode = plan_episode(name, rng, config, top, actors)
-        t = time.perf_counter()
-        rows = render_episode(world, episode, config, handheld / f"{name}.mp4", t0_ns, rng)
-        write_text_atomic(handheld / "truth" / f"{name}.truth.csv", _csv_text(TRUTH_COLUMNS, rows))
-        n = len({r[0] for r in rows})
-        frames += n
-        episode_rows.append([name, episode.instruction, "human"])
-        log(f"synth: {name}: {n} frames, {len(episode.hands)} gripper(s), "
-            f"{len(episode.occluders)} occluder(s), {n / (time.perf_counter() - t):.1f} frames/s")
-        t0_ns += int((episode.duration_s + 5.0) * 1e9)
-    write_text_atomic(handheld / "episodes.csv",
-                      _csv_text(["episode", "instruction", "domain"], episode_rows))
+    frames = record_handheld(world, config, top, grippers, body, out / "handheld", log)
     robot_frames = 0
     if config.robot_episodes > 0:
         robot_frames = record_robot(world, config, top, grippers, body, out / "robot", log)

@@ -22,8 +22,8 @@ import numpy as np
 from fvla.calibrate.camera import FisheyeCamera, load_camera, paper_camera
 from fvla.collect.scene import Sphere, TabletopScene, render_fisheye
 from fvla.collect.video import read_frames
-from fvla.config import load_config
-from fvla.errors import FvlaError
+from fvla.config import add_config_arguments, load_config
+from fvla.errors import FvlaError, run_command
 from fvla.files import write_bytes_atomic
 from fvla.render.bench import BENCH_TOOLS, main_bench
 from fvla.render.config import RenderConfig
@@ -156,28 +156,26 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--torch-device", help="also time the batched torch path on this device")
 
     for p in (sheet, bench):
-        p.add_argument("--config", type=Path, help="JSON file of RenderConfig settings")
-        p.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a setting")
+        add_config_arguments(p, "RenderConfig")
     return parser
+
+
+def run(args: argparse.Namespace) -> None:
+    config = load_config(RenderConfig, args.config, args.set)
+    if args.command == "sheet":
+        views = render_sheet(args.out, args.image, args.camera, args.point, args.direction,
+                             args.front, args.random, args.seed, args.fov_deg, config,
+                             args.frame, args.track)
+        print(f"{PROG}: wrote {args.out} (global view + {len(views)} local views)")
+    else:
+        camera = load_camera(args.camera) if args.camera else paper_camera()
+        image, _ = default_frame(camera)
+        main_bench(camera, image, config, args.repeats, args.torch_device)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        config = load_config(RenderConfig, args.config, args.set)
-        if args.command == "sheet":
-            views = render_sheet(args.out, args.image, args.camera, args.point, args.direction,
-                                 args.front, args.random, args.seed, args.fov_deg, config,
-                                 args.frame, args.track)
-            print(f"{PROG}: wrote {args.out} (global view + {len(views)} local views)")
-        else:
-            camera = load_camera(args.camera) if args.camera else paper_camera()
-            image, _ = default_frame(camera)
-            main_bench(camera, image, config, args.repeats, args.torch_device)
-    except FvlaError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_command(PROG, lambda: run(args))
 
 
 if __name__ == "__main__":
