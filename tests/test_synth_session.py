@@ -20,7 +20,8 @@ from fvla.collect.furniture import Tabletop, room
 from fvla.collect.primitives import Plane, Quad
 from fvla.collect.synth import SynthConfig, record_calibration, scaled_camera, synth
 from fvla.collect.textures import tag_albedo
-from fvla.collect.video import VideoWriter, read_frames
+from fvla.collect.reader import read_frames
+from fvla.collect.video import VideoWriter
 from fvla.collect.world import World
 from fvla.render import Renderer, RenderConfig
 from fvla.render.views import VirtualView
@@ -190,8 +191,11 @@ def test_cli_writes_a_small_session(tmp_path, capsys):
 
 
 def test_robot_session_logs_end_effector_poses_that_match_the_truth(tmp_path):
-    from mcap.reader import make_reader
     import json as _json
+
+    from mcap.reader import make_reader
+
+    from fvla.collect.recording import read_robot_recording
     synth(tmp_path, SynthConfig(episodes=0, robot_episodes=1, seconds=1.0, scale=0.2,
                                 calibration_frames=0, seed=5), log=lambda m: None)
     robot = tmp_path / "robot"
@@ -200,21 +204,19 @@ def test_robot_session_logs_end_effector_poses_that_match_the_truth(tmp_path):
              for k, v in _json.loads((robot / "truth" / "arms.json").read_text()).items()}
     truth = read_csv(robot / "truth" / "ep000.truth.csv")
     with open(robot / "ep000.mcap", "rb") as f:
-        messages = [(c.topic, s.name, m.log_time, _json.loads(m.data))
-                    for s, c, m in make_reader(f).iter_messages()]
-    topics = {t for t, *_ in messages}
-    assert {"/camera/calibration", "/left/ee_pose", "/right/ee_pose", "/left/gripper"} <= topics
-    (cal,) = [m for t, _, _, m in messages if t == "/camera/calibration"]
-    assert cal["distortion_model"] == "kannala_brandt" and cal["width"] == 388
-    poses = [(t_ns, m) for t, s, t_ns, m in messages if t == "/left/ee_pose"]
-    assert all(s == "foxglove.PoseInFrame" for t, s, *_ in messages if t.endswith("ee_pose"))
-    stamps = np.array([t for t, _ in poses])
-    assert abs(np.median(np.diff(stamps)) - 1e9 / 30) < 1e3
+        channels = {c.topic: s.name for s, c, m in make_reader(f).iter_messages()}
+    assert channels["/left/ee_pose"] == channels["/right/ee_pose"] == "foxglove.PoseInFrame"
+    assert channels["/camera/calibration"] == "foxglove.CameraCalibration"
+    assert channels["/left/gripper"] == "fvla.GripperState"
+    recording = read_robot_recording(robot / "ep000.mcap")
+    assert recording.complete and recording.arms == ("left", "right")
+    assert recording.camera.width == 388 and not recording.T_cam_base  # what calibration finds
+    poses = recording.poses["left"]
+    assert abs(np.median(np.diff(poses.t_ns)) - 1e9 / 30) < 1e3
     rows = [r for r in truth if r["gripper"] == "left"]
     t_truth = np.array([int(r["t_ns"]) for r in rows])
-    for t_ns, msg in poses[::7]:
-        p = msg["pose"]["position"]
-        p_cam = bases["left"][:3, :3] @ [p["x"], p["y"], p["z"]] + bases["left"][:3, 3]
+    for t_ns, T_base_ee in list(zip(poses.t_ns, poses.T_base_ee))[::7]:
+        p_cam = (bases["left"] @ T_base_ee)[:3, 3]
         k = int(np.argmin(np.abs(t_truth - t_ns)))
         tcp = np.array([float(rows[k][c]) for c in "xyz"])
         # the robot's clock is offset from the camera's by under a frame: peak 0.5 m/s x 17 ms

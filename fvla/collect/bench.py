@@ -1,4 +1,5 @@
-"""``fvla-collect bench``: how fast the synthetic world renders, on one core.
+"""``fvla-collect bench``: how fast the synthetic world renders, on one core; and
+``fvla-collect bench-read``: the frame reader against OpenCV's ``VideoCapture``.
 
 Per frame: the moving shapes cast over the cached background (with edge supersampling and
 motion blur) and the sensor model, medians over consecutive frames of a generated two-handed
@@ -10,6 +11,7 @@ scene, static and moving shapes, at one ray per pixel (edges sampled once more).
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
 from dataclasses import replace
@@ -25,6 +27,7 @@ from fvla.collect.furniture import Tabletop, room
 from fvla.collect.sensor import Sensor
 from fvla.collect.synth import (SynthConfig, default_grippers, exposure_instants,
                                 plan_episode, scaled_camera)
+from fvla.collect.reader import FrameReader
 from fvla.collect.video import VideoWriter
 from fvla.collect.world import World
 
@@ -92,5 +95,61 @@ def bench_synth(camera: FisheyeCamera | None = None, config: SynthConfig = Synth
 
 def main_bench(camera: FisheyeCamera | None, config: SynthConfig, frames: int) -> dict:
     result = bench_synth(camera, config, frames)
+    print(json.dumps(result))
+    return result
+
+
+def _frames_per_s(read_all) -> float:
+    t = time.perf_counter()
+    n = read_all()
+    return n / (time.perf_counter() - t)
+
+
+def bench_reader(video: Path, rounds: int = 3) -> dict:
+    """Frames/s decoding a whole video: the frame reader (RGB and grey) and OpenCV's
+    ``VideoCapture.read`` (BGR), each on all cores, interleaved; the best round of each."""
+    import cv2
+
+    def opencv() -> int:
+        cap = cv2.VideoCapture(str(video))
+        n = 0
+        while cap.read()[0]:
+            n += 1
+        cap.release()
+        return n
+
+    def reader(colour: str):
+        def run() -> int:
+            with FrameReader(video, colour) as frames:
+                return sum(1 for _ in frames)
+        return run
+
+    runs = {"opencv_videocapture": opencv, "reader_rgb": reader("rgb"), "reader_grey": reader("grey")}
+    counts = {name: fn() for name, fn in runs.items()}  # warm the file cache; frame counts agree?
+    if len(set(counts.values())) != 1:
+        raise RuntimeError(f"the readers disagree on the frame count: {counts}")
+    best = {name: 0.0 for name in runs}
+    for _ in range(rounds):
+        for name, fn in runs.items():
+            best[name] = max(best[name], _frames_per_s(fn))
+    with FrameReader(video) as r:
+        size = f"{r.width}x{r.height}"
+    return {"bench": "read", "video": size, "frames": counts["reader_rgb"], "cpu_cores": os.cpu_count(),
+            **{f"{k}_fps": round(v, 1) for k, v in best.items()},
+            "rgb_vs_opencv": round(best["reader_rgb"] / best["opencv_videocapture"], 2),
+            "grey_vs_opencv": round(best["reader_grey"] / best["opencv_videocapture"], 2),
+            "target_vs_opencv": 1.0}
+
+
+def main_bench_read(video: Path | None, frames: int) -> dict:
+    from fvla.collect.synth import synth
+
+    with tempfile.TemporaryDirectory() as tmp:
+        if video is None:
+            config = SynthConfig(episodes=1, seconds=frames / 30.0, robot_episodes=0,
+                                 calibration_frames=0, hands=2)
+            synth(Path(tmp), config, log=lambda m: None)
+            video = Path(tmp) / "handheld" / "ep000.mp4"
+        result = bench_reader(video)
     print(json.dumps(result))
     return result

@@ -33,7 +33,7 @@ from fvla.collect.actors import Arm, HandheldGripper, Occluder
 from fvla.collect.furniture import REGIONS_M, Tabletop, printed_box, room
 from fvla.collect.motion import HandPlan, Waypoint, grasp_rotation, min_jerk
 from fvla.collect.primitives import Box, Ellipsoid, Quad, Shape
-from fvla.collect.robot_log import RobotLog
+from fvla.collect.recording import RobotRecordingWriter
 from fvla.collect.sensor import Sensor, SensorConfig
 from fvla.collect.textures import aprilgrid_image, checkerboard_image, clutter_image
 from fvla.collect.video import VideoWriter
@@ -493,15 +493,15 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
         episode = plan_episode(name, rng, robot_config, top, actors)
         episode.arms = [Arm(bases[h.actor.gripper.name]) for h in episode.hands]
         n = write_episode(world, episode, config, folder, t0_ns, rng)
-        robot_log = RobotLog(cam, [h.actor.gripper.name for h in episode.hands])
         offset_s = float(rng.uniform(0.0, 1.0 / config.fps))  # the robot's own 30 Hz clock
-        for t in np.arange(offset_s, episode.duration_s, 1.0 / 30.0):
-            for hand in episode.hands:
-                T_base_ee = se3.invert(bases[hand.actor.gripper.name]) @ hand.plan.pose(float(t))
-                command = hand.plan.open_fraction(float(t))
-                robot_log.add(hand.actor.gripper.name, t0_ns + int(round(t * 1e9)), T_base_ee,
-                              command, hand.gap_m(float(t)))
-        robot_log.write(folder / f"{name}.mcap")
+        arms = [h.actor.gripper.name for h in episode.hands]
+        with RobotRecordingWriter(folder / f"{name}.mcap", arms, cam, t0_ns=t0_ns) as recording:
+            for t in np.arange(offset_s, episode.duration_s, 1.0 / 30.0):
+                t_ns = t0_ns + int(round(t * 1e9))
+                for hand in episode.hands:
+                    arm = hand.actor.gripper.name
+                    recording.pose(arm, t_ns, se3.invert(bases[arm]) @ hand.plan.pose(float(t)))
+                    recording.gripper(arm, t_ns, hand.plan.open_fraction(float(t)), hand.gap_m(float(t)))
         index.append([name, episode.instruction, "robot"])
         frames += n
         log(f"synth: robot/{name}: {n} frames, {len(episode.hands)} arm(s)")

@@ -78,13 +78,3 @@ class VideoWriter:
         else:
             self.abort()
 
-
-def read_frames(path: str | Path):
-    """Decoded RGB frames (H, W, 3) of a video, in order (for previews and tests; ingest's
-    reader, with validation and a report of what is usable, arrives with the ingest stage)."""
-    try:
-        with av.open(str(path)) as container:
-            for frame in container.decode(video=0):
-                yield frame.to_ndarray(format="rgb24")
-    except av.error.FFmpegError as exc:
-        raise FvlaError(f"cannot decode video {path}: {exc}; is it a complete video file?") from None

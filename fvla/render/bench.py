@@ -67,6 +67,8 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
     """Time the observation, one local view and the OpenCV baseline; one result dict."""
     renderer = Renderer(camera, config)
     views = bench_views(camera, config)
+    # The floor any map-then-sample route shares: cv2.remap alone with the maps made beforehand.
+    map_xy, map_frac = renderer.view_maps(views[0])
     with threadpool_limits(limits=1):
         cv2.setNumThreads(1)
         ms = _interleaved_median_ms({
@@ -74,8 +76,11 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
             "local": lambda: renderer.local_view(image, views[0]),
             "baseline": lambda: opencv_local_view(camera, image, views[0]),
             "global": lambda: renderer.global_view(image),
+            "sampling": lambda: cv2.remap(image, map_xy, map_frac, cv2.INTER_LINEAR,
+                                          borderMode=cv2.BORDER_CONSTANT),
         }, repeats)
-    obs_ms, local_ms, base_ms, global_ms = (ms[k] for k in ("observation", "local", "baseline", "global"))
+    obs_ms, local_ms, base_ms, global_ms, sample_ms = (
+        ms[k] for k in ("observation", "local", "baseline", "global", "sampling"))
     map_error = 0.0
     for view in views:
         map_x, map_y = source_map(camera, view, config)
@@ -88,6 +93,8 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
         "observation_ms": round(obs_ms, 4), "local_view_ms": round(local_ms, 4),
         "global_view_ms": round(global_ms, 4), "opencv_baseline_ms": round(base_ms, 4),
         "speedup_vs_opencv": round(base_ms / local_ms, 2),
+        "sampling_only_ms": round(sample_ms, 4),
+        "speedup_bound_free_map": round(base_ms / sample_ms, 2),
         "map_error_px_max": round(map_error, 4),
         "targets": {"observation_ms": 1.3, "speedup_vs_opencv": 4.0, "map_error_px_max": 0.05},
     }

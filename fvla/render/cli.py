@@ -21,7 +21,8 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera, load_camera, paper_camera
 from fvla.collect.scene import Sphere, TabletopScene, render_fisheye
-from fvla.collect.video import read_frames
+from fvla.collect.raw import VIDEO_SUFFIXES
+from fvla.collect.reader import FrameReader
 from fvla.config import add_config_arguments, load_config
 from fvla.errors import FvlaError, run_command
 from fvla.files import write_bytes_atomic
@@ -55,22 +56,13 @@ def default_frame(camera: FisheyeCamera) -> tuple[np.ndarray, list[np.ndarray]]:
     return render_fisheye(camera, scene.shade), points
 
 
-VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".avi", ".webm", ".m4v")
-
-
 def read_image(path: Path, camera: FisheyeCamera, frame: int = 0) -> np.ndarray:
     """An RGB frame: the image at ``path``, or frame ``frame`` of the video at ``path``."""
     if path.suffix.lower() in VIDEO_SUFFIXES:
         if not path.exists():
             raise FvlaError(f"cannot read video {path}: no such file")
-        image, count = None, 0
-        for decoded in read_frames(path):
-            if count == frame:
-                image = decoded
-                break
-            count += 1
-        if image is None:
-            raise FvlaError(f"{path} has no frame {frame} (it has {count}); pick --frame below that")
+        with FrameReader(path) as reader:
+            image = reader.read(frame).image
         camera.check_image_size(image.shape[1], image.shape[0], what=f"video {path}")
         return image
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
