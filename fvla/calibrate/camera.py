@@ -41,6 +41,19 @@ def _dtheta_d(theta: np.ndarray, D: np.ndarray) -> np.ndarray:
     return 1.0 + t2 * (3 * D[0] + t2 * (5 * D[1] + t2 * (7 * D[2] + t2 * 9 * D[3])))
 
 
+def project_kannala_brandt(K: np.ndarray, D: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The model itself, for any K and D (calibration varies them): pixels (..., 2) and each
+    point's angle θ from the optical axis, θ = atan2(|(x, y)|, z), so valid past 90°."""
+    x, y, z = points_cam[..., 0], points_cam[..., 1], points_cam[..., 2]
+    r = np.sqrt(x * x + y * y)
+    theta = np.arctan2(r, z)
+    # θd / r, and 0 on the axis where x = y = 0 anyway (the floor only avoids 0 / 0).
+    scale = _theta_d(theta, D) / np.maximum(r, 1e-300)
+    u = (K[0, 0] * x + K[0, 1] * y) * scale + K[0, 2]
+    v = K[1, 1] * y * scale + K[1, 2]
+    return np.stack((u, v), axis=-1), theta
+
+
 def _first_non_monotonic_theta(D: np.ndarray, theta_max: float) -> float | None:
     """Smallest θ in [0, theta_max] where dθd/dθ <= 0, or None if θd(θ) rises throughout.
 
@@ -128,17 +141,11 @@ class FisheyeCamera:
         Pixels use OpenCV's convention: (0, 0) is the centre of the top-left pixel.
         """
         p = np.asarray(points_cam, dtype=np.float64)
-        x, y, z = p[..., 0], p[..., 1], p[..., 2]
-        r = np.sqrt(x * x + y * y)
-        theta = np.arctan2(r, z)
-        # θd / r, and 0 on the axis where x = y = 0 anyway (the floor only avoids 0 / 0).
-        scale = _theta_d(theta, self.D) / np.maximum(r, 1e-300)
-        K = self.K
-        u = (K[0, 0] * x + K[0, 1] * y) * scale + K[0, 2]
-        v = K[1, 1] * y * scale + K[1, 2]
-        valid = (theta <= self.theta_max_rad + 1e-12) & ((r > 0.0) | (z > 0.0))
-        valid &= np.isfinite(u) & np.isfinite(v)
-        return np.stack((u, v), axis=-1), valid
+        uv, theta = project_kannala_brandt(self.K, self.D, p)
+        r = np.hypot(p[..., 0], p[..., 1])
+        valid = (theta <= self.theta_max_rad + 1e-12) & ((r > 0.0) | (p[..., 2] > 0.0))
+        valid &= np.all(np.isfinite(uv), axis=-1)
+        return uv, valid
 
     def theta_from_theta_d(self, theta_d: np.ndarray) -> np.ndarray:
         """Invert θd(θ) on [0, θmax]: table lookup, then Newton steps (θd rises monotonically

@@ -322,17 +322,13 @@ def ingest(raw: str | Path, work: str | Path, camera: FisheyeCamera | None = Non
         detail = "; ".join(record.notes)
         log(f"  {record.episode}: {record.frames} frames, {record.fps:g} fps, {record.duration_s:g} s, "
             f"{record.domain}" + (f" ({detail})" if detail else ""))
-    report.removed = sorted(set(previous.get("episodes", {})) - set(records) - set(scan_episode_ids(scan)))
+    report.removed = sorted(set(previous.get("episodes", {})) - {v.episode for v in scan.videos})
     _write_index(work, records)
     summary = report.summary(records, time.perf_counter() - started)
-    state = {"version": STATE_VERSION, "raw": str(raw), "episodes": state_episodes,
+    state = {"version": STATE_VERSION, "raw": str(raw.resolve()), "episodes": state_episodes,
              "skipped": state_skipped, "report": asdict(report), "summary": summary}
     write_text_atomic(state_path, json.dumps(state, indent=1) + "\n")
     return summary
-
-
-def scan_episode_ids(scan: RawScan) -> list[str]:
-    return [v.episode for v in scan.videos]
 
 
 def _read_state(path: Path) -> dict:

@@ -201,6 +201,12 @@ class FrameReader:
         self._container.seek(self._frame_pts[index], stream=self._stream, backward=True, any_frame=False)
         self._next = index
 
+    def frame_count(self) -> int:
+        """Frames in the video, counted from its packets (no decoding)."""
+        if self._frame_pts is None:
+            self._frame_pts = self._scan_pts()
+        return len(self._frame_pts)
+
     def read(self, index: int) -> Frame:
         if index != self._next:
             self.seek(index)

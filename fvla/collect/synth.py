@@ -69,6 +69,7 @@ class SynthConfig:
     preset: str = "superfast"  # x264's speed/size trade-off
     stamp_jitter_s: float = 0.0002  # capture time stamps jitter like a real camera's
     calibration_frames: int = 60  # per target; 0: no calibration recordings
+    calibration_targets: str = "aprilgrid,checkerboard"  # which boards to record, comma-separated
     robot_episodes: int = 1  # two-arm robot episodes with their MCAP logs
     tag_size_m: float = 0.03
 
@@ -84,6 +85,10 @@ class SynthConfig:
             raise FvlaError(f"synth: hands must be 1, 2 or 0 (drawn per episode), not {self.hands}")
         if not 0.05 <= self.scale <= 4:
             raise FvlaError(f"synth: scale must lie in [0.05, 4], not {self.scale}")
+        unknown = {k.strip() for k in self.calibration_targets.split(",")} - {"aprilgrid", "checkerboard", ""}
+        if unknown:
+            raise FvlaError(f"synth: calibration_targets names {', '.join(sorted(unknown))}; "
+                            "use aprilgrid and/or checkerboard")
 
 
 def scaled_camera(camera: FisheyeCamera, scale: float) -> FisheyeCamera:
@@ -549,8 +554,9 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
         robot_frames = record_robot(world, config, top, grippers, body, out / "robot", log)
     calib = {}
     if config.calibration_frames > 0:
-        for target in (AprilGrid(), Checkerboard(rows=6, cols=8, square_m=0.04)):
-            kind = "aprilgrid" if isinstance(target, AprilGrid) else "checkerboard"
+        boards = {"aprilgrid": AprilGrid(), "checkerboard": Checkerboard(rows=6, cols=8, square_m=0.04)}
+        for kind in filter(None, (k.strip() for k in config.calibration_targets.split(","))):
+            target = boards[kind]
             rng = np.random.default_rng([config.seed, 2, len(calib)])
             calib[kind] = record_calibration(world, target, config, out / "calibration" / kind, rng)
             log(f"synth: calibration/{kind}: {calib[kind]} frames")

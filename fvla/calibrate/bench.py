@@ -1,0 +1,120 @@
+"""``fvla-calibrate bench``: the camera calibration against ``cv2.fisheye.calibrate``, side by side.
+
+1. The shared real images (``../shared/data/ocamcalib-fisheye1``): on the nine images where
+   OpenCV's quick detector finds the full board, both fits get the same corners; then ours on
+   every image where the project's detector finds the board, partial boards included.
+2. A synthetic 220° AprilGrid recording from the synthetic world, whose true camera is known:
+   our whole pipeline (frame selection, rectified re-detection), and OpenCV on the same corners.
+
+Prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fvla.calibrate.board import BoardDetector, BoardView
+from fvla.calibrate.camera import load_camera
+from fvla.calibrate.intrinsics import calibrate_intrinsics
+from fvla.calibrate.target import load_target
+from fvla.calibrate.views import TargetInput, find_views, ViewSelection
+
+FISHEYE1 = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ocamcalib-fisheye1"
+
+
+def opencv_calibrate(views: list[BoardView], size: tuple[int, int]) -> dict:
+    """``cv2.fisheye.calibrate`` as its documentation suggests for a fisheye (recompute
+    extrinsics, fixed skew), started from an equidistant guess at the image centre."""
+    obj = [v.points_target.reshape(-1, 1, 3).astype(np.float64) for v in views]
+    img = [v.uv_px.reshape(-1, 1, 2).astype(np.float64) for v in views]
+    flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+    try:
+        rms, K, D, _, _ = cv2.fisheye.calibrate(
+            obj, img, size, None, None, flags=flags,
+            criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-10))
+    except cv2.error as exc:
+        return {"failed": str(exc).strip().splitlines()[-1][:160]}
+    return {"rms_px": round(float(rms), 4), "fx": round(K[0, 0], 3), "fy": round(K[1, 1], 3),
+            "cx": round(K[0, 2], 3), "cy": round(K[1, 2], 3)}
+
+
+def _ours(calib) -> dict:
+    K = calib.camera.K
+    return {"rms_px": round(calib.rms_px, 4), "fx": round(K[0, 0], 3), "fy": round(K[1, 1], 3),
+            "cx": round(K[0, 2], 3), "cy": round(K[1, 2], 3), "views": len(calib.views),
+            "rejected_corners": calib.rejected_corners}
+
+
+def bench_fisheye1(folder: Path = FISHEYE1) -> dict:
+    target = load_target(folder / "target.json")
+    source = TargetInput(folder)
+    quick = find_views(source, BoardDetector(target, partial=False, exhaustive=False), ViewSelection())
+    ours_nine = calibrate_intrinsics(quick, *source.size)
+    cv_nine = opencv_calibrate(quick, source.size)
+    every = find_views(source, BoardDetector(target), ViewSelection())
+    ours_all = calibrate_intrinsics(every, *source.size)
+    full = [v for v in every if not v.partial]
+    out = {"images": source.count, "full_board_quick_detector": len(quick),
+           "ours_same_views": _ours(ours_nine), "opencv_same_views": cv_nine,
+           "ours_all_views": {**_ours(ours_all), "partial_views": sum(v.partial for v in every)},
+           "opencv_full_boards_of_all": {**opencv_calibrate(full, source.size), "views": len(full)}}
+    if "failed" not in cv_nine:
+        out["same_views_diff_px"] = {k: round(abs(out["ours_same_views"][k] - cv_nine[k]), 3)
+                                     for k in ("fx", "fy", "cx", "cy")}
+    source.close()
+    return out
+
+
+def bench_synthetic(frames: int, scale: float) -> dict:
+    from fvla.calibrate.cli import CameraCalibrationConfig, calibrate_camera
+    from fvla.collect.synth import SynthConfig, synth
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        config = SynthConfig(episodes=0, robot_episodes=0, calibration_frames=frames, scale=scale,
+                             calibration_targets="aprilgrid")
+        synth(tmp, config, log=lambda m: None)
+        folder = tmp / "calibration" / "aprilgrid"
+        truth = load_camera(folder / "camera.json")
+        t0 = time.perf_counter()
+        summary = calibrate_camera(folder / "calib.mp4", folder / "target.json", tmp / "ours.json",
+                                   CameraCalibrationConfig())
+        seconds = time.perf_counter() - t0
+        ours = load_camera(tmp / "ours.json")
+        # OpenCV on the corners of the first pass (what it would be given), in the same frames
+        source = TargetInput(folder / "calib.mp4")
+        views = [v for v in find_views(source, BoardDetector(load_target(folder / "target.json")),
+                                       ViewSelection())]
+        source.close()
+        cv = opencv_calibrate(views, (truth.width, truth.height))
+    Kt, Ko = truth.K, ours.K
+    result = {"camera": f"{truth.width}x{truth.height} {truth.max_fov_deg:g}deg", "frames": frames,
+              "true": {"fx": Kt[0, 0], "fy": Kt[1, 1], "cx": Kt[0, 2], "cy": Kt[1, 2]},
+              "ours": {"rms_px": summary["rms_px"], "views": summary["images_used"],
+                       "fx": round(Ko[0, 0], 3), "fy": round(Ko[1, 1], 3), "cx": round(Ko[0, 2], 3),
+                       "cy": round(Ko[1, 2], 3), "max_fov_deg": ours.max_fov_deg, "seconds": round(seconds, 1)},
+              "ours_focal_error_pct": round(100 * max(abs(Ko[0, 0] / Kt[0, 0] - 1), abs(Ko[1, 1] / Kt[1, 1] - 1)), 4),
+              "ours_principal_point_error_px": round(float(np.hypot(Ko[0, 2] - Kt[0, 2], Ko[1, 2] - Kt[1, 2])), 3),
+              "opencv": cv}
+    if "failed" not in cv:
+        result["opencv_focal_error_pct"] = round(100 * max(abs(cv["fx"] / Kt[0, 0] - 1), abs(cv["fy"] / Kt[1, 1] - 1)), 4)
+        result["opencv_principal_point_error_px"] = round(float(np.hypot(cv["cx"] - Kt[0, 2], cv["cy"] - Kt[1, 2])), 3)
+    return result
+
+
+def main_bench(synthetic_frames: int, scale: float) -> dict:
+    result: dict = {"bench": "calibrate"}
+    if (FISHEYE1 / "target.json").exists():
+        result["fisheye1"] = bench_fisheye1()
+    if synthetic_frames:
+        result["synthetic_aprilgrid"] = bench_synthetic(synthetic_frames, scale)
+    result["targets"] = {"fisheye1_rms_no_worse_than_opencv": True, "fisheye1_within_px_of_opencv": 0.5,
+                         "synthetic_focal_error_pct": 0.1, "synthetic_principal_point_error_px": 0.5}
+    print(json.dumps(result))
+    return result
