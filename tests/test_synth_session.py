@@ -200,8 +200,9 @@ def test_robot_session_logs_end_effector_poses_that_match_the_truth(tmp_path):
                                 calibration_frames=0, seed=5), log=lambda m: None)
     robot = tmp_path / "robot"
     assert read_csv(robot / "episodes.csv")[0]["domain"] == "robot"
-    bases = {k: se3.matrix_from_pose7(v["T_cam_base"])
-             for k, v in _json.loads((robot / "truth" / "arms.json").read_text()).items()}
+    arms = _json.loads((robot / "truth" / "arms.json").read_text())
+    bases = {k: se3.matrix_from_pose7(v["T_cam_base"]) for k, v in arms.items()}
+    T_ee_gripper = se3.matrix_from_pose7(arms["left"]["T_ee_gripper"])
     truth = read_csv(robot / "truth" / "ep000.truth.csv")
     with open(robot / "ep000.mcap", "rb") as f:
         channels = {c.topic: s.name for s, c, m in make_reader(f).iter_messages()}
@@ -216,7 +217,7 @@ def test_robot_session_logs_end_effector_poses_that_match_the_truth(tmp_path):
     rows = [r for r in truth if r["gripper"] == "left"]
     t_truth = np.array([int(r["t_ns"]) for r in rows])
     for t_ns, T_base_ee in list(zip(poses.t_ns, poses.T_base_ee))[::7]:
-        p_cam = (bases["left"] @ T_base_ee)[:3, 3]
+        p_cam = (bases["left"] @ T_base_ee @ T_ee_gripper)[:3, 3]
         k = int(np.argmin(np.abs(t_truth - t_ns)))
         tcp = np.array([float(rows[k][c]) for c in "xyz"])
         # the robot's clock is offset from the camera's by under a frame: peak 0.5 m/s x 17 ms

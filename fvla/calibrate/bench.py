@@ -5,6 +5,8 @@
    every image where the project's detector finds the board, partial boards included.
 2. A synthetic 220° AprilGrid recording from the synthetic world, whose true camera is known:
    our whole pipeline (frame selection, rectified re-detection), and OpenCV on the same corners.
+3. A synthetic gripper with misplaced tags: the layout recovered against the truth (baseline:
+   the nominal layout's own error).
 
 Prints one JSON line.
 """
@@ -72,7 +74,7 @@ def bench_fisheye1(folder: Path = FISHEYE1) -> dict:
 
 
 def bench_synthetic(frames: int, scale: float) -> dict:
-    from fvla.calibrate.cli import CameraCalibrationConfig, calibrate_camera
+    from fvla.calibrate.calibrate_camera import CameraCalibrationConfig, calibrate_camera
     from fvla.collect.synth import SynthConfig, synth
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -108,13 +110,74 @@ def bench_synthetic(frames: int, scale: float) -> dict:
     return result
 
 
-def main_bench(synthetic_frames: int, scale: float) -> dict:
+def bench_gripper(frames: int, scale: float) -> dict:
+    """A gripper whose tags sit up to 3 mm and 2° off nominal, turned before the lens: the
+    layout recovered from the nominal file, against the truth in the same gauge."""
+    from fvla.calibrate.gripper import load_gripper
+    from fvla.calibrate.calibrate_gripper import calibrate_gripper
+    from fvla.calibrate.layout import layout_errors
+    from fvla.collect.synth import SynthConfig, synth
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        synth(tmp, SynthConfig(episodes=0, robot_episodes=0, calibration_frames=0, scale=scale,
+                               gripper_calibration_frames=frames), log=lambda m: None)
+        folder = tmp / "calibration" / "gripper"
+        t0 = time.perf_counter()
+        summary = calibrate_gripper(folder / "calib.mp4", folder / "camera.json",
+                                    folder / "left.gripper.json", tmp / "ours.json")
+        seconds = time.perf_counter() - t0
+        nominal, truth = load_gripper(folder / "left.gripper.json"), load_gripper(folder / "truth" / "left.gripper.json")
+        ours = load_gripper(tmp / "ours.json")
+    before = layout_errors(nominal, truth, nominal)
+    after = layout_errors(ours, truth, nominal)
+    return {"frames": frames, "frames_used": summary["frames_used"], "seconds": round(seconds, 1),
+            "nominal_error_mm_max": round(max(e[0] for e in before.values()), 3),
+            "nominal_error_deg_max": round(max(e[1] for e in before.values()), 3),
+            "error_mm_max": round(max(e[0] for e in after.values()), 3),
+            "error_deg_max": round(max(e[1] for e in after.values()), 3),
+            "error_mm_median": round(float(np.median([e[0] for e in after.values()])), 3),
+            "error_deg_median": round(float(np.median([e[1] for e in after.values()])), 3),
+            "max_residual_px": summary["max_residual_px"]}
+
+
+def bench_arms(seconds: float, scale: float) -> dict:
+    """Two synthetic robot episodes (two arms, the flange 19 cm behind the gripper frame):
+    both transforms per arm against the truth, and OpenCV's closed form alone as the baseline."""
+    from fvla.calibrate.calibrate_arms import arms_errors, calibrate_arms
+    from fvla.collect.synth import SynthConfig, synth
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        synth(tmp, SynthConfig(episodes=0, robot_episodes=2, calibration_frames=0, scale=scale,
+                               seconds=seconds), log=lambda m: None)
+        t0 = time.perf_counter()
+        calibrate_arms(tmp / "robot", tmp / "arms.json")
+        seconds_used = time.perf_counter() - t0
+        truth = json.loads((tmp / "robot" / "truth" / "arms.json").read_text())
+        ours = json.loads((tmp / "arms.json").read_text())
+    return {"episodes": 2, "episode_seconds": seconds, "seconds": round(seconds_used, 1),
+            "frames": {a: ours[a]["frames"] for a in ours},
+            "errors": arms_errors(ours, truth),
+            "opencv_closed_form_errors": arms_errors({a: ours[a]["closed_form"] for a in ours}, truth),
+            "residual_mm": {a: ours[a]["residual_mm"] for a in ours},
+            "tcp_reproj_px": {a: ours[a]["tcp_reproj_px"] for a in ours}}
+
+
+def main_bench(synthetic_frames: int, scale: float, gripper_frames: int = 300,
+               robot_seconds: float = 8.0) -> dict:
     result: dict = {"bench": "calibrate"}
     if (FISHEYE1 / "target.json").exists():
         result["fisheye1"] = bench_fisheye1()
     if synthetic_frames:
         result["synthetic_aprilgrid"] = bench_synthetic(synthetic_frames, scale)
+    if gripper_frames:
+        result["synthetic_gripper"] = bench_gripper(gripper_frames, scale)
+    if robot_seconds:
+        result["synthetic_arms"] = bench_arms(robot_seconds, scale)
     result["targets"] = {"fisheye1_rms_no_worse_than_opencv": True, "fisheye1_within_px_of_opencv": 0.5,
-                         "synthetic_focal_error_pct": 0.1, "synthetic_principal_point_error_px": 0.5}
+                         "synthetic_focal_error_pct": 0.1, "synthetic_principal_point_error_px": 0.5,
+                         "gripper_error_mm": 0.3, "gripper_error_deg": 0.2,
+                         "arms_error_mm": 1.0, "arms_error_deg": 0.2}
     print(json.dumps(result))
     return result

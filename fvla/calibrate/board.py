@@ -18,11 +18,11 @@ import cv2
 import numpy as np
 
 from fvla.calibrate import se3
-from fvla.calibrate.camera import FisheyeCamera, _dtheta_d, _theta_d
+from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.target import AprilGrid, Checkerboard, Target
 from fvla.errors import FvlaError
 from fvla.render.renderer import Renderer
-from fvla.render.views import VirtualView
+from fvla.render.views import view_around
 
 MIN_PARTIAL_CORNERS = (3, 4)  # the smallest sub-grid of a checkerboard worth a view
 
@@ -120,28 +120,6 @@ def _refine_corners(grey: np.ndarray, uv: np.ndarray, rows: int, cols: int) -> n
                      (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.01))
     return pts.reshape(-1, 2).astype(np.float64)
 
-def rectified_view(camera: FisheyeCamera, points_cam: np.ndarray, max_px: int = 1600,
-                   margin: float = 1.15) -> VirtualView:
-    """A perspective view that holds the target points, centred on their mean direction, at
-    the fisheye's own resolution there (so no detail is lost) unless that exceeds ``max_px``."""
-    rays = se3.normalize(points_cam)
-    d = se3.normalize(rays.mean(axis=0))
-    half = float(se3.angle_between(rays, d).max()) * margin
-    half = min(half, math.radians(70.0))
-    theta = float(se3.angle_from_axis(d[None])[0])
-    f = float(camera.K[0, 0])
-    t = max(theta, 1e-6)
-    radial = f * float(_dtheta_d(np.array(t), camera.D))
-    tangential = f * float(_theta_d(np.array(t), camera.D)) / math.sin(t) if theta > 1e-3 else radial
-    focal = max(radial, tangential)
-    size = int(math.ceil(2 * focal * math.tan(half)))
-    if size > max_px:
-        focal *= max_px / size
-        size = max_px
-    size += size % 2
-    return VirtualView(d, focal, size, size)
-
-
 def detect_rectified(detector: BoardDetector, grey: np.ndarray, camera: FisheyeCamera,
                      T_cam_target: np.ndarray, view: BoardView) -> BoardView | None:
     """Detect the target again in a rectified view around where it was seen, and map the
@@ -152,7 +130,7 @@ def detect_rectified(detector: BoardDetector, grey: np.ndarray, camera: FisheyeC
     p_cam = points @ T_cam_target[:3, :3].T + T_cam_target[:3, 3]
     if (se3.angle_from_axis(p_cam) > camera.theta_max_rad).any():
         p_cam = view.points_target @ T_cam_target[:3, :3].T + T_cam_target[:3, 3]
-    rect = rectified_view(camera, p_cam)
+    rect = view_around(camera, p_cam)
     image = Renderer(camera).local_view(grey, rect)
     found = detector.detect(image, view.frame, view.name)
     if found is None:

@@ -31,12 +31,12 @@ _NEWTON_STEPS = 3
 _INVERSE_TABLE_SIZE = 4097
 
 
-def _theta_d(theta: np.ndarray, D: np.ndarray) -> np.ndarray:
+def kb_theta_d(theta: np.ndarray, D: np.ndarray) -> np.ndarray:
     t2 = theta * theta
     return theta * (1.0 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3]))))
 
 
-def _dtheta_d(theta: np.ndarray, D: np.ndarray) -> np.ndarray:
+def kb_dtheta_d(theta: np.ndarray, D: np.ndarray) -> np.ndarray:
     t2 = theta * theta
     return 1.0 + t2 * (3 * D[0] + t2 * (5 * D[1] + t2 * (7 * D[2] + t2 * 9 * D[3])))
 
@@ -48,7 +48,7 @@ def project_kannala_brandt(K: np.ndarray, D: np.ndarray, points_cam: np.ndarray)
     r = np.sqrt(x * x + y * y)
     theta = np.arctan2(r, z)
     # θd / r, and 0 on the axis where x = y = 0 anyway (the floor only avoids 0 / 0).
-    scale = _theta_d(theta, D) / np.maximum(r, 1e-300)
+    scale = kb_theta_d(theta, D) / np.maximum(r, 1e-300)
     u = (K[0, 0] * x + K[0, 1] * y) * scale + K[0, 2]
     v = K[1, 1] * y * scale + K[1, 2]
     return np.stack((u, v), axis=-1), theta
@@ -69,7 +69,7 @@ def _first_non_monotonic_theta(D: np.ndarray, theta_max: float) -> float | None:
             if abs(s.imag) < 1e-12 and 0.0 <= s.real <= theta_max**2:
                 candidates.append(math.sqrt(s.real))
     theta = np.linspace(0.0, theta_max, 2049)
-    bad = theta[_dtheta_d(theta, D) <= 0.0]
+    bad = theta[kb_dtheta_d(theta, D) <= 0.0]
     if bad.size:
         candidates.append(float(bad[0]))
     return min(candidates) if candidates else None
@@ -120,7 +120,7 @@ class FisheyeCamera:
         object.__setattr__(self, "height", int(self.height))
         object.__setattr__(self, "max_fov_deg", float(self.max_fov_deg))
         object.__setattr__(self, "_theta_table", theta_table)
-        object.__setattr__(self, "_theta_d_table", _theta_d(theta_table, D))
+        object.__setattr__(self, "_theta_d_table", kb_theta_d(theta_table, D))
 
     # -- geometry --------------------------------------------------------------------------
 
@@ -153,7 +153,7 @@ class FisheyeCamera:
         theta_d = np.asarray(theta_d, dtype=np.float64)
         theta = np.interp(theta_d, self._theta_d_table, self._theta_table)
         for _ in range(_NEWTON_STEPS):
-            theta = theta - (_theta_d(theta, self.D) - theta_d) / _dtheta_d(theta, self.D)
+            theta = theta - (kb_theta_d(theta, self.D) - theta_d) / kb_dtheta_d(theta, self.D)
         return np.clip(theta, 0.0, self.theta_max_rad)
 
     def unproject(self, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -26,7 +26,7 @@ from scipy.optimize import least_squares
 
 from fvla.calibrate import se3
 from fvla.calibrate.board import BoardView
-from fvla.calibrate.camera import FisheyeCamera, _theta_d, project_kannala_brandt
+from fvla.calibrate.camera import FisheyeCamera, kb_theta_d, project_kannala_brandt
 from fvla.errors import FvlaError
 
 
@@ -134,8 +134,9 @@ class _Problem:
 # -- the start ---------------------------------------------------------------------------------
 
 def pose_from_rays(rays_cam: np.ndarray, points_target: np.ndarray) -> np.ndarray | None:
-    """T_cam_target from unit rays to planar target points, by PnP in a virtual pinhole that
-    looks along the rays' mean direction (valid for rays past 90° from the optical axis)."""
+    """T_cam_target from unit rays to target points, by PnP in a virtual pinhole that looks
+    along the rays' mean direction (valid for rays past 90° from the optical axis). Planar
+    targets use IPPE, others SQPnP."""
     mean = se3.normalize(rays_cam.mean(axis=0))
     R_virt_cam = se3.rotation_between(mean, np.array([0.0, 0.0, 1.0]))
     q = rays_cam @ R_virt_cam.T
@@ -144,8 +145,13 @@ def pose_from_rays(rays_cam: np.ndarray, points_target: np.ndarray) -> np.ndarra
         return None
     xy = (q[keep, :2] / q[keep, 2:]).astype(np.float64)
     obj = points_target[keep].astype(np.float64)
+    spread = np.linalg.svd(obj - obj.mean(axis=0), compute_uv=False)
+    planar = spread[2] < 1e-6 * max(spread[0], 1e-12)
     try:
-        ok, rvec, tvec = cv2.solvePnP(obj, xy, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+        ok, rvec, tvec = cv2.solvePnP(obj, xy, np.eye(3), None,
+                                      flags=cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_SQPNP)
+        if ok:  # polish on the reprojection error
+            rvec, tvec = cv2.solvePnPRefineLM(obj, xy, np.eye(3), None, rvec, tvec)
     except cv2.error:
         return None
     if not ok:
@@ -321,7 +327,7 @@ def coverage_warnings(calib: Calibration) -> list[str]:
     xd = (edge_px[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
     # Invert θd(θ) where it rises, not only inside the field written (that is the field seen).
     theta = np.linspace(0.0, math.pi, 4001)
-    theta_d = _theta_d(theta, cam.D)
+    theta_d = kb_theta_d(theta, cam.D)
     rising = np.flatnonzero(np.diff(theta_d) <= 0)
     top = int(rising[0]) if len(rising) else len(theta) - 1
     theta_edge = float(np.degrees(np.interp(np.hypot(xd, yd).min(), theta_d[: top + 1], theta[: top + 1])))

@@ -8,9 +8,13 @@ Layout of ``--out DIR``::
                                truth/ep000.truth.csv
     DIR/robot/                 ep000.mp4, ep000.frames.csv, ep000.mcap (end-effector poses and
                                gripper commands, 30 Hz), episodes.csv, camera.json, gripper files,
-                               truth/ep000.truth.csv, truth/arms.json (T_cam_base per arm)
+                               truth/ep000.truth.csv, truth/arms.json (T_cam_base and
+                               T_ee_gripper per arm; the MCAP holds the flange's pose)
     DIR/calibration/aprilgrid/     calib.mp4, calib.frames.csv, target.json, camera.json,
     DIR/calibration/checkerboard/  truth/calib.truth.csv (T_cam_target per frame)
+    DIR/calibration/gripper/   calib.mp4 of the first gripper turned before the lens, its nominal
+                               <name>.gripper.json, camera.json, truth/<name>.gripper.json (the
+                               tags as built) and truth/calib.truth.csv (T_cam_gripper per frame)
 """
 
 from __future__ import annotations
@@ -70,6 +74,9 @@ class SynthConfig:
     stamp_jitter_s: float = 0.0002  # capture time stamps jitter like a real camera's
     calibration_frames: int = 60  # per target; 0: no calibration recordings
     calibration_targets: str = "aprilgrid,checkerboard"  # which boards to record, comma-separated
+    gripper_calibration_frames: int = 0  # a gripper turned before the lens (its tags misplaced)
+    tag_misplacement_mm: float = 3.0  # how far the as-built tags sit from the nominal layout
+    tag_misplacement_deg: float = 2.0
     robot_episodes: int = 1  # two-arm robot episodes with their MCAP logs
     tag_size_m: float = 0.03
 
@@ -77,7 +84,7 @@ class SynthConfig:
         return SensorConfig(noise_sigma=self.noise_sigma, gain_step=self.gain_step)
 
     def __post_init__(self) -> None:
-        if min(self.episodes, self.robot_episodes, self.calibration_frames) < 0 or self.seconds < 0 or self.fps <= 0:
+        if min(self.episodes, self.robot_episodes, self.calibration_frames, self.gripper_calibration_frames) < 0 or self.seconds < 0 or self.fps <= 0:
             raise FvlaError("synth: episode and frame counts and seconds must be >= 0, fps > 0")
         if self.region not in REGIONS_M:
             raise FvlaError(f"synth: region must be one of {', '.join(REGIONS_M)}, not {self.region!r}")
@@ -422,6 +429,61 @@ def record_calibration(world: World, target: Target, config: SynthConfig, folder
     return len(rows)
 
 
+def misplaced_tags(gripper: Gripper, rng: np.random.Generator, mm: float, deg: float) -> Gripper:
+    """The gripper as built: each tag glued up to ``mm`` and ``deg`` off its nominal pose."""
+    poses = []
+    for T in gripper.T_gripper_tag:
+        shift = se3.normalize(rng.normal(size=3)) * rng.uniform(0.5, 1.0) * mm / 1000
+        angle = np.radians(rng.uniform(0.5, 1.0) * deg)
+        turn = se3.rotation_from_rotvec(se3.normalize(rng.normal(size=3)) * angle)
+        # a sticker sits on the body, never in it: lift it by what the tilt would sink its edge
+        out = -T[:3, 2]  # the tag's face normal (z points into the tag)
+        shift += out * (max(0.0, -shift @ out) * 2 + gripper.tag_size_m * 0.7 * np.sin(angle) + 2e-4)
+        poses.append(se3.transform(T[:3, :3] @ turn, T[:3, 3] + shift))
+    return replace(gripper, T_gripper_tag=tuple(poses))
+
+
+def record_gripper_calibration(world: World, config: SynthConfig, nominal: Gripper, body: BoxBody | None,
+                               folder: Path, rng: np.random.Generator) -> int:
+    """The gripper turned in front of the lens about 0.3 m away, showing every face with its
+    neighbours; its tags sit where ``misplaced_tags`` put them. Writes the video, the nominal
+    gripper.json a user starts from, and the as-built layout in truth/."""
+    cam = world.camera
+    as_built = misplaced_tags(nominal, rng, config.tag_misplacement_mm, config.tag_misplacement_deg)
+    actor = HandheldGripper(as_built, body, held_by_hand=False)
+    duration = config.gripper_calibration_frames / config.fps
+    times = frame_times_s(duration - 1.0 / config.fps, config.fps, config.stamp_jitter_s, rng)
+    phase = rng.uniform(0, 2 * np.pi, size=4)
+
+    def pose_at(t: float) -> np.ndarray:
+        s = 2 * np.pi * t / max(duration, 1e-6)
+        # where the lens sits as seen from the gripper: behind it (-z, two tags) and swinging
+        # round to either side (±x) and over the top (+y, two tags), so faces show in pairs
+        az = np.radians(75.0) * np.sin(s + phase[0])
+        el = np.radians(15.0 + 20.0 * (1 + np.sin(2 * s + phase[1])))
+        to_lens_g = np.array([np.sin(az) * np.cos(el), np.sin(el), -np.cos(az) * np.cos(el)])
+        d = se3.normalize([0.3 * np.sin(s + phase[3]), 0.2 * np.cos(2 * s), 1.0])
+        R = se3.rotation_between(to_lens_g, -d) @ se3.rotation_from_rotvec(to_lens_g * 0.5 * np.sin(3 * s + phase[2]))
+        return se3.transform(R, d * 0.32)
+
+    def shapes_at(t: float) -> list[Shape]:
+        return actor.shapes(pose_at(t), nominal.jaw.open_width_m)[0]
+
+    def points_at(t: float) -> np.ndarray:
+        return np.array([(pose_at(t) @ T)[:3, 3] for T in as_built.T_gripper_tag])
+
+    sensor = Sensor(replace(config.sensor(), gain_step=0.0), cam.width, cam.height, duration + 1, rng)
+    rows = []
+    record_video(world, config, folder / "calib.mp4", times, EPOCH_NS, shapes_at, points_at, sensor,
+                 lambda k, t, t_ns: rows.append([k, t_ns, *(f"{v:.9f}" for v in se3.pose7_from_matrix(pose_at(t)))]))
+    cam.save(folder / "camera.json")
+    nominal.save(folder / f"{nominal.name}.gripper.json")
+    as_built.save(folder / "truth" / f"{nominal.name}.gripper.json")
+    write_text_atomic(folder / "truth" / "calib.truth.csv",
+                      _csv_text(["frame", "t_ns", "x", "y", "z", "qx", "qy", "qz", "qw"], rows))
+    return len(rows)
+
+
 # -- handheld and robot recordings ---------------------------------------------------------------
 
 def write_rig(folder: Path, camera: FisheyeCamera, grippers: Sequence[Gripper]) -> None:
@@ -477,6 +539,11 @@ def arm_bases(top: Tabletop, rng: np.random.Generator) -> dict[str, np.ndarray]:
     return bases
 
 
+# The robot reports its flange, not the gripper frame: the gripper sits 19 cm out along the
+# flange's axis, turned 30° about it (the arm calibration has to find this offset too).
+T_EE_GRIPPER = se3.transform(se3.rotation_about_z(np.radians(30.0)), np.array([0.0, 0.0, 0.19]))
+
+
 def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],
                  body: BoxBody | None, folder: Path, log: Callable[[str], None]) -> int:
     """Two-arm robot episodes: the grippers (same tags, no hand) on arms, the video, the
@@ -489,7 +556,8 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
     robot_config = replace(config, hands=config.hands or 2, leave_field_prob=0.0)
     write_rig(folder, cam, grippers)
     write_text_atomic(folder / "truth" / "arms.json", json.dumps(
-        {name: {"T_cam_base": [round(float(v), 9) for v in se3.pose7_from_matrix(T)]}
+        {name: {"T_cam_base": [round(float(v), 9) for v in se3.pose7_from_matrix(T)],
+                "T_ee_gripper": [round(float(v), 9) for v in se3.pose7_from_matrix(T_EE_GRIPPER)]}
          for name, T in bases.items()}, indent=1) + "\n")
     index, frames, t0_ns = [], 0, EPOCH_NS + 10**12
     for e in range(config.robot_episodes):
@@ -505,7 +573,8 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
                 t_ns = t0_ns + int(round(t * 1e9))
                 for hand in episode.hands:
                     arm = hand.actor.gripper.name
-                    recording.pose(arm, t_ns, se3.invert(bases[arm]) @ hand.plan.pose(float(t)))
+                    T_base_gripper = se3.invert(bases[arm]) @ hand.plan.pose(float(t))
+                    recording.pose(arm, t_ns, T_base_gripper @ se3.invert(T_EE_GRIPPER))
                     recording.gripper(arm, t_ns, hand.plan.open_fraction(float(t)), hand.gap_m(float(t)))
         index.append([name, episode.instruction, "robot"])
         frames += n
@@ -560,6 +629,11 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
             rng = np.random.default_rng([config.seed, 2, len(calib)])
             calib[kind] = record_calibration(world, target, config, out / "calibration" / kind, rng)
             log(f"synth: calibration/{kind}: {calib[kind]} frames")
+    if config.gripper_calibration_frames > 0:
+        calib["gripper"] = record_gripper_calibration(world, config, grippers[0], body,
+                                                      out / "calibration" / "gripper",
+                                                      np.random.default_rng([config.seed, 5]))
+        log(f"synth: calibration/gripper: {calib['gripper']} frames")
     summary = {"out": str(out), "episodes": config.episodes, "frames": frames,
                "robot_episodes": config.robot_episodes, "robot_frames": robot_frames,
                "calibration_frames": calib, "seconds": round(time.perf_counter() - start, 1)}

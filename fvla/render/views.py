@@ -14,8 +14,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from fvla.calibrate.camera import FisheyeCamera
-from fvla.calibrate.se3 import angle_from_axis, normalize, rotation_about_z, rotation_between
+from fvla.calibrate.camera import FisheyeCamera, kb_dtheta_d, kb_theta_d
+from fvla.calibrate.se3 import angle_between, angle_from_axis, normalize, rotation_about_z, rotation_between
 from fvla.errors import FvlaError
 
 OPTICAL_AXIS = np.array([0.0, 0.0, 1.0])
@@ -159,3 +159,29 @@ def clamp_to_field(direction_cam: np.ndarray, theta_limit_rad: float) -> np.ndar
         return np.array([math.sin(theta_limit_rad), 0.0, math.cos(theta_limit_rad)])
     s = math.sin(theta_limit_rad) / rho
     return np.array([d[0] * s, d[1] * s, math.cos(theta_limit_rad)])
+
+
+def view_around(camera: FisheyeCamera, points_cam: np.ndarray, max_px: int = 1600,
+                margin: float = 1.15, min_px: int = 0) -> VirtualView:
+    """A square perspective view that holds the points (or rays), centred on their mean
+    direction, at the fisheye's own resolution there (so no detail is lost) unless that
+    exceeds ``max_px``: for detecting things without the fisheye's bending."""
+    rays = normalize(points_cam)
+    d = normalize(rays.mean(axis=0))
+    half = float(angle_between(rays, d).max()) * margin
+    half = min(half, math.radians(70.0))
+    theta = float(angle_from_axis(d[None])[0])
+    f = float(camera.K[0, 0])
+    t = max(theta, 1e-6)
+    radial = f * float(kb_dtheta_d(np.array(t), camera.D))
+    tangential = f * float(kb_theta_d(np.array(t), camera.D)) / math.sin(t) if theta > 1e-3 else radial
+    focal = max(radial, tangential)
+    size = int(math.ceil(2 * focal * math.tan(half)))
+    if size > max_px:
+        focal *= max_px / size
+        size = max_px
+    if size < min_px:  # small things are upsampled: detectors need a few pixels per feature
+        focal *= min_px / size
+        size = min_px
+    size += size % 2
+    return VirtualView(d, focal, size, size)

@@ -15,7 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 import pupil_apriltags
 
+from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
+from fvla.render.renderer import Renderer
+from fvla.render.views import view_around
 
 
 class _Detector(pupil_apriltags.Detector):
@@ -59,3 +62,20 @@ class TagDetector:
         found = self._detector.detect(np.ascontiguousarray(gray))
         return [TagDetection(int(d.tag_id), np.asarray(d.corners, np.float64) - 0.5,
                              float(d.decision_margin), int(d.hamming)) for d in found]
+
+
+def detect_in_rectified_view(detector: TagDetector, grey: np.ndarray, camera: FisheyeCamera,
+                             rays_cam: np.ndarray, tag_id: int,
+                             renderer: Renderer | None = None) -> TagDetection | None:
+    """Find tag ``tag_id`` again in a perspective view rendered around ``rays_cam`` (where it
+    was seen), and return its corners in fisheye pixels, mapped back through the view's
+    geometry. The fisheye bends a tag's straight edges, and the detector's straight-line fit
+    then misplaces its corners, more the further out it lies; in the view the edges are straight."""
+    view = view_around(camera, rays_cam, margin=1.6, min_px=96)
+    image = (renderer or Renderer(camera)).local_view(grey, view)
+    for d in detector.detect(image):
+        if d.tag_id == tag_id:
+            uv, valid = camera.project(view.rays_cam(d.corners_px))
+            if valid.all():
+                return TagDetection(d.tag_id, uv, d.decision_margin, d.hamming)
+    return None
