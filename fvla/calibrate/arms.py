@@ -60,11 +60,12 @@ class ArmCalibration:
     T_cam_base: np.ndarray
     T_ee_gripper: np.ndarray
     frames: int
-    residual_mm: float  # RMS gripper position error, tags vs robot through the calibration
-    residual_deg: float
-    tcp_reproj_px: float  # RMS distance in the image between the two TCP projections
+    residual_mm: float  # median gripper position error, tags vs robot through the calibration
+    residual_deg: float  # median
+    tcp_reproj_px: float  # median distance in the image between the two TCP projections
     corner_rms_px: float
     closed_form: tuple[np.ndarray, np.ndarray]  # OpenCV's (T_cam_base, T_ee_gripper), the start
+    std_mm: dict[str, float]  # 1-sigma translation uncertainty of each transform
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -73,7 +74,8 @@ class ArmCalibration:
                 "closed_form": {"T_cam_base": pose(self.closed_form[0]), "T_ee_gripper": pose(self.closed_form[1])},
                 "frames": self.frames, "residual_mm": round(self.residual_mm, 3),
                 "residual_deg": round(self.residual_deg, 3), "tcp_reproj_px": round(self.tcp_reproj_px, 3),
-                "corner_rms_px": round(self.corner_rms_px, 3)}
+                "corner_rms_px": round(self.corner_rms_px, 3),
+                "std_mm": {k: round(v, 3) for k, v in self.std_mm.items()}}
 
 
 def interpolate_pose(track: PoseTrack, t_ns: int, max_gap_s: float) -> np.ndarray | None:
@@ -185,6 +187,14 @@ def calibrate_arm(camera: FisheyeCamera, arm: str, pairs: list[ArmPair],
     values.insert(X_KEY, gtsam.Pose3(X0))
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
     Z, X = result.atPose3(Z_KEY).matrix(), result.atPose3(X_KEY).matrix()
+    # How well the data pins the answer: 1-sigma of each transform's translation (tangent
+    # order is rotation, then translation), scaled by the corners' actual scatter.
+    try:
+        marginals = gtsam.Marginals(graph, result)
+        std_mm = {k: float(np.sqrt(np.max(np.diag(marginals.marginalCovariance(key))[3:]))) * 1000
+                  for k, key in (("T_cam_base", Z_KEY), ("T_ee_gripper", X_KEY))}
+    except RuntimeError:
+        std_mm = {"T_cam_base": math.inf, "T_ee_gripper": math.inf}
     pos, rot, tcp, corner = [], [], [], []
     for p in pairs:
         T = Z @ p.T_base_ee @ X
@@ -195,6 +205,11 @@ def calibrate_arm(camera: FisheyeCamera, arm: str, pairs: list[ArmPair],
         tcp.append(float(np.linalg.norm(a - b)))
         proj, _ = camera.project(p.points_gripper @ T[:3, :3].T + T[:3, 3])
         corner.extend(np.sum((proj - p.corners_px) ** 2, axis=1).tolist())
-    rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
-    return ArmCalibration(arm, Z, X, len(pairs), rms(pos), rms(rot), rms(tcp),
-                          float(np.sqrt(np.mean(corner))), (Z0, X0))
+    med = lambda v: float(np.median(v))  # noqa: E731 (a few bad detections must not hide the fit)
+    corner_rms = float(np.sqrt(np.mean(corner)))
+    scatter = corner_rms / config.corner_sigma_px
+    std_mm = {k: v * scatter for k, v in std_mm.items()}
+    warnings = [f"arm {arm}: {k} is pinned only to ±{v:.1f} mm (1 sigma) by these motions; "
+                "turn the wrist about more axes" for k, v in std_mm.items() if v > 1.0]
+    return ArmCalibration(arm, Z, X, len(pairs), med(pos), med(rot), med(tcp), corner_rms, (Z0, X0),
+                          std_mm, warnings)

@@ -21,7 +21,7 @@ from fvla.files import write_text_atomic
 
 def calibrate_arms(robot_dir: Path, out: Path, camera_path: Path | None = None,
                    gripper_paths: list[Path] | None = None, config: ArmsConfig = ArmsConfig(),
-                   max_frames_per_episode: int = 150, log=lambda m: None) -> dict:
+                   max_frames_per_episode: int = 300, log=lambda m: None) -> dict:
     robot_dir = Path(robot_dir)
     camera = load_camera(camera_path or robot_dir / "camera.json")
     paths = gripper_paths or sorted(robot_dir.glob("*.gripper.json"))
@@ -55,9 +55,13 @@ def calibrate_arms(robot_dir: Path, out: Path, camera_path: Path | None = None,
     if not pairs:
         raise FvlaError(f"{robot_dir}: no episode gave usable frames ({'; '.join(skipped.values())})")
     results = {arm: calibrate_arm(camera, arm, p, config) for arm, p in sorted(pairs.items())}
+    for r in results.values():
+        for warning in r.warnings:
+            log(f"warning: {warning}")
     arms_json = {arm: r.to_dict() for arm, r in results.items()}
     write_text_atomic(out, json.dumps(arms_json, indent=1) + "\n")
-    report = {"arms": arms_json, "episodes": len(episodes), "skipped": skipped}
+    report = {"arms": arms_json, "episodes": len(episodes), "skipped": skipped,
+              "warnings": [w for r in results.values() for w in r.warnings]}
     write_text_atomic(Path(f"{Path(out).with_suffix('')}.report.json"), json.dumps(report, indent=1) + "\n")
     return {"out": str(out), "episodes": len(episodes), "skipped": len(skipped),
             **{f"{arm}_{k}": v for arm, r in arms_json.items()

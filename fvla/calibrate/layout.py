@@ -36,7 +36,8 @@ class LayoutConfig:
     corner_sigma_px: float = 0.3  # a corner's detection noise
     huber_k: float = 2.0  # in sigmas
     prior_sigma_m: float = 0.02  # how loosely the nominal layout holds the corners (the gauge)
-    max_reproj_px: float = 3.0  # frames whose initial pose explains corners worse are dropped
+    max_reproj_mrad: float = 20.0  # frames whose start (nominal layout) errs more are dropped:
+    # a wrong detection; 20 mrad leaves room for tags glued ~6 mm off at 0.3 m
 
 
 @dataclass(frozen=True)
@@ -127,7 +128,7 @@ def calibrate_layout(camera: FisheyeCamera, nominal: Gripper, sightings: list[Ta
             continue
         uv, _ = camera.project(pts @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3])
         measured = np.concatenate([s.corners_px for s in by_frame[f]])
-        if np.sqrt(np.mean(np.sum((uv - measured) ** 2, axis=1))) > config.max_reproj_px:
+        if np.sqrt(np.mean(np.sum((uv - measured) ** 2, axis=1))) > config.max_reproj_mrad * 1e-3 * f_px:
             continue  # a wrong detection or a layout far from nominal: the robust graph copes, a bad start not
         T_gripper_cam = se3.invert(T_cam_gripper)
         key = gtsam.symbol("c", f)
