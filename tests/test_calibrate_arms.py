@@ -37,9 +37,11 @@ def test_a_wrist_that_never_turns_is_refused():
         calibrate_arm(camera, "left", pairs[:3])
 
 
-def test_cli_recovers_both_arms_from_synthetic_robot_episodes(tmp_path, capsys):
-    synth(tmp_path / "s", SynthConfig(episodes=0, robot_episodes=2, calibration_frames=0, scale=0.5,
-                                      seconds=8.0), log=lambda m: None)
+def test_cli_recovers_both_arms_from_a_synthetic_calibration_motion(tmp_path, capsys):
+    """Half-size images (972²); the robot takes each gripper through ten wrist poses in view,
+    its recording reports the flange 19 cm behind the gripper frame."""
+    synth(tmp_path / "s", SynthConfig(episodes=0, robot_episodes=0, calibration_frames=0, scale=0.5,
+                                      arm_calibration_poses=10), log=lambda m: None)
     robot = tmp_path / "s" / "robot"
     out = tmp_path / "arms.json"
     assert main(["arms", str(robot), "--out", str(out)]) == 0
@@ -47,11 +49,11 @@ def test_cli_recovers_both_arms_from_synthetic_robot_episodes(tmp_path, capsys):
     errors = arms_errors(ours, truth)
     closed = arms_errors({a: ours[a]["closed_form"] for a in ours}, truth)
     for arm in ("left", "right"):
-        # half-size images (tags ~12 px on the table); the benchmark's full size does better
-        assert errors[arm]["T_cam_base_mm"] < 5 and errors[arm]["T_cam_base_deg"] < 0.5
-        assert errors[arm]["T_ee_gripper_mm"] < 5 and errors[arm]["T_ee_gripper_deg"] < 0.5
-        assert errors[arm]["T_cam_base_mm"] <= closed[arm]["T_cam_base_mm"] + 0.5  # GTSAM refines
-        assert ours[arm]["tcp_reproj_px"] < 2.0
+        for key in ("T_cam_base", "T_ee_gripper"):  # the issue's 1 mm and 0.2°
+            assert errors[arm][f"{key}_mm"] < 1.0 and errors[arm][f"{key}_deg"] < 0.2
+            assert errors[arm][f"{key}_mm"] < 3 * ours[arm]["std_mm"][key] + 0.3  # honest sigmas
+        assert errors[arm]["T_cam_base_mm"] <= closed[arm]["T_cam_base_mm"] + 0.1  # GTSAM refines
+        assert ours[arm]["tcp_reproj_px"] < 1.0
     assert (tmp_path / "arms.report.json").exists()
     (tmp_path / "empty").mkdir()
     assert main(["arms", str(tmp_path / "empty"), "--out", str(tmp_path / "a.json"),

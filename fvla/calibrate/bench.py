@@ -141,31 +141,33 @@ def bench_gripper(frames: int, scale: float) -> dict:
             "max_residual_px": summary["max_residual_px"]}
 
 
-def bench_arms(seconds: float, scale: float) -> dict:
-    """Two synthetic robot episodes (two arms, the flange 19 cm behind the gripper frame):
-    both transforms per arm against the truth, and OpenCV's closed form alone as the baseline."""
+def bench_arms(poses: int, scale: float) -> dict:
+    """A synthetic arm-calibration recording (both arms take their grippers through ``poses``
+    wrist poses; the flange 19 cm behind the gripper frame): both transforms per arm against
+    the truth, and OpenCV's closed form alone as the baseline."""
     from fvla.calibrate.calibrate_arms import arms_errors, calibrate_arms
     from fvla.collect.synth import SynthConfig, synth
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        synth(tmp, SynthConfig(episodes=0, robot_episodes=2, calibration_frames=0, scale=scale,
-                               seconds=seconds), log=lambda m: None)
+        synth(tmp, SynthConfig(episodes=0, robot_episodes=0, calibration_frames=0, scale=scale,
+                               arm_calibration_poses=poses), log=lambda m: None)
         t0 = time.perf_counter()
         calibrate_arms(tmp / "robot", tmp / "arms.json")
         seconds_used = time.perf_counter() - t0
         truth = json.loads((tmp / "robot" / "truth" / "arms.json").read_text())
         ours = json.loads((tmp / "arms.json").read_text())
-    return {"episodes": 2, "episode_seconds": seconds, "seconds": round(seconds_used, 1),
+    return {"poses": poses, "seconds": round(seconds_used, 1),
             "frames": {a: ours[a]["frames"] for a in ours},
             "errors": arms_errors(ours, truth),
             "opencv_closed_form_errors": arms_errors({a: ours[a]["closed_form"] for a in ours}, truth),
             "residual_mm": {a: ours[a]["residual_mm"] for a in ours},
-            "tcp_reproj_px": {a: ours[a]["tcp_reproj_px"] for a in ours}}
+            "tcp_reproj_px": {a: ours[a]["tcp_reproj_px"] for a in ours},
+            "std_mm": {a: ours[a]["std_mm"] for a in ours}}
 
 
 def main_bench(synthetic_frames: int, scale: float, gripper_frames: int = 300,
-               robot_seconds: float = 8.0) -> dict:
+               arm_poses: int = 10) -> dict:
     result: dict = {"bench": "calibrate"}
     if (FISHEYE1 / "target.json").exists():
         result["fisheye1"] = bench_fisheye1()
@@ -173,8 +175,8 @@ def main_bench(synthetic_frames: int, scale: float, gripper_frames: int = 300,
         result["synthetic_aprilgrid"] = bench_synthetic(synthetic_frames, scale)
     if gripper_frames:
         result["synthetic_gripper"] = bench_gripper(gripper_frames, scale)
-    if robot_seconds:
-        result["synthetic_arms"] = bench_arms(robot_seconds, scale)
+    if arm_poses:
+        result["synthetic_arms"] = bench_arms(arm_poses, scale)
     result["targets"] = {"fisheye1_rms_no_worse_than_opencv": True, "fisheye1_within_px_of_opencv": 0.5,
                          "synthetic_focal_error_pct": 0.1, "synthetic_principal_point_error_px": 0.5,
                          "gripper_error_mm": 0.3, "gripper_error_deg": 0.2,

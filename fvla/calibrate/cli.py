@@ -4,7 +4,7 @@
                           [--config F] [--set name=value ...]
     fvla-calibrate gripper VIDEO --camera camera.json --gripper gripper.json --out gripper.json
     fvla-calibrate arms ROBOT_EPISODES --out arms.json [--camera camera.json] [--gripper G.json ...]
-    fvla-calibrate bench [--synthetic-frames N] [--gripper-frames N] [--robot-seconds S]
+    fvla-calibrate bench [--synthetic-frames N] [--gripper-frames N] [--arm-poses N]
 
 ``camera`` fits the fisheye's intrinsics to a video (a well-spread subset of frames is chosen)
 or a folder of images of a checkerboard or AprilGrid, and writes camera.json and its report
@@ -62,8 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scale", type=float, default=1.0, help="synthetic image size relative to 1944²")
     b.add_argument("--gripper-frames", type=int, default=300,
                    help="frames of the synthetic gripper recording (0: skip it)")
-    b.add_argument("--robot-seconds", type=float, default=8.0,
-                   help="length of each of the two synthetic robot episodes (0: skip them)")
+    b.add_argument("--arm-poses", type=int, default=10,
+                   help="wrist poses of the synthetic arm-calibration recording (0: skip it)")
     return parser
 
 
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> None:
     if args.command == "bench":
         from fvla.calibrate.bench import main_bench
 
-        main_bench(args.synthetic_frames, args.scale, args.gripper_frames, args.robot_seconds)
+        main_bench(args.synthetic_frames, args.scale, args.gripper_frames, args.arm_poses)
         return
     if args.command == "arms":
         config = load_config(ArmsConfig, args.config, list(args.set or []))

@@ -9,7 +9,8 @@ Layout of ``--out DIR``::
     DIR/robot/                 ep000.mp4, ep000.frames.csv, ep000.mcap (end-effector poses and
                                gripper commands, 30 Hz), episodes.csv, camera.json, gripper files,
                                truth/ep000.truth.csv, truth/arms.json (T_cam_base and
-                               T_ee_gripper per arm; the MCAP holds the flange's pose)
+                               T_ee_gripper per arm; the MCAP holds the flange's pose); with
+                               arm_calibration_poses, armcal.mp4/.mcap: the wrists turned in view
     DIR/calibration/aprilgrid/     calib.mp4, calib.frames.csv, target.json, camera.json,
     DIR/calibration/checkerboard/  truth/calib.truth.csv (T_cam_target per frame)
     DIR/calibration/gripper/   calib.mp4 of the first gripper turned before the lens, its nominal
@@ -78,6 +79,7 @@ class SynthConfig:
     tag_misplacement_mm: float = 3.0  # how far the as-built tags sit from the nominal layout
     tag_misplacement_deg: float = 2.0
     robot_episodes: int = 1  # two-arm robot episodes with their MCAP logs
+    arm_calibration_poses: int = 0  # > 0: one more robot episode, "armcal", that turns the wrists
     tag_size_m: float = 0.03
 
     def sensor(self) -> SensorConfig:
@@ -253,6 +255,33 @@ def plan_episode(name: str, rng: np.random.Generator, config: SynthConfig, top: 
                                   tuple(centre - across * 0.35), tuple(centre + across * 0.35),
                                   tuple(se3.normalize(np.cross(across, target)))))
     return Episode(name, " and ".join(verbs), float(duration), hands, static, occluders)
+
+def plan_arm_calibration(rng: np.random.Generator, config: SynthConfig, top: Tabletop,
+                         actors: Sequence[HandheldGripper]) -> Episode:
+    """What a user records for ``fvla-calibrate arms``: each arm holds its gripper at
+    ``arm_calibration_poses`` places near its base, turned so that the tags face the lens from
+    ever different sides (behind, either side, over the top) and rolled about that direction,
+    dwelling briefly at each."""
+    hands = []
+    for actor, side in zip(actors, (-1.0, 1.0)):
+        wps = []
+        for _ in range(config.arm_calibration_poses):
+            p = top.on_table(side * rng.uniform(0.12, 0.32), rng.uniform(-0.15, 0.1), rng.uniform(0.12, 0.28))
+            az, el = np.radians(rng.uniform(-70, 70)), np.radians(rng.uniform(10, 55))
+            to_lens_g = np.array([np.sin(az) * np.cos(el), np.sin(el), -np.cos(az) * np.cos(el)])
+            R = se3.rotation_between(to_lens_g, se3.normalize(-p)) @ se3.rotation_from_rotvec(
+                to_lens_g * np.radians(rng.uniform(-60, 60)))
+            wps.append(Waypoint(np.asarray(p, float), R, 1.0, float(rng.uniform(0.3, 0.5))))
+        plan = HandPlan(wps, list(rng.uniform(0.15, 0.3, len(wps) - 1)), up_cam=np.array([0.0, 0.0, -1.0]))
+        spot = top.on_table(side * 0.45, top.region_centre_y_m, 0.02)  # a fruit nobody picks
+        obj = HeldObject(lambda T: Ellipsoid(T, (0.02, 0.02, 0.019), FRUITS["lime"]),
+                         se3.transform(np.eye(3), spot), 0.02)
+        hand = Hand(actor, plan, obj)
+        hand.T_gripper_object = se3.invert(plan.pose(0.0)) @ obj.T_cam_object
+        hands.append(hand)
+    duration = config.seconds or max(h.plan.end_s for h in hands)
+    return Episode("armcal", "move the wrists for the arm calibration", float(duration), hands, [], [])
+
 
 # -- rendering ----------------------------------------------------------------------------------
 
@@ -560,10 +589,12 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
                 "T_ee_gripper": [round(float(v), 9) for v in se3.pose7_from_matrix(T_EE_GRIPPER)]}
          for name, T in bases.items()}, indent=1) + "\n")
     index, frames, t0_ns = [], 0, EPOCH_NS + 10**12
-    for e in range(config.robot_episodes):
-        rng = np.random.default_rng([config.seed, 4, e])
-        name = f"ep{e:03d}"
-        episode = plan_episode(name, rng, robot_config, top, actors)
+    plans = [(f"ep{e:03d}", np.random.default_rng([config.seed, 4, e])) for e in range(config.robot_episodes)]
+    if config.arm_calibration_poses > 0:
+        plans.append(("armcal", np.random.default_rng([config.seed, 6])))
+    for name, rng in plans:
+        episode = (plan_arm_calibration(rng, robot_config, top, actors) if name == "armcal"
+                   else plan_episode(name, rng, robot_config, top, actors))
         episode.arms = [Arm(bases[h.actor.gripper.name]) for h in episode.hands]
         n = write_episode(world, episode, config, folder, t0_ns, rng)
         offset_s = float(rng.uniform(0.0, 1.0 / config.fps))  # the robot's own 30 Hz clock
@@ -619,7 +650,7 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
     grippers = list(grippers or default_grippers(config.tag_size_m))
     frames = record_handheld(world, config, top, grippers, body, out / "handheld", log)
     robot_frames = 0
-    if config.robot_episodes > 0:
+    if config.robot_episodes > 0 or config.arm_calibration_poses > 0:
         robot_frames = record_robot(world, config, top, grippers, body, out / "robot", log)
     calib = {}
     if config.calibration_frames > 0:
