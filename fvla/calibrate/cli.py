@@ -73,24 +73,19 @@ def run(args: argparse.Namespace) -> None:
 
         main_bench(args.synthetic_frames, args.scale, args.gripper_frames, args.arm_poses)
         return
-    if args.command == "arms":
-        config = load_config(ArmsConfig, args.config, list(args.set or []))
-        summary = calibrate_arms(args.episodes, args.out, args.camera, args.gripper, config,
-                                 log=lambda m: print(f"{PROG} {m}", flush=True))
-        print(f"{PROG}: {json.dumps(summary)}")
-        return
-    if args.command == "gripper":
-        config = load_config(LayoutConfig, args.config, list(args.set or []))
-        summary = calibrate_gripper(args.video, args.camera, args.gripper, args.out, config,
-                                    log=lambda m: print(f"{PROG} {m}", flush=True))
-        print(f"{PROG}: {json.dumps(summary)}")
-        return
+    log = lambda m: print(f"{PROG} {m}", flush=True)  # noqa: E731
     overrides = list(args.set or [])
-    if args.max_fov_deg is not None:
-        overrides.append(f"max_fov_deg={args.max_fov_deg}")
-    config = load_config(CameraCalibrationConfig, args.config, overrides)
-    summary = calibrate_camera(args.input, args.target, args.out, config,
-                               log=lambda m: print(f"{PROG} {m}", flush=True))
+    if args.command == "arms":
+        config = load_config(ArmsConfig, args.config, overrides)
+        summary = calibrate_arms(args.episodes, args.out, args.camera, args.gripper, config, log=log)
+    elif args.command == "gripper":
+        config = load_config(LayoutConfig, args.config, overrides)
+        summary = calibrate_gripper(args.video, args.camera, args.gripper, args.out, config, log=log)
+    else:
+        if args.max_fov_deg is not None:
+            overrides.append(f"max_fov_deg={args.max_fov_deg}")
+        config = load_config(CameraCalibrationConfig, args.config, overrides)
+        summary = calibrate_camera(args.input, args.target, args.out, config, log=log)
     print(f"{PROG}: {json.dumps(summary)}")
 
 

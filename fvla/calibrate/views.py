@@ -3,7 +3,6 @@ automatically) or a folder of images (all of them)."""
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
@@ -12,12 +11,9 @@ import cv2
 import numpy as np
 
 from fvla.calibrate.board import BoardDetector, BoardView
-from fvla.collect.raw import VIDEO_SUFFIXES
+from fvla.collect.raw import IMAGE_SUFFIXES, VIDEO_SUFFIXES, image_files
 from fvla.collect.reader import FrameReader
 from fvla.errors import FvlaError
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
-
 
 @dataclass(frozen=True)
 class ViewSelection:
@@ -36,8 +32,7 @@ class TargetInput:
         self.path = path
         self._reader: FrameReader | None = None
         if path.is_dir():
-            self.images = sorted((p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES),
-                                 key=_natural_key)
+            self.images = image_files(path)
             if not self.images:
                 raise FvlaError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) to calibrate from")
             first = self._load(0)
@@ -94,10 +89,6 @@ class TargetInput:
     def close(self) -> None:
         if self._reader is not None:
             self._reader.close()
-
-
-def _natural_key(path: Path) -> list:
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
 
 
 def find_views(source: TargetInput, detector: BoardDetector, selection: ViewSelection,

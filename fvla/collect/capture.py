@@ -14,6 +14,7 @@ fast as it decodes), so that everything here is testable without a camera.
 from __future__ import annotations
 
 import csv
+import io
 import queue
 import re
 import sys
@@ -26,14 +27,11 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
-from fvla.collect.raw import DOMAINS, VIDEO_SUFFIXES
+from fvla.collect.raw import DOMAINS, IMAGE_SUFFIXES, VIDEO_SUFFIXES, image_files
 from fvla.collect.reader import FrameReader
 from fvla.collect.video import VideoWriter
 from fvla.errors import FvlaError
 from fvla.files import write_text_atomic
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
 
 @dataclass(frozen=True)
 class CaptureConfig:
@@ -122,7 +120,7 @@ class FileSource(Source):
         self.name = str(path)
         self._realtime = config.realtime
         if path.is_dir():
-            images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            images = image_files(path)
             if not images:
                 raise FvlaError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) to stand in for a camera")
             self.fps = config.fps or 30.0
@@ -296,14 +294,11 @@ def append_episode_rows(out: Path, rows: list[tuple[str, str, str]]) -> None:
         with open(path, newline="") as f:
             existing = [[r.get("episode", ""), r.get("instruction", ""), r.get("domain", "")]
                         for r in csv.DictReader(f)]
-    lines = ["episode,instruction,domain"]
-    for row in existing + [list(r) for r in rows]:
-        lines.append(",".join(_csv_field(v) for v in row))
-    write_text_atomic(path, "\n".join(lines) + "\n")
-
-
-def _csv_field(value: str) -> str:
-    return f'"{value.replace(chr(34), chr(34) * 2)}"' if any(c in value for c in ',"\n') else value
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["episode", "instruction", "domain"])
+    writer.writerows(existing + [list(r) for r in rows])
+    write_text_atomic(path, buf.getvalue())
 
 
 def record(source: Source, out: str | Path, config: CaptureConfig = CaptureConfig(),

@@ -12,6 +12,7 @@ it lies inside RAW, are not scanned.
 from __future__ import annotations
 
 import csv
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +21,7 @@ import numpy as np
 from fvla.errors import FvlaError
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".avi", ".webm", ".m4v", ".ts", ".mts")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 DOMAINS = ("human", "robot")
 # Files that belong in a raw folder without being episodes.
 SIDECAR_NAMES = ("episodes.csv", "camera.json", "arms.json", "target.json", "synth.json")
@@ -148,3 +150,11 @@ def read_frames_csv(path: Path) -> np.ndarray:
                             "(rows must list frames 0, 1, 2, ... in order)")
         stamps[k] = t_ns
     return stamps
+
+
+def image_files(folder: Path) -> list[Path]:
+    """The images of a folder in natural order (img2 before img10)."""
+    def key(path: Path) -> list:
+        return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=key)

@@ -38,6 +38,7 @@ from mcap_protobuf.schema import register_schema
 from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
+from fvla.files import CommitOnSuccess
 
 GRIPPER_SCHEMA = {
     "type": "object", "title": "fvla.GripperState",
@@ -54,7 +55,7 @@ def _set_stamp(msg, t_ns: int) -> None:
     msg.timestamp.seconds, msg.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
 
 
-class RobotRecordingWriter:
+class RobotRecordingWriter(CommitOnSuccess):
     """``with RobotRecordingWriter(path, ["left", "right"], camera) as rec: rec.pose(...)``.
 
     ``chunk_bytes`` bounds what a crash can lose: at the control rate of two arms a 16 kB
@@ -139,15 +140,6 @@ class RobotRecordingWriter:
         """Give up: the partial file is removed (a crash, unlike an abort, leaves it)."""
         self._file.close()
         self._part.unlink(missing_ok=True)
-
-    def __enter__(self) -> RobotRecordingWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,10 @@ import av
 import numpy as np
 
 from fvla.errors import FvlaError
-from fvla.files import write_text_atomic
+from fvla.files import CommitOnSuccess, write_text_atomic
 
 
-class VideoWriter:
+class VideoWriter(CommitOnSuccess):
     """``with VideoWriter(path, w, h, fps) as out: out.write(rgb, t_ns)``.
 
     The video goes to a temporary file and is renamed into place only when the writer closes
@@ -68,13 +68,4 @@ class VideoWriter:
             self._container.close()
         finally:
             self._tmp.unlink(missing_ok=True)
-
-    def __enter__(self) -> VideoWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
