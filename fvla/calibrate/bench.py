@@ -74,7 +74,7 @@ def bench_fisheye1(folder: Path = FISHEYE1) -> dict:
 
 
 def bench_synthetic(frames: int, scale: float) -> dict:
-    from fvla.calibrate.calibrate_camera import CameraCalibrationConfig, calibrate_camera
+    from fvla.calibrate.calibrate_camera import fit_camera
     from fvla.collect.synth import SynthConfig, synth
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -85,20 +85,14 @@ def bench_synthetic(frames: int, scale: float) -> dict:
         folder = tmp / "calibration" / "aprilgrid"
         truth = load_camera(folder / "camera.json")
         t0 = time.perf_counter()
-        summary = calibrate_camera(folder / "calib.mp4", folder / "target.json", tmp / "ours.json",
-                                   CameraCalibrationConfig())
+        calib, _ = fit_camera(folder / "calib.mp4", folder / "target.json")
         seconds = time.perf_counter() - t0
-        ours = load_camera(tmp / "ours.json")
-        # OpenCV on the corners of the first pass (what it would be given), in the same frames
-        source = TargetInput(folder / "calib.mp4")
-        views = [v for v in find_views(source, BoardDetector(load_target(folder / "target.json")),
-                                       ViewSelection())]
-        source.close()
-        cv = opencv_calibrate(views, (truth.width, truth.height))
+    ours = calib.camera
+    cv = opencv_calibrate(calib.views, (truth.width, truth.height))  # the very corners we fitted
     Kt, Ko = truth.K, ours.K
     result = {"camera": f"{truth.width}x{truth.height} {truth.max_fov_deg:g}deg", "frames": frames,
               "true": {"fx": Kt[0, 0], "fy": Kt[1, 1], "cx": Kt[0, 2], "cy": Kt[1, 2]},
-              "ours": {"rms_px": summary["rms_px"], "views": summary["images_used"],
+              "ours": {"rms_px": round(calib.rms_px, 4), "views": len(calib.views),
                        "fx": round(Ko[0, 0], 3), "fy": round(Ko[1, 1], 3), "cx": round(Ko[0, 2], 3),
                        "cy": round(Ko[1, 2], 3), "max_fov_deg": ours.max_fov_deg, "seconds": round(seconds, 1)},
               "ours_focal_error_pct": round(100 * max(abs(Ko[0, 0] / Kt[0, 0] - 1), abs(Ko[1, 1] / Kt[1, 1] - 1)), 4),

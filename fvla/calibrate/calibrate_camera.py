@@ -7,7 +7,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from fvla.calibrate.board import BoardDetector, detect_rectified
-from fvla.calibrate.intrinsics import IntrinsicsConfig, calibrate_intrinsics
+from fvla.calibrate.intrinsics import Calibration, IntrinsicsConfig, calibrate_intrinsics
 from fvla.calibrate.report import write_report
 from fvla.calibrate.target import load_target
 from fvla.calibrate.views import TargetInput, ViewSelection, find_views
@@ -20,10 +20,10 @@ class CameraCalibrationConfig(IntrinsicsConfig, ViewSelection):
     search_max_px: int = 1200  # videos: search frames shrunk to this size (0: full size)
 
 
-def calibrate_camera(input_path: Path, target_path: Path, out: Path,
-                     config: CameraCalibrationConfig = CameraCalibrationConfig(),
-                     log=lambda m: None) -> dict:
-    """The ``camera`` command as a function: writes camera.json and its report.
+def fit_camera(input_path: Path, target_path: Path,
+               config: CameraCalibrationConfig = CameraCalibrationConfig(),
+               log=lambda m: None) -> tuple[Calibration, int]:
+    """The calibration and the number of images (or frames) in the input.
 
     Views are found in the input (in a video: quickly, at reduced size, in evenly spaced
     frames), fitted, then detected again at full resolution in rectified views made with that
@@ -57,6 +57,14 @@ def calibrate_camera(input_path: Path, target_path: Path, out: Path,
                 f"in rectified views ({kept} view(s) kept their first corners)")
     finally:
         source.close()
+    return calib, source.count
+
+
+def calibrate_camera(input_path: Path, target_path: Path, out: Path,
+                     config: CameraCalibrationConfig = CameraCalibrationConfig(),
+                     log=lambda m: None) -> dict:
+    """The ``camera`` command as a function: writes camera.json and its report."""
+    calib, n_input = fit_camera(input_path, target_path, config, log)
     calib.camera.save(out)
     json_path, png_path = write_report(calib, out)
     for name, why in calib.rejected_views.items():
@@ -65,7 +73,7 @@ def calibrate_camera(input_path: Path, target_path: Path, out: Path,
         log(f"warning: {warning}")
     K = calib.camera.K
     return {"out": str(out), "rms_px": round(calib.rms_px, 4), "images_used": len(calib.views),
-            "input_images": source.count, "rejected_views": len(calib.rejected_views),
+            "input_images": n_input, "rejected_views": len(calib.rejected_views),
             "rejected_corners": calib.rejected_corners, "fx": round(K[0, 0], 3), "fy": round(K[1, 1], 3),
             "cx": round(K[0, 2], 3), "cy": round(K[1, 2], 3),
             "max_fov_deg": calib.camera.max_fov_deg, "report": str(png_path), "warnings": len(calib.warnings)}
