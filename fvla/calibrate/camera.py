@@ -54,6 +54,32 @@ def project_kannala_brandt(K: np.ndarray, D: np.ndarray, points_cam: np.ndarray)
     return np.stack((u, v), axis=-1), theta
 
 
+def project_jacobian(K: np.ndarray, D: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) and their derivative with respect to the point, (N, 2, 3), analytically
+    (for pose refinement on many small problems, where numeric differences cost too much)."""
+    p = np.asarray(points_cam, dtype=np.float64)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    r = np.maximum(np.sqrt(x * x + y * y), 1e-12)
+    rho2 = r * r + z * z
+    theta = np.arctan2(r, z)
+    td = kb_theta_d(theta, D)
+    s = td / r
+    # ds/dr and ds/dz through θ = atan2(r, z): dθ/dr = z / ρ², dθ/dz = -r / ρ²
+    dtd = kb_dtheta_d(theta, D)
+    ds_dr = (dtd * z / rho2 - s) / r
+    ds_dz = -dtd / rho2
+    ds = np.stack((ds_dr * x / r, ds_dr * y / r, ds_dz), axis=-1)  # (N, 3)
+    mx, my = x * s, y * s
+    dm = np.empty((len(p), 2, 3))
+    dm[:, 0] = x[:, None] * ds
+    dm[:, 1] = y[:, None] * ds
+    dm[:, 0, 0] += s
+    dm[:, 1, 1] += s
+    A = np.asarray(K, dtype=np.float64)[:2, :2]
+    uv = np.stack((mx, my), axis=-1) @ A.T + np.asarray(K, dtype=np.float64)[:2, 2]
+    return uv, np.einsum("ij,njk->nik", A, dm)
+
+
 def _first_non_monotonic_theta(D: np.ndarray, theta_max: float) -> float | None:
     """Smallest θ in [0, theta_max] where dθd/dθ <= 0, or None if θd(θ) rises throughout.
 

@@ -14,7 +14,6 @@ fast as it decodes), so that everything here is testable without a camera.
 from __future__ import annotations
 
 import csv
-import io
 import queue
 import re
 import sys
@@ -31,7 +30,7 @@ from fvla.collect.raw import DOMAINS, IMAGE_SUFFIXES, VIDEO_SUFFIXES, image_file
 from fvla.collect.reader import FrameReader
 from fvla.collect.video import VideoWriter
 from fvla.errors import FvlaError
-from fvla.files import write_text_atomic
+from fvla.files import write_csv_atomic
 
 @dataclass(frozen=True)
 class CaptureConfig:
@@ -294,11 +293,7 @@ def append_episode_rows(out: Path, rows: list[tuple[str, str, str]]) -> None:
         with open(path, newline="") as f:
             existing = [[r.get("episode", ""), r.get("instruction", ""), r.get("domain", "")]
                         for r in csv.DictReader(f)]
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["episode", "instruction", "domain"])
-    writer.writerows(existing + [list(r) for r in rows])
-    write_text_atomic(path, buf.getvalue())
+    write_csv_atomic(path, ["episode", "instruction", "domain"], existing + [list(r) for r in rows])
 
 
 def record(source: Source, out: str | Path, config: CaptureConfig = CaptureConfig(),

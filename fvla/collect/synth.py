@@ -20,8 +20,6 @@ Layout of ``--out DIR``::
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import time
 from dataclasses import dataclass, field, replace
@@ -44,7 +42,7 @@ from fvla.collect.textures import aprilgrid_image, checkerboard_image, clutter_i
 from fvla.collect.video import VideoWriter
 from fvla.collect.world import World
 from fvla.errors import FvlaError
-from fvla.files import write_text_atomic
+from fvla.files import write_csv_atomic, write_text_atomic
 from fvla.trackfile import TRACK_COLUMNS
 
 TRUTH_COLUMNS = [*TRACK_COLUMNS, "visible_tags", "visible_ids"]
@@ -375,14 +373,6 @@ def render_episode(world: World, episode: Episode, config: SynthConfig, video_pa
     return rows
 
 
-def _csv_text(header: Sequence[str], rows: Sequence[Sequence]) -> str:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(header)
-    writer.writerows(rows)
-    return buf.getvalue()
-
-
 # -- calibration recordings ---------------------------------------------------------------------
 
 def board_quad(target: Target, px_per_m: float) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -453,8 +443,8 @@ def record_calibration(world: World, target: Target, config: SynthConfig, folder
                  sensor, truth)
     write_text_atomic(folder / "target.json", json.dumps(target.to_dict()) + "\n")
     cam.save(folder / "camera.json")
-    write_text_atomic(folder / "truth" / "calib.truth.csv",
-                      _csv_text(["frame", "t_ns", "x", "y", "z", "qx", "qy", "qz", "qw"], rows))
+    write_csv_atomic(folder / "truth" / "calib.truth.csv",
+                     ["frame", "t_ns", "x", "y", "z", "qx", "qy", "qz", "qw"], rows)
     return len(rows)
 
 
@@ -508,8 +498,8 @@ def record_gripper_calibration(world: World, config: SynthConfig, nominal: Gripp
     cam.save(folder / "camera.json")
     nominal.save(folder / f"{nominal.name}.gripper.json")
     as_built.save(folder / "truth" / f"{nominal.name}.gripper.json")
-    write_text_atomic(folder / "truth" / "calib.truth.csv",
-                      _csv_text(["frame", "t_ns", "x", "y", "z", "qx", "qy", "qz", "qw"], rows))
+    write_csv_atomic(folder / "truth" / "calib.truth.csv",
+                     ["frame", "t_ns", "x", "y", "z", "qx", "qy", "qz", "qw"], rows)
     return len(rows)
 
 
@@ -526,12 +516,12 @@ def write_episode(world: World, episode: Episode, config: SynthConfig, folder: P
                   rng: np.random.Generator) -> int:
     """An episode's video, frames.csv and truth; returns its frame count."""
     rows = render_episode(world, episode, config, folder / f"{episode.name}.mp4", t0_ns, rng)
-    write_text_atomic(folder / "truth" / f"{episode.name}.truth.csv", _csv_text(TRUTH_COLUMNS, rows))
+    write_csv_atomic(folder / "truth" / f"{episode.name}.truth.csv", TRUTH_COLUMNS, rows)
     return len({r[0] for r in rows})
 
 
 def write_index(folder: Path, rows: Sequence[Sequence[str]]) -> None:
-    write_text_atomic(folder / "episodes.csv", _csv_text(["episode", "instruction", "domain"], rows))
+    write_csv_atomic(folder / "episodes.csv", ["episode", "instruction", "domain"], rows)
 
 
 def record_handheld(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],

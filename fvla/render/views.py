@@ -161,21 +161,30 @@ def clamp_to_field(direction_cam: np.ndarray, theta_limit_rad: float) -> np.ndar
     return np.array([d[0] * s, d[1] * s, math.cos(theta_limit_rad)])
 
 
+def fisheye_resolution(camera: FisheyeCamera, theta_rad: float) -> tuple[float, float]:
+    """The fisheye's pixels per radian at ``theta_rad`` off-axis: (radial, tangential).
+    Past 90° the tangential one exceeds the radial: the image circle keeps growing while the
+    circles of directions it maps shrink."""
+    f = float(camera.K[0, 0])
+    t = max(theta_rad, 1e-6)
+    radial = f * float(kb_dtheta_d(np.array(t), camera.D))
+    tangential = f * float(kb_theta_d(np.array(t), camera.D)) / math.sin(t) if theta_rad > 1e-3 else radial
+    return radial, tangential
+
+
 def view_around(camera: FisheyeCamera, points_cam: np.ndarray, max_px: int = 1600,
-                margin: float = 1.15, min_px: int = 0) -> VirtualView:
+                margin: float = 1.15, min_px: int = 0, zoom: float = 1.0,
+                pad_rad: float = 0.0) -> VirtualView:
     """A square perspective view that holds the points (or rays), centred on their mean
-    direction, at the fisheye's own resolution there (so no detail is lost) unless that
-    exceeds ``max_px``: for detecting things without the fisheye's bending."""
+    direction, at ``zoom`` times the fisheye's own resolution there (1: no detail is lost)
+    unless that exceeds ``max_px``: for detecting things without the fisheye's bending. Its
+    half-angle is the points' spread times ``margin`` plus ``pad_rad``."""
     rays = normalize(points_cam)
     d = normalize(rays.mean(axis=0))
-    half = float(angle_between(rays, d).max()) * margin
+    half = float(angle_between(rays, d).max()) * margin + pad_rad
     half = min(half, math.radians(70.0))
     theta = float(angle_from_axis(d[None])[0])
-    f = float(camera.K[0, 0])
-    t = max(theta, 1e-6)
-    radial = f * float(kb_dtheta_d(np.array(t), camera.D))
-    tangential = f * float(kb_theta_d(np.array(t), camera.D)) / math.sin(t) if theta > 1e-3 else radial
-    focal = max(radial, tangential)
+    focal = zoom * max(fisheye_resolution(camera, theta))
     size = int(math.ceil(2 * focal * math.tan(half)))
     if size > max_px:
         focal *= max_px / size

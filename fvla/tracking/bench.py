@@ -1,0 +1,171 @@
+"""``fvla-track bench``: per-frame gripper poses against the naive baseline, on synthetic
+handheld episodes with ground truth (the synthetic world's, written beside the videos).
+
+- Ours: ``fvla-track detect`` end to end (decoding, ingest excluded) on each episode.
+- The naive baseline, on the same frames: pupil-apriltags on the full frame at quad_decimate 1
+  (all cores), the corners undistorted with ``cv2.fisheye.undistortPoints``, ``cv2.solvePnP``
+  on all of a gripper's tags.
+- The decoder alone (the collect frame reader, grey), which bounds any tracker's throughput.
+
+Accuracy: position (mm) and rotation (deg) error of every pose against the truth, median and
+95th percentile; coverage: the share of frames with a tag facing the camera that get a pose.
+Prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import FisheyeCamera, load_camera
+from fvla.calibrate.gripper import Gripper, load_gripper
+from fvla.collect.ingest import ingest, read_index
+from fvla.collect.reader import FrameReader
+from fvla.collect.synth import SynthConfig, synth
+from fvla.trackfile import read_track
+from fvla.tracking.apriltag import TagDetector
+from fvla.tracking.config import DetectConfig
+from fvla.tracking.detect import detect
+
+SEED = 7  # not the default session's: the bench runs on episodes nothing was tuned on
+
+
+def bench_session(cache: Path, episodes: int, seconds: float, scale: float) -> Path:
+    """The synthetic session (made once, kept in ``cache``); returns its handheld folder."""
+    config = SynthConfig(episodes=episodes, seconds=seconds, scale=scale, seed=SEED, calibration_frames=0,
+                         robot_episodes=0)
+    try:
+        if json.loads((cache / "synth.json").read_text())["config"] == json.loads(json.dumps(config.__dict__)):
+            return cache / "handheld"
+    except (OSError, ValueError, KeyError):
+        pass
+    shutil.rmtree(cache, ignore_errors=True)
+    synth(cache, config, log=lambda m: print(f"fvla-track bench: {m}", flush=True))
+    return cache / "handheld"
+
+
+def _pose(row: dict[str, str]) -> np.ndarray:
+    return se3.matrix_from_pose7([float(row[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
+
+
+def _truth(folder: Path, episode: str) -> dict[tuple[str, int, str], tuple[np.ndarray, int]]:
+    """(episode, frame, gripper) -> (true T_cam_gripper, tags facing the camera)."""
+    return {(episode, int(r["frame"]), r["gripper"]): (_pose(r), int(r["visible_tags"]))
+            for r in read_track(folder / "truth" / f"{episode}.truth.csv")}
+
+
+def pose_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(mm, deg) between an estimated and a true T_cam_gripper."""
+    d = T_true[:3, :3].T @ T_est[:3, :3]
+    return (float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])) * 1000,
+            float(np.degrees(np.linalg.norm(se3.rotvec_from_rotation(d)))))
+
+
+def accuracy(estimates: dict, truth: dict) -> dict:
+    """Errors of the poses on the truth's frames, and the share of those frames with a
+    visible tag that got one."""
+    visible = [k for k in truth if truth[k][1] > 0]
+    errors = np.array([pose_errors(estimates[k], truth[k][0]) for k in truth if k in estimates])
+    if not len(errors):
+        return {"posed_fraction": 0.0}
+    return {"posed_fraction": round(sum(k in estimates for k in visible) / max(len(visible), 1), 4),
+            "median_mm": round(float(np.median(errors[:, 0])), 3),
+            "p95_mm": round(float(np.percentile(errors[:, 0], 95)), 3),
+            "median_deg": round(float(np.median(errors[:, 1])), 3),
+            "p95_deg": round(float(np.percentile(errors[:, 1], 95)), 3),
+            "max_mm": round(float(errors[:, 0].max()), 1), "poses": len(errors)}
+
+
+def naive_poses(video: Path, camera: FisheyeCamera, grippers: list[Gripper], every: int) -> tuple[dict, set[int], float]:
+    """The baseline's poses, the frames it ran on, and its frames per second (decoding
+    included)."""
+    detector = TagDetector(grippers[0].tag_family, quad_decimate=1.0, threads=os.cpu_count() or 1)
+    owner = {i: g for g in grippers for i in g.tag_ids}
+    corners = {g.name: g.tag_corners_gripper() for g in grippers}
+    K, D = np.asarray(camera.K, dtype=np.float64), np.asarray(camera.D, dtype=np.float64)
+    out, frames = {}, set()
+    started = time.perf_counter()
+    with FrameReader(video, "grey") as reader:
+        for frame in reader:
+            if frame.index % every:
+                continue
+            frames.add(frame.index)
+            found: dict[str, list] = {}
+            for d in detector.detect(frame.image):
+                if d.tag_id in owner and d.hamming <= 1:
+                    found.setdefault(owner[d.tag_id].name, []).append(d)
+            for name, dets in found.items():
+                obj = np.concatenate([corners[name][d.tag_id] for d in dets])
+                uv = np.concatenate([d.corners_px for d in dets]).reshape(-1, 1, 2)
+                xy = cv2.fisheye.undistortPoints(uv, K, D).reshape(-1, 2)
+                ok, rvec, tvec = cv2.solvePnP(obj, xy, np.eye(3), None)
+                if ok:
+                    out[(frame.index, name)] = se3.transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    return out, frames, len(frames) / (time.perf_counter() - started)
+
+
+def decode_fps(video: Path) -> float:
+    started = time.perf_counter()
+    with FrameReader(video, "grey") as reader:
+        n = sum(1 for _ in reader)
+    return n / (time.perf_counter() - started)
+
+
+def main_bench(episodes: int, seconds: float, scale: float, baseline_every: int, cache: Path) -> dict:
+    folder = bench_session(cache, episodes, seconds, scale)
+    camera = load_camera(folder / "camera.json")
+    grippers = [load_gripper(p) for p in sorted(folder.glob("*.gripper.json"))]
+    work = cache / "work"
+    shutil.rmtree(work, ignore_errors=True)
+    ingest(folder, work, camera)
+    started = time.perf_counter()
+    summary = detect(work, camera, grippers, DetectConfig())
+    ours_s = time.perf_counter() - started
+    ours, base, truth, base_frames = {}, {}, {}, set()
+    base_s = decode_s = 0.0
+    n_frames = 0
+    for record in read_index(work):
+        ep = record.episode
+        truth.update(_truth(folder, ep))
+        for row in read_track(work / ep / "track.csv"):
+            if row["status"] == "measured":
+                ours[(ep, int(row["frame"]), row["gripper"])] = _pose(row)
+        poses, frames, fps = naive_poses(folder / record.source, camera, grippers, baseline_every)
+        base.update({(ep, *k): v for k, v in poses.items()})
+        base_frames |= {(ep, f) for f in frames}
+        base_s += len(frames) / fps
+        decode_s += record.frames / decode_fps(folder / record.source)
+        n_frames += record.frames
+    on_base = {k: v for k, v in truth.items() if k[:2] in base_frames}
+    ours_acc = accuracy(ours, truth)
+    ours_on_base = accuracy(ours, on_base)
+    base_acc = accuracy(base, on_base)
+    ours_fps = n_frames / ours_s
+    base_fps = len(base_frames) / base_s
+    result = {
+        "bench": "track-detect", "video": f"{camera.width}x{camera.height}", "episodes": episodes,
+        "frames": n_frames, "cpu_cores": os.cpu_count(),
+        "ours": {**ours_acc, "fps": round(ours_fps, 1)},
+        "baseline": {**base_acc, "fps": round(base_fps, 2), "frames": len(base_frames)},
+        "ours_on_baseline_frames": ours_on_base,
+        "decode_only_fps": round(n_frames / decode_s, 1),
+        "p95_mm_ratio": round(base_acc.get("p95_mm", np.nan) / max(ours_on_base.get("p95_mm", np.nan), 1e-9), 2),
+        "fps_ratio": round(ours_fps / base_fps, 1),
+        "targets": {"posed_fraction": 0.995, "p95_mm_ratio": 3.0, "fps": 60.0, "fps_ratio": 3.0},
+        "reasons": {ep: {g: s["reasons"] for g, s in _summaries(work, ep).items()} for ep in
+                    (r.episode for r in read_index(work))},
+        "failed": summary["failures"],
+    }
+    print(json.dumps(result), flush=True)
+    return result
+
+
+def _summaries(work: Path, episode: str) -> dict:
+    return json.loads((work / episode / "detect.json").read_text())["summary"]["grippers"]

@@ -1,0 +1,55 @@
+"""The detect stage's settings (``fvla-track detect --config F --set name=value``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    # -- the detector ---------------------------------------------------------------------------
+    min_decision_margin: float = 20.0  # pupil-apriltags' decision margin; below: rejected
+    max_hamming: int = 1  # bit errors corrected; 36h11 allows 2, which admits more false ids
+    decode_sharpening: float = 0.25
+    detector_threads: int = 1  # per view; views are small, and the decoder holds the other core
+
+    # -- the tracking view: one magnified view around each gripper's predicted pose -------------
+    target_tag_px: float = 30.0  # magnify until the smallest facing tag spans about this
+    max_zoom: float = 3.0  # never more than this times the fisheye's own resolution
+    track_margin: float = 1.25  # the view's half-angle: the body's spread times this ...
+    track_pad_deg: float = 1.5  # ... plus this, for the prediction's error
+    track_max_px: int = 480  # larger views are rendered at a lower zoom
+    track_min_px: int = 96
+    max_prediction_s: float = 0.25  # extrapolate a pose at most this far past its last measurement
+    reacquire_s: float = 1.0  # a lost gripper is looked for around its last pose this long
+
+    # -- the search: crops tiling the fisheye's image circle ------------------------------------
+    search_tile_px: int = 512
+    search_overlap_px: int = 80  # any tag smaller than this lies whole inside some tile
+    search_tiles_per_frame: int = 4  # while a gripper is lost, this many tiles per frame
+    # (the first frame of an episode is searched whole)
+
+    # -- the pose --------------------------------------------------------------------------------
+    inlier_px: float = 3.0  # a tag fits a candidate pose if its corners' RMS error is below this
+    max_tag_reproj_px: float = 2.5  # after the fit, a tag worse than this (and than
+    reject_ratio: float = 4.0  # this times the others' median) is inconsistent with the body
+    ambiguity_ratio: float = 3.0  # a flip whose error is within this factor is ambiguous:
+    # the previous pose decides
+    huber_px: float = 1.0  # robust loss on corner residuals in the refinement
+    refine_iterations: int = 8
+
+    def __post_init__(self) -> None:
+        if self.min_decision_margin < 0 or self.max_hamming not in (0, 1, 2):
+            raise ValueError("min_decision_margin must be >= 0 and max_hamming 0, 1 or 2")
+        if not (self.target_tag_px > 0 and self.max_zoom >= 1.0 and self.track_margin >= 1.0):
+            raise ValueError("target_tag_px must be positive, max_zoom and track_margin >= 1")
+        if not 0 < self.track_min_px <= self.track_max_px:
+            raise ValueError("need 0 < track_min_px <= track_max_px")
+        if not 0 <= self.search_overlap_px < self.search_tile_px:
+            raise ValueError("need 0 <= search_overlap_px < search_tile_px")
+        if self.search_tiles_per_frame < 1:
+            raise ValueError("search_tiles_per_frame must be >= 1")
+        if min(self.inlier_px, self.max_tag_reproj_px, self.huber_px, self.reject_ratio) <= 0:
+            raise ValueError("the pose thresholds must be positive")
+        if self.detector_threads < 1 or self.refine_iterations < 1:
+            raise ValueError("detector_threads and refine_iterations must be >= 1")

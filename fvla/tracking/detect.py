@@ -1,0 +1,207 @@
+"""``fvla-track detect``: every ingested episode's tag detections, coverage and per-frame poses.
+
+Per episode it writes into ``WORK/<episode>/`` the files of :mod:`fvla.tracking.detections`
+(``tags.csv``, ``coverage.csv``), ``track.csv`` (status ``measured`` or ``lost``, ``open``
+empty until the state stage runs) and last ``detect.json``, its summary and the fingerprint of
+its inputs: an episode whose fingerprint is unchanged is not redone.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import hashlib
+import json
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.gripper import Gripper
+from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode, read_index
+from fvla.collect.raw import read_frames_csv
+from fvla.errors import FvlaError
+from fvla.files import write_csv_atomic, write_text_atomic
+from fvla.trackfile import TRACK_COLUMNS
+from fvla.tracking.config import DetectConfig
+from fvla.tracking.detections import COVERAGE_COLUMNS, TAG_COLUMNS
+from fvla.tracking.tracker import REASONS, GripperFrame, GripperTracker, check_disjoint
+
+VERSION = 1
+FILES = ("tags.csv", "coverage.csv", "track.csv", "detect.json")
+
+
+def fingerprint(record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gripper],
+                config: DetectConfig) -> str:
+    """What an episode's detections depend on: the video, the calibrations, the settings."""
+    data = {"version": VERSION, "video": record.sha256, "frames": record.frames,
+            "camera": camera.to_dict(), "grippers": [g.to_dict() for g in grippers], "config": asdict(config)}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
+def track_frames(frames: Iterable[tuple[int, int, np.ndarray]], stamps_ns: np.ndarray,
+                 camera: FisheyeCamera, grippers: list[Gripper], config: DetectConfig,
+                 progress: Callable[[int], None] = lambda k: None) -> tuple[list[list[GripperFrame]], GripperTracker, str]:
+    """Run the tracker over ``(index, t_ns, grey)`` frames; frames the reader could not deliver
+    (it failed part-way) come back as ``decode_failed``. Returns per frame the grippers'
+    results, the tracker (for its counts) and the decoding error, if any."""
+    tracker = GripperTracker(camera, grippers, config)
+    results: list[list[GripperFrame]] = []
+    error = ""
+    iterator: Iterator = iter(frames)
+    while len(results) < len(stamps_ns):
+        try:
+            item = next(iterator)
+        except StopIteration:
+            break
+        except FvlaError as exc:
+            error = str(exc)
+            break
+        index, t_ns, grey = item
+        while len(results) < index:  # frames the decoder skipped
+            results.append([GripperFrame(g.name, "decode_failed", None, (), ()) for g in grippers])
+        results.append(tracker.process(t_ns, grey))
+        progress(index)
+    while len(results) < len(stamps_ns):
+        results.append([GripperFrame(g.name, "decode_failed", None, (), ()) for g in grippers])
+    return results, tracker, error
+
+
+def write_outputs(folder: Path, stamps_ns: np.ndarray, results: list[list[GripperFrame]]) -> None:
+    """tags.csv, coverage.csv and track.csv of one episode (each atomically)."""
+    tags, coverage, track = [], [], []
+    for frame, (t_ns, per_gripper) in enumerate(zip(stamps_ns.tolist(), results)):
+        for g in per_gripper:
+            for s in g.tags:
+                tags.append([frame, t_ns, g.gripper, s.tag_id, s.view, f"{s.decision_margin:.1f}", s.hamming,
+                             s.rejected, *(f"{v:.4f}" for v in s.corners_px.ravel())])
+            used = len(g.fit.tag_ids) if g.fit else 0
+            coverage.append([frame, t_ns, g.gripper, g.reason, len({s.tag_id for s in g.tags}), used,
+                             ";".join(g.views)])
+            if g.fit is not None:
+                pose = [f"{v:.6f}" for v in se3.pose7_from_matrix(g.fit.T_cam_gripper)]
+                track.append([frame, t_ns, g.gripper, *pose, "measured", "", used, f"{g.fit.reproj_px:.3f}"])
+            else:
+                track.append([frame, t_ns, g.gripper, *[""] * 7, "lost", "", 0, ""])
+    write_csv_atomic(folder / "tags.csv", TAG_COLUMNS, tags)
+    write_csv_atomic(folder / "coverage.csv", COVERAGE_COLUMNS, coverage)
+    write_csv_atomic(folder / "track.csv", TRACK_COLUMNS, track)
+
+
+def summarise(results: list[list[GripperFrame]], grippers: list[Gripper]) -> dict:
+    out = {}
+    for k, g in enumerate(grippers):
+        frames = [r[k] for r in results]
+        reasons = Counter(f.reason for f in frames)
+        fits = [f.fit for f in frames if f.fit is not None]
+        rejected = Counter(s.rejected for f in frames for s in f.tags if s.rejected)
+        out[g.name] = {
+            "measured": reasons["measured"], "frames": len(frames),
+            "reasons": {r: reasons[r] for r in REASONS if reasons[r]},
+            "tags_rejected": dict(sorted(rejected.items())),
+            "mean_tags": round(float(np.mean([len(f.tag_ids) for f in fits])), 2) if fits else 0.0,
+            "median_reproj_px": round(float(np.median([f.reproj_px for f in fits])), 3) if fits else None,
+            "ambiguous_frames": sum(f.ambiguous for f in fits),
+        }
+    return out
+
+
+def detect_episode(work: Path, record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gripper],
+                   config: DetectConfig, log: Callable[[str], None] = lambda m: None) -> dict:
+    """Track one ingested episode and write its files; returns its summary."""
+    folder = episode_dir(work, record.episode)
+    camera.check_image_size(record.width, record.height, what=f"episode {record.episode}")
+    stamps = read_frames_csv(folder / "frames.csv")
+    started = time.perf_counter()
+    last_note = [started]
+
+    def progress(index: int) -> None:
+        now = time.perf_counter()
+        if now - last_note[0] > 10.0:
+            last_note[0] = now
+            log(f"  {record.episode}: frame {index + 1}/{len(stamps)} ({(index + 1) / (now - started):.1f} frames/s)")
+
+    with open_episode(work, record.episode, colour="grey") as reader:
+        frames = ((f.index, f.t_ns, f.image) for f in reader)
+        results, tracker, error = track_frames(frames, stamps, camera, grippers, config, progress)
+    seconds = time.perf_counter() - started
+    (folder / "detect.json").unlink(missing_ok=True)  # the files below no longer match it
+    write_outputs(folder, stamps, results)
+    summary = {"episode": record.episode, "frames": len(stamps), "seconds": round(seconds, 2),
+               "frames_per_s": round(len(stamps) / max(seconds, 1e-9), 1),
+               "grippers": summarise(results, grippers),
+               "unowned_tag_ids": {str(k): v for k, v in sorted(tracker.unowned.items())}}
+    if error:
+        summary["decode_error"] = error
+    return summary
+
+
+def detect(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
+           config: DetectConfig = DetectConfig(), episodes: str = "*",
+           log: Callable[[str], None] = lambda m: None) -> dict:
+    """Detect in every ingested episode of ``work`` (those matching the ``episodes`` pattern);
+    an episode that fails is reported and skipped. Returns the run's summary."""
+    check_disjoint(grippers)
+    work = Path(work)
+    started = time.perf_counter()
+    records = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
+    if not records:
+        raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
+    done, unchanged, failed, frames, measured = [], [], {}, 0, 0
+    for n, record in enumerate(records, 1):
+        folder = episode_dir(work, record.episode)
+        key = fingerprint(record, camera, grippers, config)
+        if _up_to_date(folder, key):
+            unchanged.append(record.episode)
+            continue
+        log(f"[{n}/{len(records)}] {record.episode}: {record.frames} frames")
+        try:
+            summary = detect_episode(work, record, camera, grippers, config, log)
+        except FvlaError as exc:
+            failed[record.episode] = str(exc)
+            log(f"  {record.episode}: failed: {exc}")
+            continue
+        write_text_atomic(folder / "detect.json", json.dumps({"fingerprint": key, "summary": summary}, indent=1) + "\n")
+        done.append(record.episode)
+        frames += summary["frames"]
+        measured += sum(g["measured"] for g in summary["grippers"].values())
+        log("  " + _episode_line(summary))
+    seconds = time.perf_counter() - started
+    return {"episodes": len(records), "done": len(done), "unchanged": len(unchanged), "failed": len(failed),
+            "failures": failed, "frames": frames,
+            "gripper_frames_measured": measured, "seconds": round(seconds, 2)}
+
+
+def _up_to_date(folder: Path, key: str) -> bool:
+    try:
+        state = json.loads((folder / "detect.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return state.get("fingerprint") == key and all((folder / f).exists() for f in FILES)
+
+
+def _episode_line(summary: dict) -> str:
+    parts = []
+    for name, g in summary["grippers"].items():
+        lost = ", ".join(f"{r} {n}" for r, n in g["reasons"].items() if r != "measured")
+        parts.append(f"{name} {g['measured']}/{g['frames']} measured" + (f" ({lost})" if lost else ""))
+    unowned = summary["unowned_tag_ids"]
+    if unowned:
+        parts.append(f"tag ids no gripper owns: {', '.join(unowned)} (check the --gripper files)")
+    if "decode_error" in summary:
+        parts.append(summary["decode_error"])
+    return f"{summary['episode']}: " + "; ".join(parts) + f"; {summary['frames_per_s']:g} frames/s"
+
+
+def load_grippers(paths: Iterable[str | Path]) -> list[Gripper]:
+    from fvla.calibrate.gripper import load_gripper
+
+    grippers = [load_gripper(p) for p in paths]
+    if not grippers:
+        raise FvlaError("give at least one --gripper gripper.json")
+    check_disjoint(grippers)
+    return grippers

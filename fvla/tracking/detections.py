@@ -1,0 +1,63 @@
+"""The detect stage's per-episode files, beside ``track.csv`` in ``WORK/<episode>/``:
+
+- ``tags.csv``: every detection of a gripper's tag, one row per tag and frame: the corners in
+  fisheye pixels (OpenCV's convention, pupil's order), the decision margin, the view that found
+  it, and why it was not used (``rejected``: ``margin``, ``hamming``, ``layout``; empty when used).
+  The smoother reads the used corners from here.
+- ``coverage.csv``: per frame and gripper, why it has a pose or not (``reason``: ``measured``,
+  ``not_in_view``, ``rejected``, ``nothing_found``, ``decode_failed``), the tags found and used,
+  and the views searched, so that a user sees where coverage is lost.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fvla.errors import FvlaError
+
+TAG_COLUMNS = ("frame", "t_ns", "gripper", "tag_id", "view", "decision_margin", "hamming", "rejected",
+               "u0", "v0", "u1", "v1", "u2", "v2", "u3", "v3")
+COVERAGE_COLUMNS = ("frame", "t_ns", "gripper", "reason", "tags_found", "tags_used", "views")
+
+
+@dataclass(frozen=True, eq=False)
+class TagRow:
+    frame: int
+    t_ns: int
+    gripper: str
+    tag_id: int
+    corners_px: np.ndarray  # (4, 2)
+    decision_margin: float
+    view: str
+    rejected: str
+
+
+def read_tags(path: str | Path, used_only: bool = True) -> list[TagRow]:
+    """The rows of a ``tags.csv`` (by default only the detections a pose was built on)."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in TAG_COLUMNS if c not in (reader.fieldnames or [])]
+            if missing:
+                raise FvlaError(f"{path}: not a tags.csv, missing column(s) {', '.join(missing)}")
+            rows = list(reader)
+    except FileNotFoundError:
+        raise FvlaError(f"{path}: no such file; run fvla-track detect first") from None
+    out = []
+    for row in rows:
+        if used_only and row["rejected"]:
+            continue
+        corners = np.array([[float(row[f"u{k}"]), float(row[f"v{k}"])] for k in range(4)])
+        out.append(TagRow(int(row["frame"]), int(row["t_ns"]), row["gripper"], int(row["tag_id"]),
+                          corners, float(row["decision_margin"]), row["view"], row["rejected"]))
+    return out
+
+
+def read_coverage(path: str | Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))

@@ -1,0 +1,203 @@
+"""One gripper's pose in one frame, ``T_cam_gripper``, from the corners of its tags.
+
+PnP runs on bearing vectors: the corners' rays through the fisheye model, put into a virtual
+pinhole that looks along their mean direction (a gripper spans a few degrees, so this holds for
+tags past 90° off the axis, where undistort-to-pinhole PnP breaks). Candidate poses come from
+all corners together (SQPnP; IPPE's two solutions when every tag seen lies in one plane), from
+each tag alone (IPPE's two), and from the previous frame's prediction; the one most tags agree
+with is refined by Levenberg-Marquardt on the corners' reprojection error in fisheye pixels
+(Huber-weighted), tags that still disagree with the body are dropped, and a planar flip whose
+error is as small as the chosen pose's is settled by the prediction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import FisheyeCamera, project_jacobian
+from fvla.calibrate.gripper import Gripper
+from fvla.tracking.config import DetectConfig
+
+_Z = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True, eq=False)
+class PoseFit:
+    T_cam_gripper: np.ndarray
+    tag_ids: tuple[int, ...]  # the tags the pose rests on
+    rejected_ids: tuple[int, ...]  # tags whose corners disagree with the body
+    reproj_px: float  # RMS corner error of the kept tags, fisheye pixels
+    ambiguous: bool  # a planar flip fitted as well, and the prediction chose
+
+
+def pnp_on_rays(rays_cam: np.ndarray, points_obj: np.ndarray) -> list[np.ndarray]:
+    """``T_cam_obj`` candidates from unit rays to object points: IPPE's two solutions when the
+    points are coplanar, SQPnP's one otherwise (empty when PnP fails)."""
+    mean = se3.normalize(rays_cam.mean(axis=0))
+    R_virt_cam = se3.rotation_between(mean, _Z)
+    q = rays_cam @ R_virt_cam.T
+    if q[:, 2].min() < 0.1:  # more than ~84° from the mean direction: not one small object
+        return []
+    xy = np.ascontiguousarray(q[:, :2] / q[:, 2:], dtype=np.float64)
+    obj = np.ascontiguousarray(points_obj, dtype=np.float64)
+    spread = np.linalg.svd(obj - obj.mean(axis=0), compute_uv=False)
+    planar = spread[2] < 1e-6 * max(spread[0], 1e-12)
+    try:
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, xy, np.eye(3), None,
+                                                 flags=cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_SQPNP)
+    except cv2.error:
+        return []
+    R_cam_virt = R_virt_cam.T
+    return [se3.transform(R_cam_virt @ cv2.Rodrigues(r)[0], R_cam_virt @ t.ravel())
+            for r, t in zip(rvecs[:n], tvecs[:n])]
+
+
+@dataclass(frozen=True, eq=False)
+class _Corners:
+    """The tags of one gripper seen in a frame, stacked: corner k of tag ``ids[k // 4]``."""
+
+    ids: tuple[int, ...]
+    points_gripper: np.ndarray  # (4n, 3)
+    uv_px: np.ndarray  # (4n, 2)
+    centres_gripper: np.ndarray  # (n, 3)
+    normals_gripper: np.ndarray  # (n, 3) outward: toward whoever sees the tag's front
+
+    def subset(self, ids: tuple[int, ...]) -> _Corners:
+        k = [self.ids.index(i) for i in ids]
+        c = np.concatenate([np.arange(4 * j, 4 * j + 4) for j in k])
+        return _Corners(ids, self.points_gripper[c], self.uv_px[c], self.centres_gripper[k],
+                        self.normals_gripper[k])
+
+
+def _tag_rms(camera: FisheyeCamera, poses: np.ndarray, corners: _Corners) -> np.ndarray:
+    """(C, n) RMS corner error of each tag under each of C poses (inf for a tag behind the
+    lens, outside its field, or turned away from it)."""
+    R, t = poses[:, :3, :3], poses[:, :3, 3]
+    pts = np.einsum("cij,mj->cmi", R, corners.points_gripper) + t[:, None]
+    proj, valid = camera.project(pts.reshape(-1, 3))
+    n = len(corners.ids)
+    err = np.sum((proj.reshape(len(poses), -1, 2) - corners.uv_px) ** 2, axis=-1).reshape(len(poses), n, 4)
+    rms = np.sqrt(err.mean(axis=-1))
+    centres = np.einsum("cij,mj->cmi", R, corners.centres_gripper) + t[:, None]
+    normals = np.einsum("cij,mj->cmi", R, corners.normals_gripper)
+    bad = ~valid.reshape(len(poses), n, 4).all(axis=-1) | (np.sum(centres * normals, axis=-1) >= 0)
+    rms[bad] = np.inf
+    return rms
+
+
+def refine_pose(camera: FisheyeCamera, T: np.ndarray, points_obj: np.ndarray, uv_px: np.ndarray,
+                huber_px: float, iterations: int) -> np.ndarray:
+    """Levenberg-Marquardt on the fisheye reprojection error, the pose perturbed on the left
+    (``exp(δ) T``, δ = (ω, v) in the camera frame), Huber-weighted."""
+    lam = 1e-3
+
+    def residuals(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = points_obj @ T[:3, :3].T + T[:3, 3]
+        uv, J = project_jacobian(camera.K, camera.D, p)
+        return (uv - uv_px).ravel(), p, J
+
+    def cost(r: np.ndarray) -> float:
+        a = np.abs(r)
+        return float(np.sum(np.where(a <= huber_px, 0.5 * a * a, huber_px * (a - 0.5 * huber_px))))
+
+    r, p, J_proj = residuals(T)
+    c = cost(r)
+    for _ in range(iterations):
+        # d(uv)/dδ: the rotation part is a^T (-[p]x) = p x a for each row a of d(uv)/dp
+        J = np.concatenate((np.cross(p[:, None, :], J_proj), J_proj), axis=2).reshape(-1, 6)
+        a = np.abs(r)
+        w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
+        H = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        for _ in range(6):
+            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), -g)
+            T_new = se3.transform(se3.rotation_from_rotvec(step[:3]), step[3:]) @ T
+            r_new, p_new, J_new = residuals(T_new)
+            c_new = cost(r_new)
+            if c_new < c:
+                converged = c - c_new < 1e-6 * c
+                T, r, p, J_proj, c, lam = T_new, r_new, p_new, J_new, c_new, max(lam / 10, 1e-7)
+                break
+            lam *= 10
+        else:
+            break
+        if converged:
+            break
+    return T
+
+
+def _rotation_gap(A: np.ndarray, B: np.ndarray) -> float:
+    return float(np.linalg.norm(se3.rotvec_from_rotation(A[:3, :3].T @ B[:3, :3])))
+
+
+def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[int, np.ndarray],
+                     prior: np.ndarray | None, config: DetectConfig) -> PoseFit | None:
+    """The gripper's pose from its tags' corners (fisheye pixels, pupil's order); ``prior``, the
+    predicted pose, settles planar flips. None when no pose explains the corners."""
+    obj = gripper.tag_corners_gripper()
+    frames = dict(zip(gripper.tag_ids, gripper.T_gripper_tag))
+    uv, rays = {}, {}
+    for tag_id, c in corners_px.items():
+        r, valid = camera.unproject(np.asarray(c, dtype=np.float64))
+        if tag_id in obj and valid.all():
+            uv[tag_id], rays[tag_id] = np.asarray(c, dtype=np.float64), r
+    ids = tuple(sorted(uv))
+    if not ids:
+        return None
+    corners = _Corners(ids, np.concatenate([obj[i] for i in ids]), np.concatenate([uv[i] for i in ids]),
+                       np.array([frames[i][:3, 3] for i in ids]), np.array([-frames[i][:3, 2] for i in ids]))
+    # Candidates: the prediction and PnP on all corners; each tag's own solutions as well when
+    # neither explains every tag (one of them may be a wrong detection).
+    candidates = [prior] if prior is not None else []
+    candidates += pnp_on_rays(np.concatenate([rays[i] for i in ids]), corners.points_gripper)
+    if len(ids) > 1 and not (candidates and
+                             (_tag_rms(camera, np.stack(candidates), corners) < config.inlier_px).all(axis=1).any()):
+        for tag_id in ids:
+            candidates += pnp_on_rays(rays[tag_id], obj[tag_id])
+    if not candidates:
+        return None
+
+    # The candidates most tags agree with, refined on those tags.
+    poses = np.stack(candidates)
+    rms = _tag_rms(camera, poses, corners)
+    inlier = rms < config.inlier_px
+    n_in = inlier.sum(axis=1)
+    if n_in.max() == 0:
+        return None
+    score = np.sum(np.minimum(rms, config.inlier_px) ** 2, axis=1)
+    refined: list[tuple[np.ndarray, tuple[int, ...], float]] = []
+    for c in np.flatnonzero(n_in == n_in.max())[np.argsort(score[n_in == n_in.max()])]:
+        inliers = tuple(i for i, ok in zip(ids, inlier[c]) if ok)
+        if any(ins == inliers and _rotation_gap(poses[c], T) < np.radians(5.0) for T, ins, _ in refined):
+            continue  # the same solution again
+        sub = corners.subset(inliers)
+        T = refine_pose(camera, poses[c], sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations)
+        refined.append((T, inliers, float(np.sqrt(np.mean(_tag_rms(camera, T[None], sub) ** 2)))))
+        if len(refined) == 3:
+            break
+    refined.sort(key=lambda s: s[2])
+    T, inliers, err = refined[0]
+    flips = [s for s in refined[1:] if _rotation_gap(s[0], T) > np.radians(10.0)
+             and s[2] < config.ambiguity_ratio * max(err, 1e-3)]
+    if flips and prior is not None:
+        T, inliers, err = min([refined[0], *flips], key=lambda s: _rotation_gap(s[0], prior))
+
+    # Tags that still disagree with the body once it is fitted: dropped, the rest refitted.
+    sub = corners.subset(inliers)
+    tag_rms = _tag_rms(camera, T[None], sub)[0]
+    if len(inliers) > 1:
+        keep = tuple(i for k, i in enumerate(inliers)
+                     if tag_rms[k] <= max(config.max_tag_reproj_px,
+                                          config.reject_ratio * float(np.median(np.delete(tag_rms, k)))))
+        if keep and keep != inliers:
+            inliers, sub = keep, corners.subset(keep)
+            T = refine_pose(camera, T, sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations)
+            tag_rms = _tag_rms(camera, T[None], sub)[0]
+    if not np.isfinite(tag_rms).all():
+        return None
+    rejected = tuple(i for i in ids if i not in inliers)
+    return PoseFit(T, inliers, rejected, float(np.sqrt(np.mean(tag_rms ** 2))), bool(flips))

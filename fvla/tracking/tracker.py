@@ -1,0 +1,216 @@
+"""Frame-by-frame detection of the grippers' tags and their poses.
+
+Per frame and gripper: predict its pose from its last two measurements, render one magnified
+perspective view around it with the project's renderer, and detect there; the corners go back
+to fisheye pixels exactly through the view's rays. A gripper that is lost (or not yet found) is
+searched for in crops tiling the fisheye's image circle, a few crops per frame in turn (all of
+them in an episode's first frame); what the search finds seeds a pose, around which the
+gripper's view is rendered and its tags detected again. Every frame gets, per gripper, either a
+pose or the reason it has none.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.gripper import Gripper
+from fvla.errors import FvlaError
+from fvla.render.renderer import Renderer
+from fvla.render.views import VirtualView
+from fvla.tracking.apriltag import TagDetection, TagDetector
+from fvla.tracking.config import DetectConfig
+from fvla.tracking.pose import PoseFit, fit_gripper_pose
+from fvla.tracking.views import gripper_view, predict_pose, search_tiles
+
+# Why a gripper has no pose in a frame (coverage.csv's ``reason``; "measured" when it has one).
+REASONS = ("measured", "not_in_view", "rejected", "nothing_found", "decode_failed")
+
+
+@dataclass(frozen=True, eq=False)
+class TagSeen:
+    """One detection of a gripper's tag, in fisheye pixels."""
+
+    tag_id: int
+    corners_px: np.ndarray  # (4, 2), OpenCV's pixel convention, pupil's corner order
+    decision_margin: float
+    hamming: int
+    view: str  # "track:<gripper>" (the magnified view) or "tile:<k>" (a search crop)
+    rejected: str = ""  # "", "margin", "hamming" or "layout"
+
+
+@dataclass(frozen=True, eq=False)
+class GripperFrame:
+    gripper: str
+    reason: str  # one of REASONS
+    fit: PoseFit | None
+    tags: tuple[TagSeen, ...]  # every detection of this gripper's tags, kept or not
+    views: tuple[str, ...]  # the views searched for it
+
+
+def check_disjoint(grippers: list[Gripper]) -> None:
+    """Two grippers in one scene must not share a tag id (nor a name)."""
+    owner: dict[int, str] = {}
+    names = [g.name for g in grippers]
+    if len(set(names)) != len(names):
+        raise FvlaError(f"two gripper.json files share the name {Counter(names).most_common(1)[0][0]!r}; "
+                        "give each gripper its own name")
+    families = {g.tag_family for g in grippers}
+    if len(families) > 1:
+        raise FvlaError(f"the grippers use different tag families ({', '.join(sorted(families))}); "
+                        "one detector family per scene is supported")
+    for g in grippers:
+        for tag_id in g.tag_ids:
+            if tag_id in owner:
+                raise FvlaError(f"tag id {tag_id} is on both gripper {owner[tag_id]!r} and {g.name!r}; "
+                                "grippers in one scene need disjoint tag ids (fix their gripper.json)")
+            owner[tag_id] = g.name
+
+
+@dataclass(eq=False)
+class _Track:
+    gripper: Gripper
+    history: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (t_ns, T_cam_gripper)
+    out_of_view: bool = False  # its last prediction left the valid field
+
+
+class GripperTracker:
+    """Tracks the grippers of one episode: ``process(frame, t_ns, grey)`` per frame, in order."""
+
+    def __init__(self, camera: FisheyeCamera, grippers: list[Gripper],
+                 config: DetectConfig = DetectConfig(), renderer: Renderer | None = None):
+        check_disjoint(grippers)
+        self.camera = camera
+        self.config = config
+        self.renderer = renderer or Renderer(camera)
+        self.detector = TagDetector(grippers[0].tag_family, decode_sharpening=config.decode_sharpening,
+                                    threads=config.detector_threads)
+        self.tracks = [_Track(g) for g in grippers]
+        self.owner = {i: t for t in self.tracks for i in t.gripper.tag_ids}
+        self.tiles = search_tiles(camera, config.search_tile_px, config.search_overlap_px)
+        self._next_tile = 0
+        self._first = True
+        self.unowned: Counter[int] = Counter()  # tag ids seen that no gripper owns, per frame seen
+
+    # -- one frame ---------------------------------------------------------------------------
+
+    def process(self, t_ns: int, grey: np.ndarray) -> list[GripperFrame]:
+        seen: dict[str, list[TagSeen]] = {t.gripper.name: [] for t in self.tracks}
+        views: dict[str, list[str]] = {t.gripper.name: [] for t in self.tracks}
+        predictions: dict[str, np.ndarray | None] = {}
+        for track in self.tracks:
+            name = track.gripper.name
+            P = self._prediction(track, t_ns)
+            predictions[name] = P
+            if P is None:
+                continue
+            view = gripper_view(self.camera, track.gripper, P, self.config, self._pad_rad(track, t_ns))
+            track.out_of_view = view is None
+            if view is not None:
+                views[name].append(f"track:{name}")
+                seen[name] += self._detect_view(grey, view, f"track:{name}", track)
+
+        missing = [t for t in self.tracks if not _usable(seen[t.gripper.name])]
+        if missing:
+            found = self._search(grey, missing)
+            for track in missing:
+                views[track.gripper.name].append("search")
+            for track, tags in found.items():
+                name = track.gripper.name
+                seed = fit_gripper_pose(self.camera, track.gripper, {s.tag_id: s.corners_px for s in tags},
+                                        predictions[name], self.config)
+                if seed is None:
+                    seen[name] += tags
+                    continue
+                view = gripper_view(self.camera, track.gripper, seed.T_cam_gripper, self.config)
+                again = self._detect_view(grey, view, f"track:{name}", track) if view is not None else []
+                views[name].append(f"track:{name}")
+                seen[name] += again if _usable(again) else tags
+        self._first = False
+        return [self._finish(track, t_ns, seen[track.gripper.name], views[track.gripper.name],
+                             predictions[track.gripper.name]) for track in self.tracks]
+
+    def _prediction(self, track: _Track, t_ns: int) -> np.ndarray | None:
+        """Where to look for a gripper: its predicted pose while it is tracked or was lost only
+        a moment ago; None once it has been gone longer than ``reacquire_s``."""
+        if not track.history:
+            return None
+        if (t_ns - track.history[-1][0]) * 1e-9 > self.config.reacquire_s:
+            return None
+        return predict_pose(track.history, t_ns, self.config.max_prediction_s)
+
+    def _pad_rad(self, track: _Track, t_ns: int) -> float:
+        """Extra half-angle for a gripper not seen for a while: it may have moved anywhere within
+        its reach at a hand's speed (about 30° a second at working distances)."""
+        lost_s = max(0.0, (t_ns - track.history[-1][0]) * 1e-9 - 0.05)
+        return math.radians(min(30.0 * lost_s, 20.0))
+
+    def _detect_view(self, grey: np.ndarray, view: VirtualView, name: str, track: _Track) -> list[TagSeen]:
+        image = self.renderer.local_view(grey, view)
+        out = []
+        for d in self.detector.detect(image):
+            if self.owner.get(d.tag_id) is not track:
+                if d.tag_id not in self.owner:
+                    self.unowned[d.tag_id] += 1
+                continue  # another gripper's tag: its own view measures it
+            uv, valid = self.camera.project(view.rays_cam(d.corners_px))
+            if valid.all():
+                out.append(self._screened(d, uv, name))
+        return out
+
+    def _search(self, grey: np.ndarray, missing: list[_Track]) -> dict[_Track, list[TagSeen]]:
+        """Detect in the search crops due this frame; the tags found, per missing gripper."""
+        if self._first:
+            tiles = self.tiles
+        else:
+            k = min(self.config.search_tiles_per_frame, len(self.tiles))
+            tiles = [self.tiles[(self._next_tile + j) % len(self.tiles)] for j in range(k)]
+            self._next_tile = (self._next_tile + k) % len(self.tiles)
+        found: dict[_Track, dict[int, TagSeen]] = {}
+        for tile in tiles:
+            for d in self.detector.detect(grey[tile.y0:tile.y1, tile.x0:tile.x1]):
+                track = self.owner.get(d.tag_id)
+                if track is None:
+                    self.unowned[d.tag_id] += 1
+                    continue
+                if track not in missing:
+                    continue
+                s = self._screened(d, d.corners_px + [tile.x0, tile.y0], tile.name)
+                best = found.setdefault(track, {}).get(d.tag_id)
+                if best is None or (not s.rejected and s.decision_margin > best.decision_margin):
+                    found[track][d.tag_id] = s
+        return {t: list(tags.values()) for t, tags in found.items()}
+
+    def _screened(self, d: TagDetection, uv: np.ndarray, view: str) -> TagSeen:
+        rejected = ("hamming" if d.hamming > self.config.max_hamming else
+                    "margin" if d.decision_margin < self.config.min_decision_margin else "")
+        return TagSeen(d.tag_id, uv, d.decision_margin, d.hamming, view, rejected)
+
+    def _finish(self, track: _Track, t_ns: int, tags: list[TagSeen], views: list[str],
+                prediction: np.ndarray | None) -> GripperFrame:
+        name = track.gripper.name
+        good = {s.tag_id: s.corners_px for s in tags if not s.rejected}
+        fit = fit_gripper_pose(self.camera, track.gripper, good, prediction, self.config) if good else None
+        if fit is not None:
+            tags = [s if s.tag_id not in fit.rejected_ids or s.rejected else _mark(s, "layout") for s in tags]
+            track.history = [*track.history[-1:], (t_ns, fit.T_cam_gripper)]
+            track.out_of_view = False
+            reason = "measured"
+        elif tags:
+            tags = [s if s.rejected else _mark(s, "layout") for s in tags]
+            reason = "rejected"
+        else:
+            reason = "not_in_view" if track.out_of_view else "nothing_found"
+        return GripperFrame(name, reason, fit, tuple(tags), tuple(dict.fromkeys(views)))
+
+
+def _usable(tags: list[TagSeen]) -> bool:
+    return any(not s.rejected for s in tags)
+
+
+def _mark(s: TagSeen, why: str) -> TagSeen:
+    return TagSeen(s.tag_id, s.corners_px, s.decision_margin, s.hamming, s.view, why)

@@ -1,0 +1,105 @@
+"""Where the detector looks: a magnified view around each tracked gripper, and a set of views
+tiling the whole valid field for grippers that are lost (or not yet found)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.gripper import Gripper
+from fvla.render.views import VirtualView, view_around
+from fvla.tracking.config import DetectConfig
+
+
+@dataclass(frozen=True)
+class SearchTile:
+    """A crop of the raw fisheye image, ``image[y0:y1, x0:x1]``."""
+
+    name: str  # "tile:<k>"; recorded with what it finds
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+
+
+def search_tiles(camera: FisheyeCamera, tile_px: int, overlap_px: int) -> list[SearchTile]:
+    """Crops of the fisheye image, overlapping by ``overlap_px`` (so that any tag smaller than
+    that lies whole inside one), that together cover the valid image circle.
+
+    The search runs on the raw fisheye rather than on rectified views: perspective tiles of the
+    220° field hold three to four times the fisheye's own pixels (the stretch toward their
+    corners, the squares' overlap), and a small tag barely bends. Its corners are only a seed:
+    they are detected again in the gripper's rectified view before they make a pose."""
+    w, h = camera.size
+    rim_px = _rim_radius_px(camera)
+    centre = np.array([camera.K[0, 2], camera.K[1, 2]])
+    step = max(1, tile_px - overlap_px)
+    xs = list(range(0, max(1, w - overlap_px), step))
+    ys = list(range(0, max(1, h - overlap_px), step))
+    tiles = []
+    for y0 in ys:
+        for x0 in xs:
+            x1, y1 = min(w, x0 + tile_px), min(h, y0 + tile_px)
+            nearest = np.clip(centre, [x0, y0], [x1 - 1, y1 - 1])  # the crop's point nearest the centre
+            if np.linalg.norm(nearest - centre) <= rim_px:
+                tiles.append(SearchTile(f"tile:{len(tiles)}", x0, y0, x1, y1))
+    return tiles
+
+
+def _rim_radius_px(camera: FisheyeCamera) -> float:
+    uv, _ = camera.project(np.array([[math.sin(camera.theta_max_rad), 0.0, math.cos(camera.theta_max_rad)]]))
+    return float(np.linalg.norm(uv[0] - camera.K[:2, 2])) + 2.0
+
+
+def facing_tags(gripper: Gripper, T_cam_gripper: np.ndarray, camera: FisheyeCamera) -> list[int]:
+    """Tags whose front faces the camera and whose centre lies inside the valid field."""
+    out = []
+    for tag_id, T_gripper_tag in zip(gripper.tag_ids, gripper.T_gripper_tag):
+        T = T_cam_gripper @ T_gripper_tag
+        # z points into the tag: it faces us when z points away from the camera
+        if T[:3, 3] @ T[:3, 2] > 0 and float(se3.angle_from_axis(T[:3, 3])) <= camera.theta_max_rad:
+            out.append(tag_id)
+    return out
+
+
+def gripper_view(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndarray,
+                 config: DetectConfig, pad_rad: float = 0.0) -> VirtualView | None:
+    """The magnified view around a gripper at a (predicted) pose: it holds all its tags, and is
+    zoomed so that the smallest tag facing the camera spans ``target_tag_px``. None when no
+    tag would face the camera inside the valid field."""
+    facing = facing_tags(gripper, T_cam_gripper, camera)
+    if not facing:
+        return None
+    corners = gripper.tag_corners_gripper()
+    points = np.concatenate([corners[i] for i in gripper.tag_ids]) @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
+    uv, valid = camera.project(points)
+    sizes = []
+    for k, tag_id in enumerate(gripper.tag_ids):
+        if tag_id in facing and valid[4 * k: 4 * k + 4].all():
+            quad = uv[4 * k: 4 * k + 4]
+            sizes.append(float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).mean()))
+    tag_px = min(sizes) if sizes else config.target_tag_px
+    zoom = float(np.clip(config.target_tag_px / max(tag_px, 1e-6), 1.0, config.max_zoom))
+    return view_around(camera, points, max_px=config.track_max_px, margin=config.track_margin,
+                       min_px=config.track_min_px, zoom=zoom,
+                       pad_rad=math.radians(config.track_pad_deg) + pad_rad)
+
+
+def predict_pose(history: list[tuple[int, np.ndarray]], t_ns: int, max_extrapolation_s: float) -> np.ndarray:
+    """The pose at ``t_ns`` by constant velocity (translation and rotation) through the last two
+    measured poses ``(t_ns, T_cam_gripper)``; at most ``max_extrapolation_s`` past the last
+    one, and the last pose itself when only one is known or the two lie far apart."""
+    t1, T1 = history[-1]
+    if len(history) < 2:
+        return T1
+    t0, T0 = history[-2]
+    dt01 = (t1 - t0) * 1e-9
+    if not 0 < dt01 <= max_extrapolation_s:
+        return T1
+    s = min((t_ns - t1) * 1e-9, max_extrapolation_s) / dt01
+    R = T1[:3, :3] @ se3.rotation_from_rotvec(s * se3.rotvec_from_rotation(T0[:3, :3].T @ T1[:3, :3]))
+    return se3.transform(R, T1[:3, 3] + s * (T1[:3, 3] - T0[:3, 3]))

@@ -1,0 +1,183 @@
+"""The detect stage on rendered frames with ground truth: a gripper past 90° off the axis, one
+that leaves the field and comes back (and the reason recorded for every frame), and the
+``fvla-track detect`` command on a small synthetic session (files, accuracy, re-runs,
+unowned tags, bad input)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import small_camera
+from fvla.calibrate import se3
+from fvla.calibrate.gripper import box_tag_layout
+from fvla.collect.actors import HandheldGripper
+from fvla.collect.synth import SynthConfig, synth
+from fvla.collect.world import World
+from fvla.errors import FvlaError
+from fvla.trackfile import read_track
+from fvla.tracking.cli import main
+from fvla.tracking.config import DetectConfig
+from fvla.tracking.detect import detect, track_frames
+from fvla.tracking.detections import read_coverage, read_tags
+from fvla.tracking.tracker import GripperTracker
+from fvla.tracking.views import facing_tags
+
+LEFT = box_tag_layout("left", 0)
+
+
+def pose_at(theta_deg: float, phi_deg: float, distance_m: float) -> np.ndarray:
+    """T_cam_gripper at a direction, its back turned toward the lens."""
+    t, p = np.radians(theta_deg), np.radians(phi_deg)
+    position = distance_m * np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+    R = se3.rotation_between([0.0, 0.0, -1.0], se3.normalize(-position))
+    return se3.transform(R @ se3.rotation_from_rotvec(np.radians([25.0, 0.0, 15.0])), position)
+
+
+def rendered(world: World, actor: HandheldGripper, T: np.ndarray) -> np.ndarray:
+    shapes, _ = actor.shapes(T, 0.05)
+    return world.render([shapes])[..., 1]
+
+
+def errors(T_est, T_true):
+    d = T_true[:3, :3].T @ T_est[:3, :3]
+    return (np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1000,
+            np.degrees(np.linalg.norm(se3.rotvec_from_rotation(d))))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    cam = small_camera()
+    return cam, World(cam, [], supersample=2), HandheldGripper(LEFT)
+
+
+def test_a_gripper_past_90_degrees_off_the_axis_is_found_and_posed(scene):
+    cam, world, actor = scene
+    for theta in (30.0, 98.0, 104.0):
+        T = pose_at(theta, 200.0, 0.25)
+        assert facing_tags(LEFT, T, cam)
+        tracker = GripperTracker(cam, [LEFT], DetectConfig())
+        result = tracker.process(0, rendered(world, actor, T))[0]
+        assert result.reason == "measured", (theta, result.reason)
+        mm, deg = errors(result.fit.T_cam_gripper, T)
+        assert mm < 4.0 and deg < 1.5, (theta, mm, deg)
+        assert {s.view for s in result.tags} == {"track:left"}  # corners from the rectified view
+
+
+def test_leaving_the_field_and_coming_back(scene):
+    """Out past the rim and back: 'not_in_view' while it is gone, found again on return."""
+    cam, world, actor = scene
+    thetas = np.concatenate((np.linspace(60, 135, 26), np.linspace(135, 60, 26)))
+    tracker = GripperTracker(cam, [LEFT], DetectConfig())
+    dt = 33_333_333
+    reasons, visible = [], []
+    for k, theta in enumerate(thetas):
+        T = pose_at(theta, 10.0, 0.3)
+        visible.append(bool(facing_tags(LEFT, T, cam)) and theta < 104)
+        result = tracker.process(k * dt, rendered(world, actor, T))[0]
+        reasons.append(result.reason)
+        if result.fit is not None:
+            assert errors(result.fit.T_cam_gripper, T)[0] < 8.0
+    reasons, visible = np.array(reasons), np.array(visible)
+    assert (reasons[visible] == "measured").mean() > 0.9
+    gone = thetas > 115
+    assert gone.any() and np.isin(reasons[gone], ["not_in_view", "nothing_found"]).all()
+    assert (reasons[gone] == "not_in_view").mean() > 0.8  # once its predicted pose has left
+    back = np.flatnonzero(visible & (np.arange(len(thetas)) > len(thetas) // 2))
+    assert (reasons[back[2:]] == "measured").all()  # found again within a couple of frames
+
+
+def test_frames_the_decoder_could_not_deliver_are_marked(scene):
+    cam, world, actor = scene
+    image = rendered(world, actor, pose_at(20.0, 0.0, 0.3))
+
+    def frames():
+        yield 0, 0, image
+        yield 2, 66_000_000, image  # frame 1 never came
+        raise FvlaError("decoding failed after frame 2: invalid data")
+
+    stamps = np.arange(5) * 33_000_000
+    results, _, error = track_frames(frames(), stamps, cam, [LEFT], DetectConfig())
+    assert [r[0].reason for r in results] == ["measured", "decode_failed", "measured", "decode_failed",
+                                             "decode_failed"]
+    assert "decoding failed" in error
+
+
+# -- the command on a synthetic session ----------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("track")
+    synth(root / "s", SynthConfig(episodes=2, seconds=2.5, hands=2, scale=0.5, seed=11, calibration_frames=0,
+                                  robot_episodes=0, leave_field_prob=0.0), log=lambda m: None)
+    return root
+
+
+def test_detect_writes_accurate_tracks_and_explains_every_frame(session, capsys):
+    raw = session / "s" / "handheld"
+    work = session / "work"
+    args = ["detect", str(raw), "--camera", str(raw / "camera.json"), "--gripper", str(raw / "left.gripper.json"),
+            "--gripper", str(raw / "right.gripper.json"), "--out", str(work)]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])
+    assert summary["done"] == 2 and summary["failed"] == 0
+    errs, posed, visible_frames = [], 0, 0
+    for ep in ("ep000", "ep001"):
+        truth = {(r["frame"], r["gripper"]): r for r in read_track(raw / "truth" / f"{ep}.truth.csv")}
+        track = read_track(work / ep / "track.csv")
+        coverage = read_coverage(work / ep / "coverage.csv")
+        assert len(track) == len(truth) == len(coverage)
+        for row, cov in zip(track, coverage):
+            t = truth[(row["frame"], row["gripper"])]
+            assert row["t_ns"] == t["t_ns"] and cov["frame"] == row["frame"]
+            assert (row["status"] == "measured") == (cov["reason"] == "measured")
+            visible_frames += int(t["visible_tags"]) > 0
+            if row["status"] == "measured":
+                posed += int(t["visible_tags"]) > 0
+                pose = lambda r: se3.matrix_from_pose7([float(r[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])  # noqa: E731
+                errs.append(errors(pose(row), pose(t)))
+        tags = read_tags(work / ep / "tags.csv")
+        assert tags and all(s.view.startswith(("track:", "tile:")) for s in tags)
+    errs = np.array(errs)
+    assert posed / visible_frames > 0.93  # half-size images: tags of 10-20 px, blurred
+    assert np.median(errs[:, 0]) < 2.5 and np.percentile(errs[:, 0], 95) < 12.0
+    assert np.median(errs[:, 1]) < 0.6
+
+    # Nothing changed: nothing is redone, no file is rewritten.
+    before = {p: p.stat().st_mtime_ns for p in work.glob("ep*/*.csv")}
+    summary = detect(work, *_rig(raw))
+    assert summary["unchanged"] == 2 and summary["done"] == 0
+    assert before == {p: p.stat().st_mtime_ns for p in work.glob("ep*/*.csv")}
+
+
+def test_unowned_tags_are_reported_once_per_episode(session):
+    raw = session / "s" / "handheld"
+    work = session / "work-left"
+    from fvla.collect.ingest import ingest
+    cam, grippers, _ = _rig(raw)
+    ingest(raw, work, cam)
+    lines = []
+    detect(work, cam, grippers[:1], DetectConfig(), episodes="ep000", log=lines.append)
+    state = json.loads((work / "ep000" / "detect.json").read_text())["summary"]
+    unowned = {int(k) for k in state["unowned_tag_ids"]}
+    assert unowned and unowned <= set(range(6, 12))  # the right gripper's, which was not given
+    assert sum("no gripper owns" in line for line in lines) == 1
+
+
+def test_overlapping_tag_ids_stop_the_command_with_one_line(session, tmp_path, capsys):
+    raw = session / "s" / "handheld"
+    box_tag_layout("other", 3).save(tmp_path / "other.gripper.json")
+    code = main(["detect", str(raw), "--camera", str(raw / "camera.json"), "--gripper",
+                 str(raw / "left.gripper.json"), "--gripper", str(tmp_path / "other.gripper.json"),
+                 "--out", str(tmp_path / "w")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "tag id 3 is on both" in err[0]
+    assert not (tmp_path / "w").exists()
+
+
+def _rig(raw):
+    from fvla.calibrate.camera import load_camera
+    from fvla.calibrate.gripper import load_gripper
+    return load_camera(raw / "camera.json"), [load_gripper(raw / f"{n}.gripper.json") for n in ("left", "right")], DetectConfig()

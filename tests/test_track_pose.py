@@ -1,0 +1,189 @@
+"""Per-frame gripper poses from tag corners: bearing-vector PnP past 90°, the planar flip settled
+by the prediction, a wrong tag dropped, and the search tiles covering the whole image circle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import paper_camera, project_jacobian, project_kannala_brandt
+from fvla.calibrate.gripper import box_tag_layout as nominal_gripper
+from fvla.errors import FvlaError
+from fvla.tracking.config import DetectConfig
+from fvla.tracking.pose import fit_gripper_pose, pnp_on_rays
+from fvla.tracking.tracker import check_disjoint
+from fvla.tracking.views import facing_tags, gripper_view, predict_pose, search_tiles
+
+CONFIG = DetectConfig()
+
+
+def looking_at_camera(position: np.ndarray, roll_deg: float = 20.0, tilt_deg: float = 25.0,
+                      turn_deg: float = 0.0) -> np.ndarray:
+    """T_cam_gripper at ``position`` with the gripper's back (its -z) turned toward the lens and
+    then tilted (about its x: its +y face comes into view) and turned (about its y: a side face)."""
+    back = se3.normalize(-position)
+    R = se3.rotation_between([0.0, 0.0, -1.0], back)
+    R = R @ se3.rotation_from_rotvec(np.radians([tilt_deg, turn_deg, roll_deg]))
+    return se3.transform(R, position)
+
+
+def observed_corners(camera, gripper, T, rng, noise_px=0.1, only=None):
+    corners = {}
+    for tag_id in facing_tags(gripper, T, camera):
+        if only is not None and tag_id not in only:
+            continue
+        p = gripper.tag_corners_gripper()[tag_id] @ T[:3, :3].T + T[:3, 3]
+        uv, valid = camera.project(p)
+        assert valid.all()
+        corners[tag_id] = uv + rng.normal(0.0, noise_px, uv.shape)
+    return corners
+
+
+def errors(T_est, T_true):
+    d = T_true[:3, :3].T @ T_est[:3, :3]
+    return (np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1000,
+            np.degrees(np.linalg.norm(se3.rotvec_from_rotation(d))))
+
+
+def direction(theta_deg: float, phi_deg: float) -> np.ndarray:
+    t, p = np.radians(theta_deg), np.radians(phi_deg)
+    return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
+
+
+def test_projection_jacobian_matches_differences():
+    cam = paper_camera()
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(40, 3))
+    p[:, 2] = rng.uniform(-0.4, 1.0, 40)  # past 90° too
+    uv, J = project_jacobian(cam.K, cam.D, p)
+    eps = 1e-6
+    numeric = np.stack([(project_kannala_brandt(cam.K, cam.D, p + eps * e)[0] -
+                         project_kannala_brandt(cam.K, cam.D, p - eps * e)[0]) / (2 * eps) for e in np.eye(3)], -1)
+    np.testing.assert_allclose(uv, project_kannala_brandt(cam.K, cam.D, p)[0], atol=1e-9)
+    np.testing.assert_allclose(J, numeric, rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.parametrize("theta_deg", [0.0, 45.0, 85.0, 100.0, 104.0])
+def test_pose_from_all_tags_is_accurate_at_any_angle_including_past_90_degrees(theta_deg):
+    cam = paper_camera()
+    gripper = nominal_gripper("left", 0)
+    rng = np.random.default_rng(1)
+    T = looking_at_camera(0.55 * direction(theta_deg, 30.0), turn_deg=30.0)
+    corners = observed_corners(cam, gripper, T, rng)
+    assert len(corners) >= 2
+    fit = fit_gripper_pose(cam, gripper, corners, None, CONFIG)
+    mm, deg = errors(fit.T_cam_gripper, T)
+    assert mm < 1.5 and deg < 0.5, (theta_deg, mm, deg)
+    assert fit.rejected_ids == () and fit.reproj_px < 0.3
+
+
+def test_undistorting_to_a_pinhole_cannot_see_past_90_degrees():
+    """Why PnP runs on rays: OpenCV's undistortion folds a ray 100° off-axis back in front."""
+    import cv2
+    cam = paper_camera()
+    ray = direction(100.0, 0.0)
+    uv, _ = cam.project(ray[None])
+    xy = cv2.fisheye.undistortPoints(uv.reshape(1, 1, 2), np.asarray(cam.K), np.asarray(cam.D)).ravel()
+    folded = se3.normalize(np.array([xy[0], xy[1], 1.0]))
+    assert np.degrees(se3.angle_between(folded, ray)) > 10.0
+
+
+def test_single_tag_flip_is_settled_by_the_prediction():
+    """A small tag's two IPPE solutions fit its corners almost equally: alone, the smaller
+    error often picks the flipped one; the previous pose picks the right one far more often."""
+    cam = paper_camera()
+    gripper = nominal_gripper("left", 0)
+    rng = np.random.default_rng(2)
+    flipped_without, flipped_with = 0, 0
+    for k in range(60):
+        T = looking_at_camera(0.7 * direction(rng.uniform(0, 80), rng.uniform(0, 360)),
+                              roll_deg=rng.uniform(-40, 40), tilt_deg=rng.uniform(0, 15))
+        tag = facing_tags(gripper, T, cam)[0]
+        corners = observed_corners(cam, gripper, T, rng, noise_px=0.25, only={tag})
+        prior = se3.transform(se3.rotation_from_rotvec(np.radians(rng.normal(0, 2, 3))) @ T[:3, :3],
+                              T[:3, 3] + rng.normal(0, 0.005, 3))
+        plain = fit_gripper_pose(cam, gripper, corners, None, CONFIG)
+        guided = fit_gripper_pose(cam, gripper, corners, prior, CONFIG)
+        flipped_without += errors(plain.T_cam_gripper, T)[1] > 10.0
+        flipped_with += errors(guided.T_cam_gripper, T)[1] > 10.0
+    assert flipped_without >= 10  # the ambiguity is real at this size (23 px) and noise
+    assert flipped_with <= flipped_without / 2
+
+
+def test_a_tag_inconsistent_with_the_body_is_dropped():
+    cam = paper_camera()
+    gripper = nominal_gripper("left", 0)
+    rng = np.random.default_rng(3)
+    T = looking_at_camera(0.5 * direction(40.0, 200.0), turn_deg=35.0)
+    corners = observed_corners(cam, gripper, T, rng)
+    assert len(corners) >= 3
+    bad = sorted(corners)[0]
+    corners[bad] = corners[bad] + [9.0, -6.0]  # a misread or misplaced tag
+    fit = fit_gripper_pose(cam, gripper, corners, None, CONFIG)
+    assert fit.rejected_ids == (bad,)
+    mm, deg = errors(fit.T_cam_gripper, T)
+    assert mm < 1.5 and deg < 0.5
+
+
+def test_pnp_on_rays_returns_both_planar_solutions():
+    gripper = nominal_gripper("left", 0)
+    cam = paper_camera()
+    T = looking_at_camera(np.array([0.1, 0.0, 0.6]))
+    tag = facing_tags(gripper, T, cam)[0]
+    p = gripper.tag_corners_gripper()[tag]
+    rays = se3.normalize(p @ T[:3, :3].T + T[:3, 3])
+    solutions = pnp_on_rays(rays, p)
+    assert len(solutions) == 2
+    assert min(errors(S, T)[0] for S in solutions) < 1e-3
+
+
+def test_prediction_extrapolates_constant_velocity_and_caps_it():
+    T0 = looking_at_camera(np.array([0.0, 0.0, 0.5]))
+    step = se3.transform(se3.rotation_from_rotvec([0.0, 0.02, 0.0]), [0.01, 0.0, 0.0])
+    T1 = step @ T0
+    dt = 33_000_000
+    T2 = predict_pose([(0, T0), (dt, T1)], 2 * dt, 0.25)
+    np.testing.assert_allclose(T2[:3, 3], T1[:3, 3] + (T1[:3, 3] - T0[:3, 3]), atol=1e-9)
+    far = predict_pose([(0, T0), (dt, T1)], dt + 10 * 10**9, 0.25)  # 10 s later: capped at 0.25 s
+    per_frame = np.linalg.norm(T1[:3, 3] - T0[:3, 3])
+    assert np.isclose(np.linalg.norm(far[:3, 3] - T1[:3, 3]), per_frame * 0.25 / 0.033)
+
+
+def test_gripper_view_holds_the_tags_and_magnifies_small_ones():
+    cam = paper_camera()
+    gripper = nominal_gripper("left", 0)
+    for theta in (10.0, 100.0):
+        T = looking_at_camera(0.8 * direction(theta, 60.0))
+        view = gripper_view(cam, gripper, T, CONFIG)
+        for tag_id in facing_tags(gripper, T, cam):
+            p = gripper.tag_corners_gripper()[tag_id] @ T[:3, :3].T + T[:3, 3]
+            uv, ok = view.project_to_view(p)
+            assert ok.all() and (uv >= 0).all() and (uv <= view.width_px - 1).all()
+            edge = np.linalg.norm(uv - np.roll(uv, 1, axis=0), axis=1).mean()
+            assert edge > 0.8 * CONFIG.target_tag_px or view.width_px >= CONFIG.track_max_px
+    behind = looking_at_camera(np.array([0.0, 0.0, -0.5]))  # behind the lens: nothing to look at
+    assert gripper_view(cam, gripper, behind, CONFIG) is None
+
+
+def test_search_tiles_cover_the_image_circle_with_overlap():
+    cam = paper_camera()
+    tiles = search_tiles(cam, 512, 80)
+    rng = np.random.default_rng(4)
+    rays = se3.normalize(rng.normal(size=(4000, 3)))
+    rays = rays[se3.angle_from_axis(rays) <= cam.theta_max_rad]
+    uv, _ = cam.project(rays)
+    half = 39.0  # a tag up to 78 px wide centred anywhere lies whole inside some tile
+    inside = np.zeros(len(uv), bool)
+    for t in tiles:
+        inside |= ((uv[:, 0] - half >= t.x0) & (uv[:, 0] + half <= t.x1 - 1) &
+                   (uv[:, 1] - half >= t.y0) & (uv[:, 1] + half <= t.y1 - 1))
+    edge = (uv[:, 0] < half) | (uv[:, 1] < half) | (uv[:, 0] > cam.width - 1 - half) | (uv[:, 1] > cam.height - 1 - half)
+    assert inside[~edge].all()
+    assert sum((t.x1 - t.x0) * (t.y1 - t.y0) for t in tiles) < 1.4 * cam.width * cam.height
+
+
+def test_grippers_sharing_a_tag_id_are_refused():
+    a, b = nominal_gripper("left", 0), nominal_gripper("right", 3)  # ids 0-5 and 3-8
+    with pytest.raises(FvlaError, match="tag id 3 is on both"):
+        check_disjoint([a, b])
