@@ -18,36 +18,60 @@ import json
 import os
 import shutil
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from fvla.calibrate import se3
-from fvla.calibrate.camera import FisheyeCamera, load_camera
+from fvla.calibrate.camera import FisheyeCamera, load_camera, paper_camera
 from fvla.calibrate.gripper import Gripper, load_gripper
 from fvla.collect.ingest import ingest, read_index
 from fvla.collect.reader import FrameReader
-from fvla.collect.synth import SynthConfig, synth
+from fvla.collect.synth import SynthConfig, scaled_camera, synth
 from fvla.trackfile import read_track
 from fvla.tracking.apriltag import TagDetector
 from fvla.tracking.config import DetectConfig
+from fvla.errors import FvlaError
+from fvla.files import write_text_atomic
 from fvla.tracking.detect import detect
 
 SEED = 7  # not the default session's: the bench runs on episodes nothing was tuned on
 
 
-def bench_session(cache: Path, episodes: int, seconds: float, scale: float) -> Path:
+@dataclass(frozen=True)
+class Setup:
+    """A synthetic camera and gripper to bench on."""
+
+    name: str
+    size_px: int  # square images
+    fov_deg: float
+    tag_mm: float
+
+    def camera(self) -> FisheyeCamera:
+        """The paper's lens scaled onto a ``size_px`` sensor, its valid field ``fov_deg``."""
+        cam = scaled_camera(paper_camera(), self.size_px / paper_camera().width)
+        return replace(cam, max_fov_deg=self.fov_deg)
+
+
+# The issue's independent check (where the baseline's single-tag flips show) and the paper's camera.
+SETUPS = (Setup("1600px-210deg-26mm", 1600, 210.0, 26.0), Setup("1944px-220deg-30mm", 1944, 220.0, 30.0))
+
+
+def bench_session(cache: Path, setup: Setup, episodes: int, seconds: float) -> Path:
     """The synthetic session (made once, kept in ``cache``); returns its handheld folder."""
-    config = SynthConfig(episodes=episodes, seconds=seconds, scale=scale, seed=SEED, calibration_frames=0,
-                         robot_episodes=0)
+    config = SynthConfig(episodes=episodes, seconds=seconds, seed=SEED, calibration_frames=0,
+                         robot_episodes=0, tag_size_m=setup.tag_mm / 1000)
+    wanted = {"config": json.loads(json.dumps(config.__dict__)), "camera": setup.camera().to_dict()}
     try:
-        if json.loads((cache / "synth.json").read_text())["config"] == json.loads(json.dumps(config.__dict__)):
+        if json.loads((cache / "bench.json").read_text()) == wanted:
             return cache / "handheld"
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError):
         pass
     shutil.rmtree(cache, ignore_errors=True)
-    synth(cache, config, log=lambda m: print(f"fvla-track bench: {m}", flush=True))
+    synth(cache, config, camera=setup.camera(), log=lambda m: print(f"fvla-track bench: {m}", flush=True))
+    write_text_atomic(cache / "bench.json", json.dumps(wanted))
     return cache / "handheld"
 
 
@@ -118,11 +142,11 @@ def decode_fps(video: Path) -> float:
     return n / (time.perf_counter() - started)
 
 
-def main_bench(episodes: int, seconds: float, scale: float, baseline_every: int, cache: Path) -> dict:
-    folder = bench_session(cache, episodes, seconds, scale)
+def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int, cache: Path) -> dict:
+    folder = bench_session(cache / setup.name, setup, episodes, seconds)
     camera = load_camera(folder / "camera.json")
     grippers = [load_gripper(p) for p in sorted(folder.glob("*.gripper.json"))]
-    work = cache / "work"
+    work = cache / setup.name / "work"
     shutil.rmtree(work, ignore_errors=True)
     ingest(folder, work, camera)
     started = time.perf_counter()
@@ -144,25 +168,32 @@ def main_bench(episodes: int, seconds: float, scale: float, baseline_every: int,
         decode_s += record.frames / decode_fps(folder / record.source)
         n_frames += record.frames
     on_base = {k: v for k, v in truth.items() if k[:2] in base_frames}
-    ours_acc = accuracy(ours, truth)
-    ours_on_base = accuracy(ours, on_base)
-    base_acc = accuracy(base, on_base)
-    ours_fps = n_frames / ours_s
-    base_fps = len(base_frames) / base_s
-    result = {
-        "bench": "track-detect", "video": f"{camera.width}x{camera.height}", "episodes": episodes,
-        "frames": n_frames, "cpu_cores": os.cpu_count(),
-        "ours": {**ours_acc, "fps": round(ours_fps, 1)},
+    base_acc, ours_on_base = accuracy(base, on_base), accuracy(ours, on_base)
+    ours_fps, base_fps = n_frames / ours_s, len(base_frames) / base_s
+    return {
+        "video": f"{camera.width}x{camera.height}", "fov_deg": camera.max_fov_deg, "tag_mm": setup.tag_mm,
+        "episodes": episodes, "frames": n_frames,
+        "ours": {**accuracy(ours, truth), "fps": round(ours_fps, 1)},
         "baseline": {**base_acc, "fps": round(base_fps, 2), "frames": len(base_frames)},
         "ours_on_baseline_frames": ours_on_base,
         "decode_only_fps": round(n_frames / decode_s, 1),
         "p95_mm_ratio": round(base_acc.get("p95_mm", np.nan) / max(ours_on_base.get("p95_mm", np.nan), 1e-9), 2),
+        "median_mm_ratio": round(base_acc.get("median_mm", np.nan) / max(ours_on_base.get("median_mm", np.nan), 1e-9), 2),
         "fps_ratio": round(ours_fps / base_fps, 1),
-        "targets": {"posed_fraction": 0.995, "p95_mm_ratio": 3.0, "fps": 60.0, "fps_ratio": 3.0},
-        "reasons": {ep: {g: s["reasons"] for g, s in _summaries(work, ep).items()} for ep in
-                    (r.episode for r in read_index(work))},
+        "reasons": {ep: {g: s["reasons"] for g, s in _summaries(work, ep).items()}
+                    for ep in (r.episode for r in read_index(work))},
         "failed": summary["failures"],
     }
+
+
+def main_bench(episodes: int, seconds: float, baseline_every: int, cache: Path, setups: str = "all") -> dict:
+    chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
+    if not chosen:
+        raise FvlaError(f"no bench setup named {setups!r}; choose from {', '.join(s.name for s in SETUPS)}")
+    result = {"bench": "track-detect", "cpu_cores": os.cpu_count(),
+              "targets": {"posed_fraction": 0.995, "p95_mm_ratio": 3.0, "median_mm_ratio": 1.0,
+                          "fps_1944": 60.0, "fps_ratio": 3.0},
+              **{s.name: bench_setup(s, episodes, seconds, baseline_every, cache) for s in chosen}}
     print(json.dumps(result), flush=True)
     return result
 

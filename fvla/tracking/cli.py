@@ -2,7 +2,7 @@
 
     fvla-track detect RAW --camera camera.json --gripper G.json [--gripper G2.json] --out WORK
                       [--episodes PATTERN] [--config F] [--set name=value ...]
-    fvla-track bench [--episodes N] [--seconds S] [--scale F] [--baseline-every K]
+    fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K]
 
 ``detect`` ingests RAW into WORK on the way (only what changed), then finds every gripper's tags
 in each episode (in magnified rectified views around the predicted gripper, searching the whole
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="accuracy and speed against the naive baseline; prints JSON")
     b.add_argument("--episodes", type=int, default=2, help="synthetic handheld episodes")
     b.add_argument("--seconds", type=float, default=8.0, help="length of each")
-    b.add_argument("--scale", type=float, default=1.0, help="image size relative to 1944²")
+    b.add_argument("--setups", default="all", help="comma-separated setup names (default: all)")
     b.add_argument("--baseline-every", type=int, default=1,
                    help="run the (slow) baseline on every k-th frame only")
     b.add_argument("--cache", type=Path, default=Path("out/bench-track"),
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> None:
     if args.command == "bench":
         from fvla.tracking.bench import main_bench
 
-        main_bench(args.episodes, args.seconds, args.scale, args.baseline_every, args.cache)
+        main_bench(args.episodes, args.seconds, args.baseline_every, args.cache, args.setups)
     else:
         run_detect(args)
 

@@ -26,15 +26,18 @@ class DetectConfig:
     # -- the search: crops tiling the fisheye's image circle ------------------------------------
     search_tile_px: int = 512
     search_overlap_px: int = 80  # any tag smaller than this lies whole inside some tile
-    search_tiles_per_frame: int = 4  # while a gripper is lost, this many tiles per frame
-    # (the first frame of an episode is searched whole)
+    search_tiles_per_frame: int = 4  # while a gripper is lost, this many crops per frame (the
+    # first frame of an episode is searched whole) ...
+    idle_search_tiles_per_frame: int = 1  # ... and this many once it has been gone idle_after_s
+    idle_after_s: float = 2.0  # (or was never seen): an absent gripper costs little
 
     # -- the pose --------------------------------------------------------------------------------
     inlier_px: float = 3.0  # a tag fits a candidate pose if its corners' RMS error is below this
     max_tag_reproj_px: float = 2.5  # after the fit, a tag worse than this (and than
     reject_ratio: float = 4.0  # this times the others' median) is inconsistent with the body
-    ambiguity_ratio: float = 3.0  # a flip whose error is within this factor is ambiguous:
-    # the previous pose decides
+    ambiguity_ratio: float = 3.0  # a flip whose error is within this factor (plus
+    ambiguity_px: float = 0.5  # this, the corners' noise) of the best is ambiguous: the
+    # previous pose decides, and without a recent one the frame gets no pose
     huber_px: float = 1.0  # robust loss on corner residuals in the refinement
     refine_iterations: int = 8
 
@@ -47,9 +50,10 @@ class DetectConfig:
             raise ValueError("need 0 < track_min_px <= track_max_px")
         if not 0 <= self.search_overlap_px < self.search_tile_px:
             raise ValueError("need 0 <= search_overlap_px < search_tile_px")
-        if self.search_tiles_per_frame < 1:
-            raise ValueError("search_tiles_per_frame must be >= 1")
-        if min(self.inlier_px, self.max_tag_reproj_px, self.huber_px, self.reject_ratio) <= 0:
+        if min(self.search_tiles_per_frame, self.idle_search_tiles_per_frame) < 1 or self.idle_after_s < 0:
+            raise ValueError("search_tiles_per_frame and idle_search_tiles_per_frame must be >= 1, "
+                             "idle_after_s >= 0")
+        if min(self.inlier_px, self.max_tag_reproj_px, self.huber_px, self.reject_ratio) <= 0 or self.ambiguity_px < 0:
             raise ValueError("the pose thresholds must be positive")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")

@@ -7,7 +7,8 @@ all corners together (SQPnP; IPPE's two solutions when every tag seen lies in on
 each tag alone (IPPE's two), and from the previous frame's prediction; the one most tags agree
 with is refined by Levenberg-Marquardt on the corners' reprojection error in fisheye pixels
 (Huber-weighted), tags that still disagree with the body are dropped, and a planar flip whose
-error is as small as the chosen pose's is settled by the prediction.
+error is as small as the chosen pose's is settled by the prediction (without one, the fit says
+so, and the tracker does not trust it).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ class PoseFit:
     tag_ids: tuple[int, ...]  # the tags the pose rests on
     rejected_ids: tuple[int, ...]  # tags whose corners disagree with the body
     reproj_px: float  # RMS corner error of the kept tags, fisheye pixels
-    ambiguous: bool  # a planar flip fitted as well, and the prediction chose
+    ambiguity: str = ""  # a planar flip fits as well: "resolved" by the prediction, or "unresolved"
 
 
 def pnp_on_rays(rays_cam: np.ndarray, points_obj: np.ndarray) -> list[np.ndarray]:
@@ -108,7 +109,10 @@ def refine_pose(camera: FisheyeCamera, T: np.ndarray, points_obj: np.ndarray, uv
     c = cost(r)
     for _ in range(iterations):
         # d(uv)/dδ: the rotation part is a^T (-[p]x) = p x a for each row a of d(uv)/dp
-        J = np.concatenate((np.cross(p[:, None, :], J_proj), J_proj), axis=2).reshape(-1, 6)
+        x, y, z = p[:, None, 0], p[:, None, 1], p[:, None, 2]
+        a0, a1, a2 = J_proj[..., 0], J_proj[..., 1], J_proj[..., 2]
+        J_rot = np.stack((y * a2 - z * a1, z * a0 - x * a2, x * a1 - y * a0), axis=-1)
+        J = np.concatenate((J_rot, J_proj), axis=2).reshape(-1, 6)
         a = np.abs(r)
         w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
         H = J.T @ (J * w[:, None])
@@ -119,7 +123,7 @@ def refine_pose(camera: FisheyeCamera, T: np.ndarray, points_obj: np.ndarray, uv
             r_new, p_new, J_new = residuals(T_new)
             c_new = cost(r_new)
             if c_new < c:
-                converged = c - c_new < 1e-6 * c
+                converged = c - c_new < 1e-5 * c
                 T, r, p, J_proj, c, lam = T_new, r_new, p_new, J_new, c_new, max(lam / 10, 1e-7)
                 break
             lam *= 10
@@ -182,7 +186,8 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
     refined.sort(key=lambda s: s[2])
     T, inliers, err = refined[0]
     flips = [s for s in refined[1:] if _rotation_gap(s[0], T) > np.radians(10.0)
-             and s[2] < config.ambiguity_ratio * max(err, 1e-3)]
+             and s[2] < config.ambiguity_ratio * err + config.ambiguity_px]
+    ambiguity = ("resolved" if prior is not None else "unresolved") if flips else ""
     if flips and prior is not None:
         T, inliers, err = min([refined[0], *flips], key=lambda s: _rotation_gap(s[0], prior))
 
@@ -200,4 +205,4 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
     if not np.isfinite(tag_rms).all():
         return None
     rejected = tuple(i for i in ids if i not in inliers)
-    return PoseFit(T, inliers, rejected, float(np.sqrt(np.mean(tag_rms ** 2))), bool(flips))
+    return PoseFit(T, inliers, rejected, float(np.sqrt(np.mean(tag_rms ** 2))), ambiguity)

@@ -40,7 +40,7 @@ class TagSeen:
     decision_margin: float
     hamming: int
     view: str  # "track:<gripper>" (the magnified view) or "tile:<k>" (a search crop)
-    rejected: str = ""  # "", "margin", "hamming" or "layout"
+    rejected: str = ""  # "", "margin", "hamming", "layout" or "ambiguous" (a flip nothing settles)
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,7 +116,7 @@ class GripperTracker:
 
         missing = [t for t in self.tracks if not _usable(seen[t.gripper.name])]
         if missing:
-            found = self._search(grey, missing)
+            found = self._search(grey, missing, t_ns)
             for track in missing:
                 views[track.gripper.name].append("search")
             for track, tags in found.items():
@@ -143,6 +143,10 @@ class GripperTracker:
             return None
         return predict_pose(track.history, t_ns, self.config.max_prediction_s)
 
+    def _fresh(self, track: _Track, t_ns: int) -> bool:
+        """Whether the gripper's prediction is recent enough to settle a planar flip."""
+        return bool(track.history) and (t_ns - track.history[-1][0]) * 1e-9 <= self.config.max_prediction_s
+
     def _pad_rad(self, track: _Track, t_ns: int) -> float:
         """Extra half-angle for a gripper not seen for a while: it may have moved anywhere within
         its reach at a hand's speed (about 30° a second at working distances)."""
@@ -162,12 +166,15 @@ class GripperTracker:
                 out.append(self._screened(d, uv, name))
         return out
 
-    def _search(self, grey: np.ndarray, missing: list[_Track]) -> dict[_Track, list[TagSeen]]:
+    def _search(self, grey: np.ndarray, missing: list[_Track], t_ns: int) -> dict[_Track, list[TagSeen]]:
         """Detect in the search crops due this frame; the tags found, per missing gripper."""
         if self._first:
             tiles = self.tiles
         else:
-            k = min(self.config.search_tiles_per_frame, len(self.tiles))
+            recent = any(t.history and (t_ns - t.history[-1][0]) * 1e-9 < self.config.idle_after_s
+                         for t in missing)
+            k = self.config.search_tiles_per_frame if recent else self.config.idle_search_tiles_per_frame
+            k = min(k, len(self.tiles))
             tiles = [self.tiles[(self._next_tile + j) % len(self.tiles)] for j in range(k)]
             self._next_tile = (self._next_tile + k) % len(self.tiles)
         found: dict[_Track, dict[int, TagSeen]] = {}
@@ -194,7 +201,11 @@ class GripperTracker:
                 prediction: np.ndarray | None) -> GripperFrame:
         name = track.gripper.name
         good = {s.tag_id: s.corners_px for s in tags if not s.rejected}
-        fit = fit_gripper_pose(self.camera, track.gripper, good, prediction, self.config) if good else None
+        prior = prediction if self._fresh(track, t_ns) else None
+        fit = fit_gripper_pose(self.camera, track.gripper, good, prior, self.config) if good else None
+        if fit is not None and fit.ambiguity == "unresolved":
+            tags = [s if s.rejected else _mark(s, "ambiguous") for s in tags]
+            fit = None  # a planar flip nothing can settle: no pose beats a wrong one
         if fit is not None:
             tags = [s if s.tag_id not in fit.rejected_ids or s.rejected else _mark(s, "layout") for s in tags]
             track.history = [*track.history[-1:], (t_ns, fit.T_cam_gripper)]

@@ -68,21 +68,18 @@ def facing_tags(gripper: Gripper, T_cam_gripper: np.ndarray, camera: FisheyeCame
 
 def gripper_view(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndarray,
                  config: DetectConfig, pad_rad: float = 0.0) -> VirtualView | None:
-    """The magnified view around a gripper at a (predicted) pose: it holds all its tags, and is
-    zoomed so that the smallest tag facing the camera spans ``target_tag_px``. None when no
-    tag would face the camera inside the valid field."""
+    """The magnified view around a gripper at a (predicted) pose: it holds the tags that face
+    the camera, zoomed so that the typical one spans ``target_tag_px``. None when no tag would
+    face the camera inside the valid field."""
     facing = facing_tags(gripper, T_cam_gripper, camera)
     if not facing:
         return None
     corners = gripper.tag_corners_gripper()
-    points = np.concatenate([corners[i] for i in gripper.tag_ids]) @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
+    points = np.concatenate([corners[i] for i in facing]) @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
     uv, valid = camera.project(points)
-    sizes = []
-    for k, tag_id in enumerate(gripper.tag_ids):
-        if tag_id in facing and valid[4 * k: 4 * k + 4].all():
-            quad = uv[4 * k: 4 * k + 4]
-            sizes.append(float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).mean()))
-    tag_px = min(sizes) if sizes else config.target_tag_px
+    quads = uv.reshape(-1, 4, 2)[valid.reshape(-1, 4).all(axis=1)]
+    sizes = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+    tag_px = float(sizes.min()) if len(sizes) else config.target_tag_px
     zoom = float(np.clip(config.target_tag_px / max(tag_px, 1e-6), 1.0, config.max_zoom))
     return view_around(camera, points, max_px=config.track_max_px, margin=config.track_margin,
                        min_px=config.track_min_px, zoom=zoom,
