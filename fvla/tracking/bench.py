@@ -5,7 +5,8 @@ handheld episodes with ground truth (the synthetic world's, written beside the v
 - The naive baseline, on the same frames: pupil-apriltags on the full frame at quad_decimate 1
   (all cores), the corners undistorted with ``cv2.fisheye.undistortPoints``, ``cv2.solvePnP``
   on all of a gripper's tags.
-- The decoder alone (the collect frame reader, grey), which bounds any tracker's throughput.
+- The decoder alone (the collect frame reader, grey), which bounds any tracker's throughput,
+  and the tracker alone on frames decoded beforehand (what is left once decoding is paid).
 
 Accuracy: position (mm) and rotation (deg) error of every pose against the truth, median and
 95th percentile; coverage: the share of frames with a tag facing the camera that get a pose.
@@ -36,6 +37,7 @@ from fvla.tracking.config import DetectConfig
 from fvla.errors import FvlaError
 from fvla.files import write_text_atomic
 from fvla.tracking.detect import detect
+from fvla.tracking.tracker import GripperTracker
 
 SEED = 7  # not the default session's: the bench runs on episodes nothing was tuned on
 
@@ -135,6 +137,17 @@ def naive_poses(video: Path, camera: FisheyeCamera, grippers: list[Gripper], eve
     return out, frames, len(frames) / (time.perf_counter() - started)
 
 
+def tracking_only_fps(video: Path, camera: FisheyeCamera, grippers: list[Gripper], frames: int = 120) -> float:
+    """The tracker alone, on frames decoded beforehand (what decoding leaves it)."""
+    with FrameReader(video, "grey") as reader:
+        decoded = [(f.t_ns, f.image) for f, _ in zip(reader, range(frames))]
+    tracker = GripperTracker(camera, grippers, DetectConfig())
+    started = time.perf_counter()
+    for t_ns, image in decoded:
+        tracker.process(t_ns, image)
+    return len(decoded) / (time.perf_counter() - started)
+
+
 def decode_fps(video: Path) -> float:
     started = time.perf_counter()
     with FrameReader(video, "grey") as reader:
@@ -167,6 +180,8 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
         base_s += len(frames) / fps
         decode_s += record.frames / decode_fps(folder / record.source)
         n_frames += record.frames
+    first = read_index(work)[0]
+    track_fps = tracking_only_fps(folder / first.source, camera, grippers)
     on_base = {k: v for k, v in truth.items() if k[:2] in base_frames}
     base_acc, ours_on_base = accuracy(base, on_base), accuracy(ours, on_base)
     ours_fps, base_fps = n_frames / ours_s, len(base_frames) / base_s
@@ -177,6 +192,7 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
         "baseline": {**base_acc, "fps": round(base_fps, 2), "frames": len(base_frames)},
         "ours_on_baseline_frames": ours_on_base,
         "decode_only_fps": round(n_frames / decode_s, 1),
+        "tracking_only_fps": round(track_fps, 1),  # first episode, frames decoded beforehand
         "p95_mm_ratio": round(base_acc.get("p95_mm", np.nan) / max(ours_on_base.get("p95_mm", np.nan), 1e-9), 2),
         "median_mm_ratio": round(base_acc.get("median_mm", np.nan) / max(ours_on_base.get("median_mm", np.nan), 1e-9), 2),
         "fps_ratio": round(ours_fps / base_fps, 1),
