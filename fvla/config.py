@@ -73,20 +73,36 @@ def parse_overrides(items: list[str] | None) -> dict[str, str]:
 def load_config(cls: type[C], path: str | Path | None = None,
                 overrides: list[str] | None = None) -> C:
     """Defaults of ``cls``, then the JSON file at ``path`` (if any), then ``--set`` overrides."""
+    return load_configs((cls,), path, overrides)[0]
+
+
+def _read_json_object(path: Path) -> dict[str, Any]:
+    try:
+        loaded = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FvlaError(f"config file not found: {path}") from None
+    except json.JSONDecodeError as exc:
+        raise FvlaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(loaded, dict):
+        raise FvlaError(f"{path}: expected a JSON object of settings")
+    return loaded
+
+
+def load_configs(classes: tuple[type, ...], path: str | Path | None = None,
+                 overrides: list[str] | None = None) -> tuple:
+    """Several stages' settings from one file and one set of ``--set`` overrides (for commands
+    that run several stages): each name goes to the class that declares it."""
     values: dict[str, Any] = {}
     if path is not None:
-        path = Path(path)
-        try:
-            loaded = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise FvlaError(f"config file not found: {path}") from None
-        except json.JSONDecodeError as exc:
-            raise FvlaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-        if not isinstance(loaded, dict):
-            raise FvlaError(f"{path}: expected a JSON object of settings")
-        values.update(loaded)
+        values.update(_read_json_object(Path(path)))
     values.update(parse_overrides(overrides))
-    return build_config(cls, values, str(path) if path else "--set")
+    owners = {f.name: cls for cls in classes for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(owners))
+    if unknown:
+        raise FvlaError(f"{path or '--set'}: unknown setting(s) {', '.join(unknown)}; known: "
+                        f"{', '.join(sorted(owners))}")
+    return tuple(build_config(cls, {k: v for k, v in values.items() if owners[k] is cls}, str(path or "--set"))
+                 for cls in classes)
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, settings: str) -> None:

@@ -1,13 +1,18 @@
 """``fvla-track``: the grippers' tracks from the episodes' videos.
 
-    fvla-track detect RAW --camera camera.json --gripper G.json [--gripper G2.json] --out WORK
+    fvla-track detect|smooth|run RAW --camera camera.json --gripper G.json [--gripper G2.json] --out WORK
                       [--episodes PATTERN] [--config F] [--set name=value ...]
     fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K]
+    fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
+    fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES]
 
 ``detect`` ingests RAW into WORK on the way (only what changed), then finds every gripper's tags
 in each episode (in magnified rectified views around the predicted gripper, searching the whole
 image when one is lost) and writes per episode ``tags.csv``, ``coverage.csv``, ``track.csv`` and
-``detect.json`` under ``WORK/<episode>/``. ``bench`` measures accuracy and speed on synthetic
+``detect.json`` under ``WORK/<episode>/``; ``smooth`` fuses each gripper's detections over the
+episode in a GTSAM smoother (gaps interpolated, a sigma per frame) and rewrites ``track.csv``;
+``run`` does both in order (``open`` stays empty until a state model exists); ``view`` writes one
+episode's frames, detections, poses and plots to a Rerun recording. ``bench`` measures accuracy and speed on synthetic
 episodes with ground truth against the naive full-frame baseline, and prints JSON.
 """
 
@@ -18,7 +23,7 @@ import json
 import sys
 from pathlib import Path
 
-from fvla.config import add_config_arguments, load_config
+from fvla.config import add_config_arguments, load_configs
 from fvla.errors import run_command
 
 PROG = "fvla-track"
@@ -27,14 +32,17 @@ PROG = "fvla-track"
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("detect", help="tag detections and per-frame gripper poses")
-    d.add_argument("raw", type=Path, help="the raw folder (ingested into WORK on the way)")
-    d.add_argument("--camera", type=Path, required=True, help="the calibrated camera.json")
-    d.add_argument("--gripper", type=Path, action="append", required=True,
-                   help="a gripper.json (once per gripper in the scene)")
-    d.add_argument("--out", type=Path, required=True, help="the work folder")
-    d.add_argument("--episodes", default="*", help="only episodes whose id matches this pattern")
-    add_config_arguments(d, "DetectConfig")
+    for name, helptext, settings in (("detect", "tag detections and per-frame gripper poses", "DetectConfig"),
+                                     ("smooth", "the detections fused over each episode (GTSAM)", "SmoothConfig"),
+                                     ("run", "detect, then smooth", "DetectConfig and SmoothConfig")):
+        d = sub.add_parser(name, help=helptext)
+        d.add_argument("raw", type=Path, help="the raw folder (ingested into WORK on the way)")
+        d.add_argument("--camera", type=Path, required=True, help="the calibrated camera.json")
+        d.add_argument("--gripper", type=Path, action="append", required=True,
+                       help="a gripper.json (once per gripper in the scene)")
+        d.add_argument("--out", type=Path, required=True, help="the work folder")
+        d.add_argument("--episodes", default="*", help="only episodes whose id matches this pattern")
+        add_config_arguments(d, settings)
     b = sub.add_parser("bench", help="accuracy and speed against the naive baseline; prints JSON")
     b.add_argument("--episodes", type=int, default=2, help="synthetic handheld episodes")
     b.add_argument("--seconds", type=float, default=8.0, help="length of each")
@@ -43,23 +51,42 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the (slow) baseline on every k-th frame only")
     b.add_argument("--cache", type=Path, default=Path("out/bench-track"),
                    help="where the synthetic episodes are kept between runs")
+    v = sub.add_parser("view", help="an episode's tracking in Rerun (a .rrd file or a live viewer)")
+    v.add_argument("episode", type=Path, help="the episode's folder, WORK/<episode>")
+    v.add_argument("--camera", type=Path, required=True, help="the calibrated camera.json")
+    v.add_argument("--gripper", type=Path, action="append", required=True, help="a gripper.json (once per gripper)")
+    v.add_argument("--out", type=Path, help="the .rrd file to write (default WORK/<episode>/track.rrd)")
+    v.add_argument("--spawn", action="store_true", help="stream to a Rerun viewer instead of a file")
+    add_config_arguments(v, "ViewConfig")
+    s = sub.add_parser("bench-smooth", help="the smoother against per-frame poses and a Kalman/RTS filter")
+    s.add_argument("--episodes", type=int, default=2, help="synthetic handheld episodes")
+    s.add_argument("--seconds", type=float, default=8.0, help="length of each")
+    s.add_argument("--setups", default="all", help="comma-separated setup names (default: all)")
+    s.add_argument("--cache", type=Path, default=Path("out/bench-track"),
+                   help="where the synthetic episodes are kept between runs")
     return parser
 
 
-def run_detect(args: argparse.Namespace) -> None:
+def run_stages(args: argparse.Namespace) -> None:
     from fvla.calibrate.camera import load_camera
     from fvla.collect.ingest import ingest
     from fvla.tracking.config import DetectConfig
     from fvla.tracking.detect import detect, load_grippers
+    from fvla.tracking.smooth import smooth
+    from fvla.tracking.smoother import SmoothConfig
 
     log = lambda m: print(f"{PROG}: {m}", flush=True)  # noqa: E731
-    config = load_config(DetectConfig, args.config, args.set)
+    detect_config, smooth_config = load_configs((DetectConfig, SmoothConfig), args.config, args.set)
     camera = load_camera(args.camera)
     grippers = load_grippers(args.gripper)
-    ingested = ingest(args.raw, args.out, camera, camera_path=args.camera, log=log)
-    log(f"ingest: {json.dumps(ingested)}")
-    summary = detect(args.out, camera, grippers, config, args.episodes, log=log)
-    print(f"{PROG}: {json.dumps(summary)}")
+    summary = {}
+    if args.command in ("detect", "run"):
+        ingested = ingest(args.raw, args.out, camera, camera_path=args.camera, log=log)
+        log(f"ingest: {json.dumps(ingested)}")
+        summary["detect"] = detect(args.out, camera, grippers, detect_config, args.episodes, log=log)
+    if args.command in ("smooth", "run"):
+        summary["smooth"] = smooth(args.out, camera, grippers, smooth_config, args.episodes, log=log)
+    print(f"{PROG}: {json.dumps(summary[args.command] if args.command != 'run' else summary)}")
 
 
 def run(args: argparse.Namespace) -> None:
@@ -67,8 +94,22 @@ def run(args: argparse.Namespace) -> None:
         from fvla.tracking.bench import main_bench
 
         main_bench(args.episodes, args.seconds, args.baseline_every, args.cache, args.setups)
+    elif args.command == "view":
+        from fvla.calibrate.camera import load_camera
+        from fvla.config import load_config
+        from fvla.tracking.detect import load_grippers
+        from fvla.tracking.view import ViewConfig, find_episode, write_view
+
+        work, episode = find_episode(args.episode)
+        path = write_view(work, episode, load_camera(args.camera), load_grippers(args.gripper), args.out,
+                          load_config(ViewConfig, args.config, args.set), spawn=args.spawn)
+        print(f"{PROG}: wrote {path} (open it with: rerun {path})" if path else f"{PROG}: streamed to the viewer")
+    elif args.command == "bench-smooth":
+        from fvla.tracking.bench_smooth import main_bench_smooth
+
+        main_bench_smooth(args.episodes, args.seconds, args.cache, args.setups)
     else:
-        run_detect(args)
+        run_stages(args)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,10 @@
 """``fvla-track detect``: every ingested episode's tag detections, coverage and per-frame poses.
 
 Per episode it writes into ``WORK/<episode>/`` the files of :mod:`fvla.tracking.detections`
-(``tags.csv``, ``coverage.csv``), ``track.csv`` (status ``measured`` or ``lost``, ``open``
-empty until the state stage runs) and last ``detect.json``, its summary and the fingerprint of
-its inputs: an episode whose fingerprint is unchanged is not redone.
+(``tags.csv``, ``coverage.csv``), ``poses.csv`` (the per-frame poses in track.csv's columns,
+status ``measured`` or ``lost``, ``open`` empty), ``track.csv`` (the same, until the smoother
+replaces it) and last ``detect.json``, its summary and the fingerprint of its inputs: an episode
+whose fingerprint is unchanged is not redone.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from fvla.tracking.detections import COVERAGE_COLUMNS, TAG_COLUMNS
 from fvla.tracking.tracker import REASONS, GripperFrame, GripperTracker, check_disjoint
 
 VERSION = 1
-FILES = ("tags.csv", "coverage.csv", "track.csv", "detect.json")
+FILES = ("tags.csv", "coverage.csv", "poses.csv", "track.csv", "detect.json")
 
 
 def fingerprint(record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gripper],
@@ -72,7 +73,8 @@ def track_frames(frames: Iterable[tuple[int, int, np.ndarray]], stamps_ns: np.nd
 
 
 def write_outputs(folder: Path, stamps_ns: np.ndarray, results: list[list[GripperFrame]]) -> None:
-    """tags.csv, coverage.csv and track.csv of one episode (each atomically)."""
+    """tags.csv, coverage.csv, poses.csv (the per-frame poses, which the smoother starts from)
+    and track.csv (the same until the smoother replaces it) of one episode, each atomically."""
     tags, coverage, track = [], [], []
     for frame, (t_ns, per_gripper) in enumerate(zip(stamps_ns.tolist(), results)):
         for g in per_gripper:
@@ -89,6 +91,7 @@ def write_outputs(folder: Path, stamps_ns: np.ndarray, results: list[list[Grippe
                 track.append([frame, t_ns, g.gripper, *[""] * 7, "lost", "", 0, ""])
     write_csv_atomic(folder / "tags.csv", TAG_COLUMNS, tags)
     write_csv_atomic(folder / "coverage.csv", COVERAGE_COLUMNS, coverage)
+    write_csv_atomic(folder / "poses.csv", TRACK_COLUMNS, track)
     write_csv_atomic(folder / "track.csv", TRACK_COLUMNS, track)
 
 

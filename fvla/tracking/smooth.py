@@ -1,0 +1,148 @@
+"""``fvla-track smooth``: every detected episode's tracks through the GTSAM smoother.
+
+Reads ``tags.csv`` (the corners: used ones, and those left out only because a planar flip could
+not be settled frame by frame: the motion prior settles it) and ``poses.csv`` (starting poses)
+of ``fvla-track detect``; writes ``track.csv`` (status ``measured``, ``interpolated`` or
+``lost``; a frame whose sigma exceeds the bounds is ``lost``: not trusted downstream),
+``track_sigma.csv`` (``frame,t_ns,gripper,pos_sigma_mm,rot_sigma_deg,trusted``) and last
+``smooth.json`` (segments per gripper, statuses, the fingerprint of the detections and settings).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import hashlib
+import json
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.gripper import Gripper
+from fvla.collect.ingest import episode_dir, read_index
+from fvla.collect.raw import read_frames_csv
+from fvla.errors import FvlaError
+from fvla.files import write_csv_atomic, write_text_atomic
+from fvla.trackfile import TRACK_COLUMNS, read_track
+from fvla.tracking.detections import read_tags
+from fvla.tracking.smoother import (FrameCorners, SmoothConfig, SmoothResult, smooth_gripper,
+                                   track_gripper_fixed_lag)
+
+SIGMA_COLUMNS = ("frame", "t_ns", "gripper", "pos_sigma_mm", "rot_sigma_deg", "trusted")
+SMOOTHED_FROM = ("", "ambiguous")  # tags.csv's ``rejected`` values whose corners the smoother uses
+
+
+def episode_inputs(folder: Path, camera: FisheyeCamera, grippers: list[Gripper]
+                   ) -> tuple[np.ndarray, dict[str, dict[int, FrameCorners]], dict[str, dict[int, np.ndarray]]]:
+    """An episode's stamps, and per gripper its frames' corners and per-frame poses."""
+    stamps = read_frames_csv(folder / "frames.csv")
+    rows: dict[tuple[str, int], list] = {}
+    for r in read_tags(folder / "tags.csv", used_only=False):
+        if r.rejected in SMOOTHED_FROM:
+            rows.setdefault((r.gripper, r.frame), []).append(r)
+    corners: dict[str, dict[int, FrameCorners]] = {g.name: {} for g in grippers}
+    for (name, frame), tags in rows.items():
+        if name not in corners:
+            continue
+        uv = np.concatenate([t.corners_px for t in tags])
+        rays, valid = camera.unproject(uv)
+        if valid.all():
+            corners[name][frame] = FrameCorners(frame, tuple(t.tag_id for t in tags), uv, rays)
+    seeds: dict[str, dict[int, np.ndarray]] = {g.name: {} for g in grippers}
+    for row in read_track(folder / "poses.csv"):
+        if row["status"] == "measured" and row["gripper"] in seeds:
+            seeds[row["gripper"]][int(row["frame"])] = se3.matrix_from_pose7(
+                [float(row[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
+    return stamps, corners, seeds
+
+
+def smooth_episode(folder: Path, camera: FisheyeCamera, grippers: list[Gripper],
+                   config: SmoothConfig) -> dict:
+    """Smooth one detected episode and write its files; returns its summary."""
+    stamps, corners, seeds = episode_inputs(folder, camera, grippers)
+    solve = smooth_gripper if config.mode == "batch" else track_gripper_fixed_lag
+    results = {g.name: solve(camera, g, stamps, corners[g.name], seeds[g.name], config) for g in grippers}
+    write_smoothed(folder, stamps, results)
+    summary = {}
+    for name, r in results.items():
+        status = Counter("untrusted" if (f.status != "lost" and not f.trusted) else f.status for f in r.frames)
+        summary[name] = {"segments": r.segments, **{k: status[k] for k in ("measured", "interpolated", "untrusted", "lost")},
+                         "median_sigma_mm": _median([f.pos_sigma_mm for f in r.frames if f.trusted]),
+                         "seconds": round(r.seconds, 2)}
+    return summary
+
+
+def write_smoothed(folder: Path, stamps: np.ndarray, results: dict[str, SmoothResult]) -> None:
+    track, sigma = [], []
+    for k, t_ns in enumerate(stamps.tolist()):
+        for name, r in results.items():
+            f = r.frames[k]
+            if f.T_cam_gripper is not None and f.trusted:
+                pose = [f"{v:.6f}" for v in se3.pose7_from_matrix(f.T_cam_gripper)]
+                reproj = "" if f.reproj_px is None else f"{f.reproj_px:.3f}"
+                track.append([k, t_ns, name, *pose, f.status, "", f.n_tags, reproj])
+            else:
+                track.append([k, t_ns, name, *[""] * 7, "lost", "", f.n_tags, ""])
+            if f.T_cam_gripper is not None:
+                sigma.append([k, t_ns, name, f"{f.pos_sigma_mm:.3f}", f"{f.rot_sigma_deg:.3f}", int(f.trusted)])
+            else:
+                sigma.append([k, t_ns, name, "", "", 0])
+    write_csv_atomic(folder / "track_sigma.csv", SIGMA_COLUMNS, sigma)
+    write_csv_atomic(folder / "track.csv", TRACK_COLUMNS, track)
+
+
+def smooth(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
+           config: SmoothConfig = SmoothConfig(), episodes: str = "*",
+           log: Callable[[str], None] = lambda m: None) -> dict:
+    """Smooth every detected episode of ``work`` (matching ``episodes``); an episode that fails
+    (or was never detected) is reported and skipped. Returns the run's summary."""
+    work = Path(work)
+    started = time.perf_counter()
+    records = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
+    if not records:
+        raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
+    done, unchanged, failed = [], [], {}
+    for n, record in enumerate(records, 1):
+        folder = episode_dir(work, record.episode)
+        try:
+            detected = json.loads((folder / "detect.json").read_text())["fingerprint"]
+        except (OSError, ValueError, KeyError):
+            failed[record.episode] = "not detected yet; run fvla-track detect (or run) first"
+            log(f"skip {record.episode}: {failed[record.episode]}")
+            continue
+        key = hashlib.sha256(json.dumps({"detect": detected, "config": asdict(config),
+                                         "grippers": [g.to_dict() for g in grippers]}, sort_keys=True).encode()).hexdigest()
+        if _up_to_date(folder, key):
+            unchanged.append(record.episode)
+            continue
+        try:
+            (folder / "smooth.json").unlink(missing_ok=True)
+            summary = smooth_episode(folder, camera, grippers, config)
+        except FvlaError as exc:
+            failed[record.episode] = str(exc)
+            log(f"  {record.episode}: failed: {exc}")
+            continue
+        write_text_atomic(folder / "smooth.json", json.dumps({"fingerprint": key, "summary": summary}, indent=1) + "\n")
+        done.append(record.episode)
+        log(f"[{n}/{len(records)}] {record.episode}: " + "; ".join(
+            f"{name} {s['segments']} segment(s), {s['measured']} measured, {s['interpolated']} interpolated, "
+            f"{s['untrusted']} untrusted, {s['lost']} lost" for name, s in summary.items()))
+    return {"episodes": len(records), "done": len(done), "unchanged": len(unchanged), "failed": len(failed),
+            "failures": failed, "seconds": round(time.perf_counter() - started, 2)}
+
+
+def _up_to_date(folder: Path, key: str) -> bool:
+    try:
+        state = json.loads((folder / "smooth.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return state.get("fingerprint") == key and (folder / "track.csv").exists() and (folder / "track_sigma.csv").exists()
+
+
+def _median(values: list[float]) -> float | None:
+    return round(float(np.median(values)), 3) if values else None

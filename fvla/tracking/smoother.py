@@ -1,0 +1,273 @@
+"""The gripper's track over a whole episode: one GTSAM factor graph per gripper and segment.
+
+The graph, in the style of GTSAM's SFM examples:
+
+- per frame time stamp k a ``Pose3`` ``X(k)``, the camera in the gripper frame (``T_gripper_cam``),
+  and its body velocity ``V(k)`` (a 6-vector, rotation first, as GTSAM orders Pose3's tangent);
+- per tag corner a ``Point3`` ``L(c)``, its place in the gripper frame from ``gripper.json``, held
+  there by a tight prior;
+- per detected corner a ``BearingFactor3D`` from ``X(k)`` to ``L(c)``, measured as the corner's
+  ray through the fisheye model (valid past 90°; a projection factor with ``Cal3Fisheye`` is
+  not), its noise the corner noise in pixels over the fisheye's resolution there, Cauchy-robust
+  so that a wrong detection cannot drag the track (its pull fades as it grows);
+- between consecutive stamps a ``WnoaMotionFactorPose3``: white noise on acceleration, whose
+  covariance follows from the time step (dropped frames and uneven stamps need nothing else).
+
+The camera-in-gripper pose is the variable because the bearing factor measures a point's
+direction in the pose's own frame: here the camera's. Frames without detections inside a gap of
+at most ``max_gap_s`` keep their variables and come out interpolated; longer gaps split the
+episode into segments, each its own graph. Marginal covariances give every frame a position and
+rotation sigma; a frame whose sigma exceeds the bounds is not trusted (``lost`` in track.csv).
+The batch solve over the whole episode is the default; ``track_gripper_fixed_lag`` runs the same
+graph causally through GTSAM's incremental fixed-lag smoother, for live use.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.gripper import Gripper
+from fvla.render.views import fisheye_resolution
+
+X = gtsam.symbol_shorthand.X
+V = gtsam.symbol_shorthand.V
+L = gtsam.symbol_shorthand.L
+
+
+ROBUST_LOSSES = {"cauchy": gtsam.noiseModel.mEstimator.Cauchy, "huber": gtsam.noiseModel.mEstimator.Huber}
+
+
+@dataclass(frozen=True)
+class SmoothConfig:
+    corner_sigma_px: float = 0.25  # a corner's detection noise (98% of errors within 2 sigma here)
+    robust_loss: str = "cauchy"  # "cauchy" (a wrong detection's pull fades) or "huber" (bounded)
+    robust_k: float = 2.0  # the loss's knee, in sigmas
+    q_rot: float = 20.0  # white-noise power of angular acceleration, rad²/s³
+    q_trans: float = 2.0  # ... and of linear acceleration (of the camera seen from the gripper), m²/s³
+    max_gap_s: float = 0.5  # gaps up to this long are interpolated; longer ones split the track
+    max_sigma_mm: float = 5.0  # frames whose position sigma exceeds this are not trusted
+    max_sigma_deg: float = 3.0  # ... nor those whose rotation sigma exceeds this
+    iterations: int = 30
+    mode: str = "batch"  # "batch": the whole episode at once; "fixed_lag": causal, for live use
+    lag_s: float = 1.0  # the fixed-lag smoother's window
+
+    def __post_init__(self) -> None:
+        if min(self.corner_sigma_px, self.robust_k, self.q_rot, self.q_trans) <= 0:
+            raise ValueError("corner_sigma_px, robust_k, q_rot and q_trans must be positive")
+        if self.robust_loss not in ROBUST_LOSSES:
+            raise ValueError(f"robust_loss must be one of {', '.join(ROBUST_LOSSES)}, not {self.robust_loss!r}")
+        if self.mode not in ("batch", "fixed_lag") or self.lag_s <= 0:
+            raise ValueError(f"mode must be batch or fixed_lag (not {self.mode!r}) and lag_s positive")
+        if self.max_gap_s < 0 or min(self.max_sigma_mm, self.max_sigma_deg) <= 0:
+            raise ValueError("max_gap_s must be >= 0 and the sigma bounds positive")
+
+
+@dataclass(frozen=True, eq=False)
+class FrameCorners:
+    """One frame's detected corners of one gripper: ``rays_cam[k]`` sees corner ``index[k]``
+    (tag ``tag_id`` of the gripper's layout, corner ``k % 4``), ``uv_px[k]`` where it was seen."""
+
+    frame: int
+    tag_ids: tuple[int, ...]
+    uv_px: np.ndarray  # (4n, 2)
+    rays_cam: np.ndarray  # (4n, 3)
+
+
+@dataclass(frozen=True, eq=False)
+class SmoothedFrame:
+    frame: int
+    status: str  # "measured", "interpolated" or "lost"
+    T_cam_gripper: np.ndarray | None
+    pos_sigma_mm: float
+    rot_sigma_deg: float
+    trusted: bool
+    n_tags: int
+    reproj_px: float | None  # RMS of this frame's corners under the smoothed pose
+
+
+@dataclass
+class SmoothResult:
+    frames: list[SmoothedFrame]
+    segments: int
+    seconds: float
+
+
+def segments_of(observed: list[int], stamps_ns: np.ndarray, max_gap_s: float) -> list[tuple[int, int]]:
+    """(first, last) frame of each run of observed frames whose gaps are at most ``max_gap_s``."""
+    out: list[tuple[int, int]] = []
+    for k in observed:
+        if out and (stamps_ns[k] - stamps_ns[out[-1][1]]) * 1e-9 <= max_gap_s:
+            out[-1] = (out[-1][0], k)
+        else:
+            out.append((k, k))
+    return out
+
+
+def _initial_poses(first: int, last: int, stamps_ns: np.ndarray,
+                   seeds: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """T_cam_gripper per frame of a segment: the per-frame poses where there are any, and
+    between them interpolated in time (lerp and slerp)."""
+    known = sorted(k for k in seeds if first <= k <= last)
+    out = {}
+    for k in range(first, last + 1):
+        if k in seeds:
+            out[k] = seeds[k]
+            continue
+        before = max((j for j in known if j < k), default=None)
+        after = min((j for j in known if j > k), default=None)
+        if before is None or after is None:
+            out[k] = seeds[before if after is None else after]
+            continue
+        s = (stamps_ns[k] - stamps_ns[before]) / max(stamps_ns[after] - stamps_ns[before], 1)
+        A, B = seeds[before], seeds[after]
+        out[k] = se3.transform(se3.slerp(A[:3, :3], B[:3, :3], float(s)), (1 - s) * A[:3, 3] + s * B[:3, 3])
+    return out
+
+
+def _pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3])
+
+
+def smooth_gripper(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarray,
+                   corners: dict[int, FrameCorners], seeds: dict[int, np.ndarray],
+                   config: SmoothConfig = SmoothConfig()) -> SmoothResult:
+    """The smoothed track of one gripper over an episode's frames. ``corners``: the frames
+    with detections; ``seeds``: per-frame poses (T_cam_gripper) to start from, at least one per
+    segment (frames with corners but no seed start from their neighbours)."""
+    started = time.perf_counter()
+    n = len(stamps_ns)
+    frames: list[SmoothedFrame | None] = [None] * n
+    points = gripper.tag_corners_gripper()
+    index = {tag_id: 4 * k for k, tag_id in enumerate(gripper.tag_ids)}
+    spans = segments_of(sorted(corners), stamps_ns, config.max_gap_s)
+    q = np.array([config.q_rot] * 3 + [config.q_trans] * 3)
+    used_spans = 0
+    for first, last in spans:
+        if not any(first <= k <= last for k in seeds):
+            continue  # nothing to start from: a segment of rejected detections only
+        used_spans += 1
+        init = _initial_poses(first, last, stamps_ns, seeds)
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for tag_id, c in points.items():
+            for j in range(4):
+                key = L(index[tag_id] + j)
+                graph.add(gtsam.PriorFactorPoint3(key, c[j], gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)))
+                values.insert(key, c[j])
+        for k in range(first, last + 1):
+            T_gc = se3.invert(init[k])
+            values.insert(X(k), _pose3(T_gc))
+            values.insert(V(k), np.zeros(6))
+            if k > first:
+                graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), stamps_ns[k - 1] * 1e-9 - stamps_ns[first] * 1e-9),
+                                                      gtsam.StateData(X(k), V(k), stamps_ns[k] * 1e-9 - stamps_ns[first] * 1e-9), q))
+            if k in corners:
+                _add_bearings(graph, camera, corners[k], index, config, X(k))
+        # A weak prior on the first velocity keeps a one-frame segment well posed.
+        graph.add(gtsam.PriorFactorVector(V(first), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(config.iterations)
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        marginals = gtsam.Marginals(graph, result)
+        for k in range(first, last + 1):
+            T_gc = result.atPose3(X(k))
+            T_cg = se3.invert(T_gc.matrix())
+            pos_mm, rot_deg = _sigmas(marginals.marginalCovariance(X(k)), T_cg)
+            c = corners.get(k)
+            reproj = _reproj_px(camera, T_cg, c, points) if c is not None else None
+            trusted = pos_mm <= config.max_sigma_mm and rot_deg <= config.max_sigma_deg
+            frames[k] = SmoothedFrame(k, "measured" if c is not None else "interpolated", T_cg, pos_mm, rot_deg,
+                                      trusted, len(c.tag_ids) if c is not None else 0, reproj)
+    out = [f if f is not None else SmoothedFrame(k, "lost", None, math.inf, math.inf, False, 0, None)
+           for k, f in enumerate(frames)]
+    return SmoothResult(out, used_spans, time.perf_counter() - started)
+
+
+def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarray,
+                            corners: dict[int, FrameCorners], seeds: dict[int, np.ndarray],
+                            config: SmoothConfig = SmoothConfig()) -> SmoothResult:
+    """The same graph, causally, through GTSAM's incremental fixed-lag smoother (for live use):
+    each frame's pose is the estimate once that frame is the newest, from it and the frames
+    before. A frame without detections up to ``max_gap_s`` after the last one is predicted by
+    the motion model (status ``interpolated``); after that the track is lost and a new segment
+    starts at the next frame with detections and a per-frame pose."""
+    started = time.perf_counter()
+    points = gripper.tag_corners_gripper()
+    index = {tag_id: 4 * k for k, tag_id in enumerate(gripper.tag_ids)}
+    landmarks = [(L(index[tag_id] + j), c[j]) for tag_id, c in points.items() for j in range(4)]
+    q = np.array([config.q_rot] * 3 + [config.q_trans] * 3)
+    t_s = (stamps_ns - stamps_ns[0]) * 1e-9
+    frames: list[SmoothedFrame] = []
+    smoother, last_seen, segments = None, None, 0
+    for k in range(len(stamps_ns)):
+        if smoother is not None and k not in corners and t_s[k] - t_s[last_seen] > config.max_gap_s:
+            smoother = None  # gone too long: the track is lost until a new start
+        if smoother is None and (k not in seeds or k not in corners):
+            frames.append(SmoothedFrame(k, "lost", None, math.inf, math.inf, False, 0, None))
+            continue
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        if smoother is None:
+            smoother, segments = gtsam.IncrementalFixedLagSmoother(config.lag_s), segments + 1
+            for key, c in landmarks:
+                graph.add(gtsam.PriorFactorPoint3(key, c, gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)))
+                values.insert(key, c)
+            values.insert(X(k), _pose3(se3.invert(seeds[k])))
+            values.insert(V(k), np.zeros(6))
+            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+        else:
+            estimate = smoother.calculateEstimate()
+            v = estimate.atVector(V(k - 1))
+            values.insert(X(k), estimate.atPose3(X(k - 1)).compose(gtsam.Pose3.Expmap(v * (t_s[k] - t_s[k - 1]))))
+            values.insert(V(k), v)
+            graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t_s[k - 1]),
+                                                  gtsam.StateData(X(k), V(k), t_s[k]), q))
+        if k in corners:
+            _add_bearings(graph, camera, corners[k], index, config, X(k))
+            last_seen = k
+        stamps.update({X(k): t_s[k], V(k): t_s[k], **{key: t_s[k] for key, _ in landmarks}})
+        smoother.update(graph, values, stamps)
+        T_cg = se3.invert(smoother.calculateEstimate().atPose3(X(k)).matrix())
+        pos_mm, rot_deg = _sigmas(smoother.marginalCovariance(X(k)), T_cg)
+        c = corners.get(k)
+        trusted = pos_mm <= config.max_sigma_mm and rot_deg <= config.max_sigma_deg
+        frames.append(SmoothedFrame(k, "measured" if c is not None else "interpolated", T_cg, pos_mm, rot_deg,
+                                    trusted, len(c.tag_ids) if c is not None else 0,
+                                    _reproj_px(camera, T_cg, c, points) if c is not None else None))
+    return SmoothResult(frames, segments, time.perf_counter() - started)
+
+
+def _add_bearings(graph: gtsam.NonlinearFactorGraph, camera: FisheyeCamera, c: FrameCorners,
+                  index: dict[int, int], config: SmoothConfig, pose_key: int) -> None:
+    theta = se3.angle_from_axis(c.rays_cam)
+    loss = ROBUST_LOSSES[config.robust_loss].Create(config.robust_k)
+    for k, tag_id in enumerate(c.tag_ids):
+        for j in range(4):
+            m = 4 * k + j
+            sigma = config.corner_sigma_px / min(fisheye_resolution(camera, float(theta[m])))
+            noise = gtsam.noiseModel.Robust.Create(loss, gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+            graph.add(gtsam.BearingFactor3D(pose_key, L(index[tag_id] + j), gtsam.Unit3(c.rays_cam[m]), noise))
+
+
+def _sigmas(cov: np.ndarray, T_cam_gripper: np.ndarray) -> tuple[float, float]:
+    """(position sigma in mm, rotation sigma in degrees) of the TCP in the camera frame, from the
+    marginal covariance of ``T_gripper_cam`` (GTSAM's tangent: rotation, then translation, in
+    the camera's own frame). Inverting the pose turns that perturbation into a left one of
+    ``T_cam_gripper``, under which the TCP at p moves by v - p x ω."""
+    p = T_cam_gripper[:3, 3]
+    J = np.hstack((-se3.skew(p), np.eye(3)))
+    cov_p = J @ cov @ J.T
+    return (float(np.sqrt(max(np.trace(cov_p), 0.0))) * 1000,
+            math.degrees(float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))))
+
+
+def _reproj_px(camera: FisheyeCamera, T_cam_gripper: np.ndarray, c: FrameCorners,
+               points: dict[int, np.ndarray]) -> float:
+    p = np.concatenate([points[i] for i in c.tag_ids]) @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
+    uv, _ = camera.project(p)
+    return float(np.sqrt(np.mean(np.sum((uv - c.uv_px) ** 2, axis=1))))
