@@ -1,4 +1,5 @@
-"""Atomic file writes: readers see the old file or the whole new one, never half of it."""
+"""Atomic file writes (readers see the old file or the whole new one, never half of it), and CSV
+files read back with their columns checked."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import os
 import tempfile
 from pathlib import Path
 from typing import Iterable, Sequence
+
+from fvla.errors import FvlaError
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
@@ -55,3 +58,20 @@ class CommitOnSuccess:
             self.close()
         else:
             self.abort()
+
+
+def read_csv_rows(path: str | Path, columns: Sequence[str], kind: str, if_missing: str) -> list[dict[str, str]]:
+    """The rows of a CSV file that must have ``columns`` (a ``kind`` such as "track.csv");
+    ``if_missing`` ends the message when the file does not exist (what to run first)."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in columns if c not in (reader.fieldnames or [])]
+            if missing:
+                raise FvlaError(f"{path}: not a {kind}, missing column(s) {', '.join(missing)}")
+            return list(reader)
+    except FileNotFoundError:
+        raise FvlaError(f"{path}: no such file; {if_missing}") from None
+    except UnicodeDecodeError:
+        raise FvlaError(f"{path}: not a text CSV file") from None

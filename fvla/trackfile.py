@@ -4,12 +4,12 @@ datasets, tests and the renderer's sheets read it."""
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
 
 from fvla.errors import FvlaError
+from fvla.files import read_csv_rows
 
 TRACK_COLUMNS = ("frame", "t_ns", "gripper", "x", "y", "z", "qx", "qy", "qz", "qw", "status",
                  "open", "n_tags", "reproj_px")
@@ -18,16 +18,7 @@ STATUSES = ("measured", "interpolated", "lost")
 
 def read_track(path: str | Path) -> list[dict[str, str]]:
     """The rows of a track.csv (or truth.csv), checked for the columns and statuses."""
-    path = Path(path)
-    try:
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            missing = [c for c in TRACK_COLUMNS if c not in (reader.fieldnames or [])]
-            if missing:
-                raise FvlaError(f"{path}: not a track.csv, missing column(s) {', '.join(missing)}")
-            rows = list(reader)
-    except FileNotFoundError:
-        raise FvlaError(f"{path}: no such track file") from None
+    rows = read_csv_rows(path, TRACK_COLUMNS, "track.csv", "run fvla-track run (or detect) first")
     for k, row in enumerate(rows):
         if row["status"] not in STATUSES:
             raise FvlaError(f"{path}, row {k + 2}: status {row['status']!r} is not one of "

@@ -155,16 +155,33 @@ def decode_fps(video: Path) -> float:
     return n / (time.perf_counter() - started)
 
 
-def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int, cache: Path) -> dict:
+@dataclass(frozen=True, eq=False)
+class Detected:
+    """A bench session detected afresh by ``fvla-track detect``."""
+
+    folder: Path  # the raw handheld folder, with truth/
+    work: Path
+    camera: FisheyeCamera
+    grippers: list[Gripper]
+    summary: dict
+    seconds: float  # the detect stage's run time (decoding included, ingest not)
+
+
+def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, work_name: str) -> Detected:
     folder = bench_session(cache / setup.name, setup, episodes, seconds)
     camera = load_camera(folder / "camera.json")
     grippers = [load_gripper(p) for p in sorted(folder.glob("*.gripper.json"))]
-    work = cache / setup.name / "work"
+    work = cache / setup.name / work_name
     shutil.rmtree(work, ignore_errors=True)
     ingest(folder, work, camera)
     started = time.perf_counter()
     summary = detect(work, camera, grippers, DetectConfig())
-    ours_s = time.perf_counter() - started
+    return Detected(folder, work, camera, grippers, summary, time.perf_counter() - started)
+
+
+def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int, cache: Path) -> dict:
+    d = detected_session(cache, setup, episodes, seconds, "work")
+    folder, work, camera, grippers, summary, ours_s = d.folder, d.work, d.camera, d.grippers, d.summary, d.seconds
     ours, base, truth, base_frames = {}, {}, {}, set()
     base_s = decode_s = 0.0
     n_frames = 0

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -22,12 +21,8 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from fvla.calibrate import se3
-from fvla.calibrate.camera import load_camera
-from fvla.calibrate.gripper import load_gripper
-from fvla.collect.ingest import ingest, read_index
-from fvla.tracking.bench import SETUPS, _truth, accuracy, bench_session, pose_errors
-from fvla.tracking.config import DetectConfig
-from fvla.tracking.detect import detect
+from fvla.collect.ingest import read_index
+from fvla.tracking.bench import SETUPS, Setup, _truth, accuracy, detected_session, pose_errors
 from fvla.tracking.smooth import episode_inputs
 from fvla.tracking.smoother import SmoothConfig, segments_of, smooth_gripper, track_gripper_fixed_lag
 
@@ -106,16 +101,9 @@ def gap_windows(frames: list[int], stamps_ns: np.ndarray, rng: np.random.Generat
         t_next = t[window[-1]] + 1.0
 
 
-def bench_smooth_setup(setup, episodes: int, seconds: float, cache: Path) -> dict:
-    folder = bench_session(cache / setup.name, setup, episodes, seconds)
-    camera = load_camera(folder / "camera.json")
-    grippers = [load_gripper(p) for p in sorted(folder.glob("*.gripper.json"))]
-    work = cache / setup.name / "work-smooth"
-    shutil.rmtree(work, ignore_errors=True)
-    ingest(folder, work, camera)
-    started = time.perf_counter()
-    detect(work, camera, grippers, DetectConfig())
-    detect_s = time.perf_counter() - started
+def bench_smooth_setup(setup: Setup, episodes: int, seconds: float, cache: Path) -> dict:
+    d = detected_session(cache, setup, episodes, seconds, "work-smooth")
+    folder, work, camera, grippers, detect_s = d.folder, d.work, d.camera, d.grippers, d.seconds
     config = SmoothConfig()
     gap_config = SmoothConfig(max_gap_s=max(GAPS_S) + 0.1)  # a 1 s window leaves 1 s + a frame between detections
     rng = np.random.default_rng(0)

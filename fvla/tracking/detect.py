@@ -26,14 +26,15 @@ from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode, read_index
 from fvla.collect.raw import read_frames_csv
 from fvla.errors import FvlaError
-from fvla.files import write_csv_atomic, write_text_atomic
+from fvla.files import write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS
+from fvla.tracking import stage_state
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.detections import COVERAGE_COLUMNS, TAG_COLUMNS
 from fvla.tracking.tracker import REASONS, GripperFrame, GripperTracker, check_disjoint
 
 VERSION = 1
-FILES = ("tags.csv", "coverage.csv", "poses.csv", "track.csv", "detect.json")
+FILES = ("tags.csv", "coverage.csv", "poses.csv", "track.csv")
 
 
 def fingerprint(record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gripper],
@@ -132,7 +133,7 @@ def detect_episode(work: Path, record: EpisodeRecord, camera: FisheyeCamera, gri
         frames = ((f.index, f.t_ns, f.image) for f in reader)
         results, tracker, error = track_frames(frames, stamps, camera, grippers, config, progress)
     seconds = time.perf_counter() - started
-    (folder / "detect.json").unlink(missing_ok=True)  # the files below no longer match it
+    stage_state.forget(folder, "detect")  # the files below no longer match it
     write_outputs(folder, stamps, results)
     summary = {"episode": record.episode, "frames": len(stamps), "seconds": round(seconds, 2),
                "frames_per_s": round(len(stamps) / max(seconds, 1e-9), 1),
@@ -158,7 +159,7 @@ def detect(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
     for n, record in enumerate(records, 1):
         folder = episode_dir(work, record.episode)
         key = fingerprint(record, camera, grippers, config)
-        if _up_to_date(folder, key):
+        if stage_state.up_to_date(folder, "detect", key, FILES):
             unchanged.append(record.episode)
             continue
         log(f"[{n}/{len(records)}] {record.episode}: {record.frames} frames")
@@ -168,7 +169,7 @@ def detect(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
             failed[record.episode] = str(exc)
             log(f"  {record.episode}: failed: {exc}")
             continue
-        write_text_atomic(folder / "detect.json", json.dumps({"fingerprint": key, "summary": summary}, indent=1) + "\n")
+        stage_state.record(folder, "detect", key, summary)
         done.append(record.episode)
         frames += summary["frames"]
         measured += sum(g["measured"] for g in summary["grippers"].values())
@@ -177,14 +178,6 @@ def detect(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
     return {"episodes": len(records), "done": len(done), "unchanged": len(unchanged), "failed": len(failed),
             "failures": failed, "frames": frames,
             "gripper_frames_measured": measured, "seconds": round(seconds, 2)}
-
-
-def _up_to_date(folder: Path, key: str) -> bool:
-    try:
-        state = json.loads((folder / "detect.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return state.get("fingerprint") == key and all((folder / f).exists() for f in FILES)
 
 
 def _episode_line(summary: dict) -> str:

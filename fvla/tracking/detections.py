@@ -11,13 +11,12 @@
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from fvla.errors import FvlaError
+from fvla.files import read_csv_rows
 
 TAG_COLUMNS = ("frame", "t_ns", "gripper", "tag_id", "view", "decision_margin", "hamming", "rejected",
                "u0", "v0", "u1", "v1", "u2", "v2", "u3", "v3")
@@ -38,18 +37,8 @@ class TagRow:
 
 def read_tags(path: str | Path, used_only: bool = True) -> list[TagRow]:
     """The rows of a ``tags.csv`` (by default only the detections a pose was built on)."""
-    path = Path(path)
-    try:
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            missing = [c for c in TAG_COLUMNS if c not in (reader.fieldnames or [])]
-            if missing:
-                raise FvlaError(f"{path}: not a tags.csv, missing column(s) {', '.join(missing)}")
-            rows = list(reader)
-    except FileNotFoundError:
-        raise FvlaError(f"{path}: no such file; run fvla-track detect first") from None
     out = []
-    for row in rows:
+    for row in read_csv_rows(path, TAG_COLUMNS, "tags.csv", "run fvla-track detect first"):
         if used_only and row["rejected"]:
             continue
         corners = np.array([[float(row[f"u{k}"]), float(row[f"v{k}"])] for k in range(4)])
@@ -59,5 +48,4 @@ def read_tags(path: str | Path, used_only: bool = True) -> list[TagRow]:
 
 
 def read_coverage(path: str | Path) -> list[dict[str, str]]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+    return read_csv_rows(path, COVERAGE_COLUMNS, "coverage.csv", "run fvla-track detect first")

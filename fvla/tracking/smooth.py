@@ -27,8 +27,9 @@ from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import episode_dir, read_index
 from fvla.collect.raw import read_frames_csv
 from fvla.errors import FvlaError
-from fvla.files import write_csv_atomic, write_text_atomic
+from fvla.files import write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, read_track
+from fvla.tracking import stage_state
 from fvla.tracking.detections import read_tags
 from fvla.tracking.smoother import (FrameCorners, SmoothConfig, SmoothResult, smooth_gripper,
                                    track_gripper_fixed_lag)
@@ -109,39 +110,30 @@ def smooth(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
     done, unchanged, failed = [], [], {}
     for n, record in enumerate(records, 1):
         folder = episode_dir(work, record.episode)
-        try:
-            detected = json.loads((folder / "detect.json").read_text())["fingerprint"]
-        except (OSError, ValueError, KeyError):
+        detected = stage_state.fingerprint_of(folder, "detect")
+        if detected is None:
             failed[record.episode] = "not detected yet; run fvla-track detect (or run) first"
             log(f"skip {record.episode}: {failed[record.episode]}")
             continue
         key = hashlib.sha256(json.dumps({"detect": detected, "config": asdict(config),
                                          "grippers": [g.to_dict() for g in grippers]}, sort_keys=True).encode()).hexdigest()
-        if _up_to_date(folder, key):
+        if stage_state.up_to_date(folder, "smooth", key, ("track.csv", "track_sigma.csv")):
             unchanged.append(record.episode)
             continue
         try:
-            (folder / "smooth.json").unlink(missing_ok=True)
+            stage_state.forget(folder, "smooth")
             summary = smooth_episode(folder, camera, grippers, config)
         except FvlaError as exc:
             failed[record.episode] = str(exc)
             log(f"  {record.episode}: failed: {exc}")
             continue
-        write_text_atomic(folder / "smooth.json", json.dumps({"fingerprint": key, "summary": summary}, indent=1) + "\n")
+        stage_state.record(folder, "smooth", key, summary)
         done.append(record.episode)
         log(f"[{n}/{len(records)}] {record.episode}: " + "; ".join(
             f"{name} {s['segments']} segment(s), {s['measured']} measured, {s['interpolated']} interpolated, "
             f"{s['untrusted']} untrusted, {s['lost']} lost" for name, s in summary.items()))
     return {"episodes": len(records), "done": len(done), "unchanged": len(unchanged), "failed": len(failed),
             "failures": failed, "seconds": round(time.perf_counter() - started, 2)}
-
-
-def _up_to_date(folder: Path, key: str) -> bool:
-    try:
-        state = json.loads((folder / "smooth.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return state.get("fingerprint") == key and (folder / "track.csv").exists() and (folder / "track_sigma.csv").exists()
 
 
 def _median(values: list[float]) -> float | None:
