@@ -205,3 +205,18 @@ def test_the_rerun_recording_holds_frames_detections_poses_and_plots(tracked, ca
     assert main(["view", str(work), "--camera", str(raw / "camera.json"), "--gripper",
                  str(raw / "left.gripper.json")]) == 2
     assert "not an episode folder" in capsys.readouterr().err
+
+
+def test_smoothing_an_episode_never_detected_is_reported_and_skipped(tracked, tmp_path):
+    from fvla.calibrate.camera import load_camera
+    from fvla.calibrate.gripper import load_gripper
+    from fvla.collect.ingest import ingest
+    from fvla.tracking.smooth import smooth
+
+    raw, _, _ = tracked
+    camera = load_camera(raw / "camera.json")
+    ingest(raw, tmp_path / "w", camera)
+    lines = []
+    summary = smooth(tmp_path / "w", camera, [load_gripper(raw / "left.gripper.json")], log=lines.append)
+    assert summary["failed"] == 1 and "run fvla-track detect" in summary["failures"]["ep000"]
+    assert len(lines) == 1 and not (tmp_path / "w" / "ep000" / "track.csv").exists()

@@ -109,7 +109,7 @@ def bench_smooth_setup(setup: Setup, episodes: int, seconds: float, cache: Path)
     rng = np.random.default_rng(0)
     est = {"per_frame": {}, "kalman_rts": {}, "gtsam": {}, "gtsam_untrusted_too": {}, "gtsam_fixed_lag": {}}
     gap_err = {m: {g: [] for g in GAPS_S} for m in ("kalman_rts", "gtsam")}
-    truth = {}
+    truth, sigma_mm = {}, {}
     smooth_s = 0.0
     for record in read_index(work):
         ep = record.episode
@@ -122,6 +122,7 @@ def bench_smooth_setup(setup: Setup, episodes: int, seconds: float, cache: Path)
             for f in result.frames:
                 if f.T_cam_gripper is not None:
                     est["gtsam_untrusted_too"][(ep, f.frame, g.name)] = f.T_cam_gripper
+                    sigma_mm[(ep, f.frame, g.name)] = f.pos_sigma_mm
                     if f.trusted:
                         est["gtsam"][(ep, f.frame, g.name)] = f.T_cam_gripper
             for f in track_gripper_fixed_lag(camera, g, stamps, corners[g.name], seeds[g.name],
@@ -148,12 +149,15 @@ def bench_smooth_setup(setup: Setup, episodes: int, seconds: float, cache: Path)
                         if k in filtered:
                             gap_err["kalman_rts"][length].append(pose_errors(filtered[k], T_true)[0])
     visible = {k: v for k, v in truth.items() if v[1] > 0}
+    within = [pose_errors(T, truth[k][0])[0] < 2 * sigma_mm[k] for k, T in est["gtsam_untrusted_too"].items()
+              if k in visible]
     return {
         "video": f"{camera.width}x{camera.height}", "tag_mm": setup.tag_mm, "episodes": episodes,
         **{m: accuracy(e, visible) for m, e in est.items()},
         "gap_median_mm": {m: {str(g): (round(float(np.median(v)), 3) if v else None) for g, v in d.items()}
                           for m, d in gap_err.items()},
         "gap_frames": {str(g): len(v) for g, v in gap_err["gtsam"].items()},
+        "gtsam_errors_within_2_sigma": round(float(np.mean(within)), 3),
         "smooth_s": round(smooth_s, 2), "detect_s": round(detect_s, 2),
         "smooth_vs_detect_time": round(smooth_s / detect_s, 3),
     }

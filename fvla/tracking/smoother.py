@@ -8,7 +8,8 @@ The graph, in the style of GTSAM's SFM examples:
   there by a tight prior;
 - per detected corner a ``BearingFactor3D`` from ``X(k)`` to ``L(c)``, measured as the corner's
   ray through the fisheye model (valid past 90°; a projection factor with ``Cal3Fisheye`` is
-  not), its noise the corner noise in pixels over the fisheye's resolution there, Cauchy-robust
+  not), its noise the corner noise in pixels (grown with the tag's image motion: blur) over the
+  fisheye's resolution there, Cauchy-robust
   so that a wrong detection cannot drag the track (its pull fades as it grows);
 - between consecutive stamps a ``WnoaMotionFactorPose3``: white noise on acceleration, whose
   covariance follows from the time step (dropped frames and uneven stamps need nothing else).
@@ -46,7 +47,9 @@ ROBUST_LOSSES = {"cauchy": gtsam.noiseModel.mEstimator.Cauchy, "huber": gtsam.no
 
 @dataclass(frozen=True)
 class SmoothConfig:
-    corner_sigma_px: float = 0.25  # a corner's detection noise (98% of errors within 2 sigma here)
+    corner_sigma_px: float = 0.25  # a still corner's detection noise ...
+    motion_ref_px: float = 5.0  # ... grown by sqrt(1 + (m / this)²) for a tag that moves m px a
+    # frame: motion blur spreads its edges (0: off; for a short exposure, raise it)
     robust_loss: str = "cauchy"  # "cauchy" (a wrong detection's pull fades) or "huber" (bounded)
     robust_k: float = 2.0  # the loss's knee, in sigmas
     q_rot: float = 20.0  # white-noise power of angular acceleration, rad²/s³
@@ -59,6 +62,8 @@ class SmoothConfig:
     lag_s: float = 1.0  # the fixed-lag smoother's window
 
     def __post_init__(self) -> None:
+        if self.motion_ref_px < 0:
+            raise ValueError("motion_ref_px must be >= 0 (0: corner noise independent of motion)")
         if min(self.corner_sigma_px, self.robust_k, self.q_rot, self.q_trans) <= 0:
             raise ValueError("corner_sigma_px, robust_k, q_rot and q_trans must be positive")
         if self.robust_loss not in ROBUST_LOSSES:
@@ -168,7 +173,7 @@ def smooth_gripper(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarra
                 graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), stamps_ns[k - 1] * 1e-9 - stamps_ns[first] * 1e-9),
                                                       gtsam.StateData(X(k), V(k), stamps_ns[k] * 1e-9 - stamps_ns[first] * 1e-9), q))
             if k in corners:
-                _add_bearings(graph, camera, corners[k], index, config, X(k))
+                _add_bearings(graph, camera, corners, k, index, config, X(k), causal=False)
         # A weak prior on the first velocity keeps a one-frame segment well posed.
         graph.add(gtsam.PriorFactorVector(V(first), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
         params = gtsam.LevenbergMarquardtParams()
@@ -228,7 +233,7 @@ def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: 
             graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t_s[k - 1]),
                                                   gtsam.StateData(X(k), V(k), t_s[k]), q))
         if k in corners:
-            _add_bearings(graph, camera, corners[k], index, config, X(k))
+            _add_bearings(graph, camera, corners, k, index, config, X(k), causal=True)
             last_seen = k
         stamps.update({X(k): t_s[k], V(k): t_s[k], **{key: t_s[k] for key, _ in landmarks}})
         smoother.update(graph, values, stamps)
@@ -242,14 +247,33 @@ def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: 
     return SmoothResult(frames, segments, time.perf_counter() - started)
 
 
-def _add_bearings(graph: gtsam.NonlinearFactorGraph, camera: FisheyeCamera, c: FrameCorners,
-                  index: dict[int, int], config: SmoothConfig, pose_key: int) -> None:
+def tag_motion_px(corners: dict[int, FrameCorners], k: int, tag_id: int, causal: bool) -> float:
+    """How far a tag's centre moves in the image per frame about frame k (from the frame before
+    and, unless ``causal``, the frame after, where the tag was seen too): blur's yardstick."""
+    c = corners[k]
+    i = c.tag_ids.index(tag_id)
+    centre = c.uv_px[4 * i: 4 * i + 4].mean(axis=0)
+    steps = []
+    for j in ((k - 1,) if causal else (k - 1, k + 1)):
+        other = corners.get(j)
+        if other is not None and tag_id in other.tag_ids:
+            n = other.tag_ids.index(tag_id)
+            steps.append(float(np.linalg.norm(other.uv_px[4 * n: 4 * n + 4].mean(axis=0) - centre)))
+    return float(np.mean(steps)) if steps else 0.0
+
+
+def _add_bearings(graph: gtsam.NonlinearFactorGraph, camera: FisheyeCamera, corners: dict[int, FrameCorners],
+                  k: int, index: dict[int, int], config: SmoothConfig, pose_key: int, causal: bool) -> None:
+    c = corners[k]
     theta = se3.angle_from_axis(c.rays_cam)
     loss = ROBUST_LOSSES[config.robust_loss].Create(config.robust_k)
-    for k, tag_id in enumerate(c.tag_ids):
+    for i, tag_id in enumerate(c.tag_ids):
+        sigma_px = config.corner_sigma_px
+        if config.motion_ref_px > 0:
+            sigma_px *= math.sqrt(1.0 + (tag_motion_px(corners, k, tag_id, causal) / config.motion_ref_px) ** 2)
         for j in range(4):
-            m = 4 * k + j
-            sigma = config.corner_sigma_px / min(fisheye_resolution(camera, float(theta[m])))
+            m = 4 * i + j
+            sigma = sigma_px / min(fisheye_resolution(camera, float(theta[m])))
             noise = gtsam.noiseModel.Robust.Create(loss, gtsam.noiseModel.Isotropic.Sigma(2, sigma))
             graph.add(gtsam.BearingFactor3D(pose_key, L(index[tag_id] + j), gtsam.Unit3(c.rays_cam[m]), noise))
 
