@@ -121,7 +121,8 @@ class GripperTracker:
                 views[track.gripper.name].append("search")
             for track, tags in found.items():
                 name = track.gripper.name
-                seed = fit_gripper_pose(self.camera, track.gripper, {s.tag_id: s.corners_px for s in tags},
+                seed = fit_gripper_pose(self.camera, track.gripper,
+                                        {s.tag_id: s.corners_px for s in tags if not s.rejected},
                                         predictions[name], self.config)
                 if seed is None:
                     seen[name] += tags
