@@ -220,3 +220,17 @@ def test_smoothing_an_episode_never_detected_is_reported_and_skipped(tracked, tm
     summary = smooth(tmp_path / "w", camera, [load_gripper(raw / "left.gripper.json")], log=lines.append)
     assert summary["failed"] == 1 and "run fvla-track detect" in summary["failures"]["ep000"]
     assert len(lines) == 1 and not (tmp_path / "w" / "ep000" / "track.csv").exists()
+
+
+def test_a_frame_that_pins_nothing_is_not_trusted():
+    """An isolated frame whose corners all look along one ray pins neither the depth nor the
+    rotation: its sigma says so (or GTSAM gives up on it), and the rest of the track is unaffected."""
+    stamps = np.arange(60) * PERIOD_NS
+    truth, corners, seeds = observe(stamps, 0.0, np.random.default_rng(5), skip=set(range(30, 59)))
+    ray = corners[0].rays_cam[0]
+    corners[59] = FrameCorners(59, (0,), np.repeat(corners[0].uv_px[:1], 4, axis=0), np.repeat(ray[None], 4, axis=0))
+    seeds[59] = seeds[0]
+    for solve in (smooth_gripper, track_gripper_fixed_lag):
+        result = solve(CAM, GRIPPER, stamps, corners, seeds, SmoothConfig())
+        assert not result.frames[59].trusted
+        assert position_errors_mm(result, truth)[:30].max() < 0.1

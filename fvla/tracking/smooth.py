@@ -74,7 +74,7 @@ def smooth_episode(folder: Path, camera: FisheyeCamera, grippers: list[Gripper],
         status = Counter("untrusted" if (f.status != "lost" and not f.trusted) else f.status for f in r.frames)
         summary[name] = {"segments": r.segments, **{k: status[k] for k in ("measured", "interpolated", "untrusted", "lost")},
                          "median_sigma_mm": _median([f.pos_sigma_mm for f in r.frames if f.trusted]),
-                         "seconds": round(r.seconds, 2)}
+                         "seconds": round(r.seconds, 2), "unsolved": r.failures}
     return summary
 
 

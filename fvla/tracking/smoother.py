@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -102,6 +102,7 @@ class SmoothResult:
     frames: list[SmoothedFrame]
     segments: int
     seconds: float
+    failures: list[str] = field(default_factory=list)  # segments GTSAM could not solve (left lost)
 
 
 def segments_of(observed: list[int], stamps_ns: np.ndarray, max_gap_s: float) -> list[tuple[int, int]]:
@@ -153,11 +154,10 @@ def smooth_gripper(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarra
     index = {tag_id: 4 * k for k, tag_id in enumerate(gripper.tag_ids)}
     spans = segments_of(sorted(corners), stamps_ns, config.max_gap_s)
     q = np.array([config.q_rot] * 3 + [config.q_trans] * 3)
-    used_spans = 0
+    used_spans, failures = 0, []
     for first, last in spans:
         if not any(first <= k <= last for k in seeds):
             continue  # nothing to start from: a segment of rejected detections only
-        used_spans += 1
         init = _initial_poses(first, last, stamps_ns, seeds)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for tag_id, c in points.items():
@@ -178,8 +178,13 @@ def smooth_gripper(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarra
         graph.add(gtsam.PriorFactorVector(V(first), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(config.iterations)
-        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        marginals = gtsam.Marginals(graph, result)
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            marginals = gtsam.Marginals(graph, result)
+        except RuntimeError as exc:  # a degenerate segment (GTSAM's indeterminant system): lost
+            failures.append(f"frames {first}-{last}: {_gtsam_error(exc)}")
+            continue
+        used_spans += 1
         for k in range(first, last + 1):
             T_gc = result.atPose3(X(k))
             T_cg = se3.invert(T_gc.matrix())
@@ -191,7 +196,7 @@ def smooth_gripper(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarra
                                       trusted, len(c.tag_ids) if c is not None else 0, reproj)
     out = [f if f is not None else SmoothedFrame(k, "lost", None, math.inf, math.inf, False, 0, None)
            for k, f in enumerate(frames)]
-    return SmoothResult(out, used_spans, time.perf_counter() - started)
+    return SmoothResult(out, used_spans, time.perf_counter() - started, failures)
 
 
 def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarray,
@@ -209,7 +214,7 @@ def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: 
     q = np.array([config.q_rot] * 3 + [config.q_trans] * 3)
     t_s = (stamps_ns - stamps_ns[0]) * 1e-9
     frames: list[SmoothedFrame] = []
-    smoother, last_seen, segments = None, None, 0
+    smoother, last_seen, segments, failures = None, None, 0, []
     for k in range(len(stamps_ns)):
         if smoother is not None and k not in corners and t_s[k] - t_s[last_seen] > config.max_gap_s:
             smoother = None  # gone too long: the track is lost until a new start
@@ -218,7 +223,10 @@ def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: 
             continue
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
         if smoother is None:
-            smoother, segments = gtsam.IncrementalFixedLagSmoother(config.lag_s), segments + 1
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(1e-3)  # relinearize what moved, at every update
+            params.relinearizeSkip = 1
+            smoother, segments = gtsam.IncrementalFixedLagSmoother(config.lag_s, params), segments + 1
             for key, c in landmarks:
                 graph.add(gtsam.PriorFactorPoint3(key, c, gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)))
                 values.insert(key, c)
@@ -236,15 +244,27 @@ def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: 
             _add_bearings(graph, camera, corners, k, index, config, X(k), causal=True)
             last_seen = k
         stamps.update({X(k): t_s[k], V(k): t_s[k], **{key: t_s[k] for key, _ in landmarks}})
-        smoother.update(graph, values, stamps)
-        T_cg = se3.invert(smoother.calculateEstimate().atPose3(X(k)).matrix())
-        pos_mm, rot_deg = _sigmas(smoother.marginalCovariance(X(k)), T_cg)
+        try:
+            smoother.update(graph, values, stamps)
+            for _ in range(3 if len(values.keys()) > 2 else 0):  # a new segment: iSAM2 steps once a call
+                smoother.update()
+            T_cg = se3.invert(smoother.calculateEstimate().atPose3(X(k)).matrix())
+            pos_mm, rot_deg = _sigmas(smoother.marginalCovariance(X(k)), T_cg)
+        except RuntimeError as exc:  # GTSAM's indeterminant system: lose the track, start again
+            failures.append(f"frame {k}: {_gtsam_error(exc)}")
+            smoother = None
+            frames.append(SmoothedFrame(k, "lost", None, math.inf, math.inf, False, 0, None))
+            continue
         c = corners.get(k)
         trusted = pos_mm <= config.max_sigma_mm and rot_deg <= config.max_sigma_deg
         frames.append(SmoothedFrame(k, "measured" if c is not None else "interpolated", T_cg, pos_mm, rot_deg,
                                     trusted, len(c.tag_ids) if c is not None else 0,
                                     _reproj_px(camera, T_cg, c, points) if c is not None else None))
-    return SmoothResult(frames, segments, time.perf_counter() - started)
+    return SmoothResult(frames, segments, time.perf_counter() - started, failures)
+
+
+def _gtsam_error(exc: Exception) -> str:
+    return " ".join(str(exc).split())[:160] or type(exc).__name__
 
 
 def tag_motion_px(corners: dict[int, FrameCorners], k: int, tag_id: int, causal: bool) -> float:
