@@ -11,7 +11,8 @@ from fvla.calibrate.camera import paper_camera, project_jacobian, project_kannal
 from fvla.calibrate.gripper import box_tag_layout as nominal_gripper
 from fvla.errors import FvlaError
 from fvla.tracking.config import DetectConfig
-from fvla.tracking.pose import fit_gripper_pose, pnp_on_rays
+from fvla.calibrate.pnp import pnp_on_rays
+from fvla.tracking.pose import fit_gripper_pose
 from fvla.tracking.tracker import check_disjoint
 from fvla.tracking.views import facing_tags, gripper_view, predict_pose, search_tiles
 

@@ -25,7 +25,7 @@ import numpy as np
 from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
-from fvla.calibrate.intrinsics import pose_from_rays
+from fvla.calibrate.pnp import pose_from_rays
 from fvla.calibrate.layout import TagSighting
 from fvla.collect.recording import PoseTrack
 from fvla.errors import FvlaError

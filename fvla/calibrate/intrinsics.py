@@ -20,13 +20,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
 from fvla.calibrate import se3
 from fvla.calibrate.board import BoardView
 from fvla.calibrate.camera import FisheyeCamera, kb_theta_d, project_kannala_brandt
+from fvla.calibrate.pnp import pose_from_rays
 from fvla.errors import FvlaError
 
 
@@ -132,33 +132,6 @@ class _Problem:
 
 
 # -- the start ---------------------------------------------------------------------------------
-
-def pose_from_rays(rays_cam: np.ndarray, points_target: np.ndarray) -> np.ndarray | None:
-    """T_cam_target from unit rays to target points, by PnP in a virtual pinhole that looks
-    along the rays' mean direction (valid for rays past 90° from the optical axis). Planar
-    targets use IPPE, others SQPnP."""
-    mean = se3.normalize(rays_cam.mean(axis=0))
-    R_virt_cam = se3.rotation_between(mean, np.array([0.0, 0.0, 1.0]))
-    q = rays_cam @ R_virt_cam.T
-    keep = q[:, 2] > 0.1  # within ~84° of the mean direction
-    if keep.sum() < 4:
-        return None
-    xy = (q[keep, :2] / q[keep, 2:]).astype(np.float64)
-    obj = points_target[keep].astype(np.float64)
-    spread = np.linalg.svd(obj - obj.mean(axis=0), compute_uv=False)
-    planar = spread[2] < 1e-6 * max(spread[0], 1e-12)
-    try:
-        ok, rvec, tvec = cv2.solvePnP(obj, xy, np.eye(3), None,
-                                      flags=cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_SQPNP)
-        if ok:  # polish on the reprojection error
-            rvec, tvec = cv2.solvePnPRefineLM(obj, xy, np.eye(3), None, rvec, tvec)
-    except cv2.error:
-        return None
-    if not ok:
-        return None
-    T_virt_target = se3.transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
-    return se3.transform(R_virt_cam.T, np.zeros(3)) @ T_virt_target
-
 
 def equidistant_rays(uv_px: np.ndarray, f: float, c: np.ndarray) -> np.ndarray:
     d = (uv_px - c) / f

@@ -25,7 +25,7 @@ import numpy as np
 from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper, tag_corners_tag
-from fvla.calibrate.intrinsics import pose_from_rays
+from fvla.calibrate.pnp import pose_from_rays
 from fvla.errors import FvlaError
 
 

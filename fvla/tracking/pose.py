@@ -15,15 +15,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera, project_jacobian
 from fvla.calibrate.gripper import Gripper
+from fvla.calibrate.pnp import pnp_on_rays
 from fvla.tracking.config import DetectConfig
 
-_Z = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True, eq=False)
@@ -33,28 +32,6 @@ class PoseFit:
     rejected_ids: tuple[int, ...]  # tags whose corners disagree with the body
     reproj_px: float  # RMS corner error of the kept tags, fisheye pixels
     ambiguity: str = ""  # a planar flip fits as well: "resolved" by the prediction, or "unresolved"
-
-
-def pnp_on_rays(rays_cam: np.ndarray, points_obj: np.ndarray) -> list[np.ndarray]:
-    """``T_cam_obj`` candidates from unit rays to object points: IPPE's two solutions when the
-    points are coplanar, SQPnP's one otherwise (empty when PnP fails)."""
-    mean = se3.normalize(rays_cam.mean(axis=0))
-    R_virt_cam = se3.rotation_between(mean, _Z)
-    q = rays_cam @ R_virt_cam.T
-    if q[:, 2].min() < 0.1:  # more than ~84° from the mean direction: not one small object
-        return []
-    xy = np.ascontiguousarray(q[:, :2] / q[:, 2:], dtype=np.float64)
-    obj = np.ascontiguousarray(points_obj, dtype=np.float64)
-    spread = np.linalg.svd(obj - obj.mean(axis=0), compute_uv=False)
-    planar = spread[2] < 1e-6 * max(spread[0], 1e-12)
-    try:
-        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, xy, np.eye(3), None,
-                                                 flags=cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_SQPNP)
-    except cv2.error:
-        return []
-    R_cam_virt = R_virt_cam.T
-    return [se3.transform(R_cam_virt @ cv2.Rodrigues(r)[0], R_cam_virt @ t.ravel())
-            for r, t in zip(rvecs[:n], tvecs[:n])]
 
 
 @dataclass(frozen=True, eq=False)
