@@ -73,6 +73,11 @@ class SmoothConfig:
         if self.max_gap_s < 0 or min(self.max_sigma_mm, self.max_sigma_deg) <= 0:
             raise ValueError("max_gap_s must be >= 0 and the sigma bounds positive")
 
+    @property
+    def q_psd(self) -> np.ndarray:
+        """The motion prior's white-noise power, in GTSAM's Pose3 tangent order (rotation first)."""
+        return np.array([self.q_rot] * 3 + [self.q_trans] * 3)
+
 
 @dataclass(frozen=True, eq=False)
 class FrameCorners:
@@ -141,6 +146,46 @@ def _pose3(T: np.ndarray) -> gtsam.Pose3:
     return gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3])
 
 
+def _corner_keys(gripper: Gripper) -> tuple[dict[int, int], list[tuple[int, np.ndarray]]]:
+    """Each tag's first corner index, and (key, point in the gripper frame) of every corner."""
+    index = {tag_id: 4 * k for k, tag_id in enumerate(gripper.tag_ids)}
+    corners = gripper.tag_corners_gripper()
+    return index, [(L(index[tag_id] + j), c[j]) for tag_id, c in corners.items() for j in range(4)]
+
+
+def _start_segment(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                   landmarks: list[tuple[int, np.ndarray]], k: int, T_cam_gripper: np.ndarray) -> None:
+    """The corners, held at their layout, and frame k's state, its velocity weakly held at zero
+    (which keeps a one-frame segment well posed)."""
+    for key, c in landmarks:
+        graph.add(gtsam.PriorFactorPoint3(key, c, gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)))
+        values.insert(key, c)
+    values.insert(X(k), _pose3(se3.invert(T_cam_gripper)))
+    values.insert(V(k), np.zeros(6))
+    graph.add(gtsam.PriorFactorVector(V(k), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+
+
+def _motion(k: int, t_prev_s: float, t_s: float, config: SmoothConfig) -> gtsam.WnoaMotionFactorPose3:
+    """The motion prior from frame k - 1 to frame k."""
+    return gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t_prev_s),
+                                       gtsam.StateData(X(k), V(k), t_s), config.q_psd)
+
+
+def _lost(k: int) -> SmoothedFrame:
+    return SmoothedFrame(k, "lost", None, math.inf, math.inf, False, 0, None)
+
+
+def _solved(camera: FisheyeCamera, k: int, T_gripper_cam: np.ndarray, cov: np.ndarray, c: FrameCorners | None,
+            points: dict[int, np.ndarray], config: SmoothConfig) -> SmoothedFrame:
+    """A frame's result from its solved camera-in-gripper pose and that pose's covariance."""
+    T_cg = se3.invert(T_gripper_cam)
+    pos_mm, rot_deg = _sigmas(cov, T_cg)
+    trusted = pos_mm <= config.max_sigma_mm and rot_deg <= config.max_sigma_deg
+    if c is None:
+        return SmoothedFrame(k, "interpolated", T_cg, pos_mm, rot_deg, trusted, 0, None)
+    return SmoothedFrame(k, "measured", T_cg, pos_mm, rot_deg, trusted, len(c.tag_ids), _reproj_px(camera, T_cg, c, points))
+
+
 def smooth_gripper(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarray,
                    corners: dict[int, FrameCorners], seeds: dict[int, np.ndarray],
                    config: SmoothConfig = SmoothConfig()) -> SmoothResult:
@@ -148,34 +193,24 @@ def smooth_gripper(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarra
     with detections; ``seeds``: per-frame poses (T_cam_gripper) to start from, at least one per
     segment (frames with corners but no seed start from their neighbours)."""
     started = time.perf_counter()
-    n = len(stamps_ns)
-    frames: list[SmoothedFrame | None] = [None] * n
+    frames = [_lost(k) for k in range(len(stamps_ns))]
     points = gripper.tag_corners_gripper()
-    index = {tag_id: 4 * k for k, tag_id in enumerate(gripper.tag_ids)}
-    spans = segments_of(sorted(corners), stamps_ns, config.max_gap_s)
-    q = np.array([config.q_rot] * 3 + [config.q_trans] * 3)
+    index, landmarks = _corner_keys(gripper)
+    t_s = (stamps_ns - stamps_ns[0]) * 1e-9
     used_spans, failures = 0, []
-    for first, last in spans:
+    for first, last in segments_of(sorted(corners), stamps_ns, config.max_gap_s):
         if not any(first <= k <= last for k in seeds):
             continue  # nothing to start from: a segment of rejected detections only
         init = _initial_poses(first, last, stamps_ns, seeds)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        for tag_id, c in points.items():
-            for j in range(4):
-                key = L(index[tag_id] + j)
-                graph.add(gtsam.PriorFactorPoint3(key, c[j], gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)))
-                values.insert(key, c[j])
+        _start_segment(graph, values, landmarks, first, init[first])
         for k in range(first, last + 1):
-            T_gc = se3.invert(init[k])
-            values.insert(X(k), _pose3(T_gc))
-            values.insert(V(k), np.zeros(6))
             if k > first:
-                graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), stamps_ns[k - 1] * 1e-9 - stamps_ns[first] * 1e-9),
-                                                      gtsam.StateData(X(k), V(k), stamps_ns[k] * 1e-9 - stamps_ns[first] * 1e-9), q))
+                values.insert(X(k), _pose3(se3.invert(init[k])))
+                values.insert(V(k), np.zeros(6))
+                graph.add(_motion(k, t_s[k - 1], t_s[k], config))
             if k in corners:
                 _add_bearings(graph, camera, corners, k, index, config, X(k), causal=False)
-        # A weak prior on the first velocity keeps a one-frame segment well posed.
-        graph.add(gtsam.PriorFactorVector(V(first), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(config.iterations)
         try:
@@ -186,17 +221,9 @@ def smooth_gripper(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarra
             continue
         used_spans += 1
         for k in range(first, last + 1):
-            T_gc = result.atPose3(X(k))
-            T_cg = se3.invert(T_gc.matrix())
-            pos_mm, rot_deg = _sigmas(marginals.marginalCovariance(X(k)), T_cg)
-            c = corners.get(k)
-            reproj = _reproj_px(camera, T_cg, c, points) if c is not None else None
-            trusted = pos_mm <= config.max_sigma_mm and rot_deg <= config.max_sigma_deg
-            frames[k] = SmoothedFrame(k, "measured" if c is not None else "interpolated", T_cg, pos_mm, rot_deg,
-                                      trusted, len(c.tag_ids) if c is not None else 0, reproj)
-    out = [f if f is not None else SmoothedFrame(k, "lost", None, math.inf, math.inf, False, 0, None)
-           for k, f in enumerate(frames)]
-    return SmoothResult(out, used_spans, time.perf_counter() - started, failures)
+            frames[k] = _solved(camera, k, result.atPose3(X(k)).matrix(), marginals.marginalCovariance(X(k)),
+                                corners.get(k), points, config)
+    return SmoothResult(frames, used_spans, time.perf_counter() - started, failures)
 
 
 def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: np.ndarray,
@@ -209,9 +236,7 @@ def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: 
     starts at the next frame with detections and a per-frame pose."""
     started = time.perf_counter()
     points = gripper.tag_corners_gripper()
-    index = {tag_id: 4 * k for k, tag_id in enumerate(gripper.tag_ids)}
-    landmarks = [(L(index[tag_id] + j), c[j]) for tag_id, c in points.items() for j in range(4)]
-    q = np.array([config.q_rot] * 3 + [config.q_trans] * 3)
+    index, landmarks = _corner_keys(gripper)
     t_s = (stamps_ns - stamps_ns[0]) * 1e-9
     frames: list[SmoothedFrame] = []
     smoother, last_seen, segments, failures = None, None, 0, []
@@ -219,47 +244,36 @@ def track_gripper_fixed_lag(camera: FisheyeCamera, gripper: Gripper, stamps_ns: 
         if smoother is not None and k not in corners and t_s[k] - t_s[last_seen] > config.max_gap_s:
             smoother = None  # gone too long: the track is lost until a new start
         if smoother is None and (k not in seeds or k not in corners):
-            frames.append(SmoothedFrame(k, "lost", None, math.inf, math.inf, False, 0, None))
+            frames.append(_lost(k))
             continue
-        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
-        if smoother is None:
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        new_segment = smoother is None
+        if new_segment:
             params = gtsam.ISAM2Params()
             params.setRelinearizeThreshold(1e-3)  # relinearize what moved, at every update
             params.relinearizeSkip = 1
             smoother, segments = gtsam.IncrementalFixedLagSmoother(config.lag_s, params), segments + 1
-            for key, c in landmarks:
-                graph.add(gtsam.PriorFactorPoint3(key, c, gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)))
-                values.insert(key, c)
-            values.insert(X(k), _pose3(se3.invert(seeds[k])))
-            values.insert(V(k), np.zeros(6))
-            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(6), gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+            _start_segment(graph, values, landmarks, k, seeds[k])
         else:
             estimate = smoother.calculateEstimate()
             v = estimate.atVector(V(k - 1))
             values.insert(X(k), estimate.atPose3(X(k - 1)).compose(gtsam.Pose3.Expmap(v * (t_s[k] - t_s[k - 1]))))
             values.insert(V(k), v)
-            graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), t_s[k - 1]),
-                                                  gtsam.StateData(X(k), V(k), t_s[k]), q))
+            graph.add(_motion(k, t_s[k - 1], t_s[k], config))
         if k in corners:
             _add_bearings(graph, camera, corners, k, index, config, X(k), causal=True)
             last_seen = k
-        stamps.update({X(k): t_s[k], V(k): t_s[k], **{key: t_s[k] for key, _ in landmarks}})
+        stamps = {X(k): t_s[k], V(k): t_s[k], **{key: t_s[k] for key, _ in landmarks}}
         try:
             smoother.update(graph, values, stamps)
-            for _ in range(3 if len(values.keys()) > 2 else 0):  # a new segment: iSAM2 steps once a call
+            for _ in range(3 if new_segment else 0):  # iSAM2 takes one step a call: let a new start settle
                 smoother.update()
-            T_cg = se3.invert(smoother.calculateEstimate().atPose3(X(k)).matrix())
-            pos_mm, rot_deg = _sigmas(smoother.marginalCovariance(X(k)), T_cg)
+            frames.append(_solved(camera, k, smoother.calculateEstimate().atPose3(X(k)).matrix(),
+                                  smoother.marginalCovariance(X(k)), corners.get(k), points, config))
         except RuntimeError as exc:  # GTSAM's indeterminant system: lose the track, start again
             failures.append(f"frame {k}: {_gtsam_error(exc)}")
             smoother = None
-            frames.append(SmoothedFrame(k, "lost", None, math.inf, math.inf, False, 0, None))
-            continue
-        c = corners.get(k)
-        trusted = pos_mm <= config.max_sigma_mm and rot_deg <= config.max_sigma_deg
-        frames.append(SmoothedFrame(k, "measured" if c is not None else "interpolated", T_cg, pos_mm, rot_deg,
-                                    trusted, len(c.tag_ids) if c is not None else 0,
-                                    _reproj_px(camera, T_cg, c, points) if c is not None else None))
+            frames.append(_lost(k))
     return SmoothResult(frames, segments, time.perf_counter() - started, failures)
 
 
