@@ -17,7 +17,7 @@ from fvla.collect.actors import HandheldGripper
 from fvla.collect.synth import SynthConfig, synth
 from fvla.collect.world import World
 from fvla.errors import FvlaError
-from fvla.trackfile import read_track
+from fvla.trackfile import read_track, row_pose
 from fvla.tracking.cli import main
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.detect import detect, track_frames
@@ -136,8 +136,7 @@ def test_detect_writes_accurate_tracks_and_explains_every_frame(session, capsys)
             visible_frames += int(t["visible_tags"]) > 0
             if row["status"] == "measured":
                 posed += int(t["visible_tags"]) > 0
-                pose = lambda r: se3.matrix_from_pose7([float(r[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])  # noqa: E731
-                errs.append(errors(pose(row), pose(t)))
+                errs.append(errors(row_pose(row), row_pose(t)))
         tags = read_tags(work / ep / "tags.csv")
         assert tags and all(s.view.startswith(("track:", "tile:")) for s in tags)
     errs = np.array(errs)

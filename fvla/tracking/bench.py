@@ -31,7 +31,7 @@ from fvla.calibrate.gripper import Gripper, load_gripper
 from fvla.collect.ingest import ingest, read_index
 from fvla.collect.reader import FrameReader
 from fvla.collect.synth import SynthConfig, scaled_camera, synth
-from fvla.trackfile import read_track
+from fvla.trackfile import read_track, row_pose
 from fvla.tracking.apriltag import TagDetector
 from fvla.tracking.config import DetectConfig
 from fvla.errors import FvlaError
@@ -77,13 +77,9 @@ def bench_session(cache: Path, setup: Setup, episodes: int, seconds: float) -> P
     return cache / "handheld"
 
 
-def _pose(row: dict[str, str]) -> np.ndarray:
-    return se3.matrix_from_pose7([float(row[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
-
-
 def _truth(folder: Path, episode: str) -> dict[tuple[str, int, str], tuple[np.ndarray, int]]:
     """(episode, frame, gripper) -> (true T_cam_gripper, tags facing the camera)."""
-    return {(episode, int(r["frame"]), r["gripper"]): (_pose(r), int(r["visible_tags"]))
+    return {(episode, int(r["frame"]), r["gripper"]): (row_pose(r), int(r["visible_tags"]))
             for r in read_track(folder / "truth" / f"{episode}.truth.csv")}
 
 
@@ -185,20 +181,20 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
     ours, base, truth, base_frames = {}, {}, {}, set()
     base_s = decode_s = 0.0
     n_frames = 0
-    for record in read_index(work):
+    records = read_index(work)
+    for record in records:
         ep = record.episode
         truth.update(_truth(folder, ep))
         for row in read_track(work / ep / "track.csv"):
             if row["status"] == "measured":
-                ours[(ep, int(row["frame"]), row["gripper"])] = _pose(row)
+                ours[(ep, int(row["frame"]), row["gripper"])] = row_pose(row)
         poses, frames, fps = naive_poses(folder / record.source, camera, grippers, baseline_every)
         base.update({(ep, *k): v for k, v in poses.items()})
         base_frames |= {(ep, f) for f in frames}
         base_s += len(frames) / fps
         decode_s += record.frames / decode_fps(folder / record.source)
         n_frames += record.frames
-    first = read_index(work)[0]
-    track_fps = tracking_only_fps(folder / first.source, camera, grippers)
+    track_fps = tracking_only_fps(folder / records[0].source, camera, grippers)
     on_base = {k: v for k, v in truth.items() if k[:2] in base_frames}
     base_acc, ours_on_base = accuracy(base, on_base), accuracy(ours, on_base)
     ours_fps, base_fps = n_frames / ours_s, len(base_frames) / base_s
@@ -214,7 +210,7 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
         "median_mm_ratio": round(base_acc.get("median_mm", np.nan) / max(ours_on_base.get("median_mm", np.nan), 1e-9), 2),
         "fps_ratio": round(ours_fps / base_fps, 1),
         "reasons": {ep: {g: s["reasons"] for g, s in _summaries(work, ep).items()}
-                    for ep in (r.episode for r in read_index(work))},
+                    for ep in (r.episode for r in records)},
         "failed": summary["failures"],
     }
 

@@ -20,14 +20,13 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
-from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode, read_index
 from fvla.collect.raw import read_frames_csv
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
-from fvla.trackfile import TRACK_COLUMNS
+from fvla.trackfile import TRACK_COLUMNS, track_row
 from fvla.tracking import stage_state
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.detections import COVERAGE_COLUMNS, TAG_COLUMNS
@@ -86,10 +85,9 @@ def write_outputs(folder: Path, stamps_ns: np.ndarray, results: list[list[Grippe
             coverage.append([frame, t_ns, g.gripper, g.reason, len({s.tag_id for s in g.tags}), used,
                              ";".join(g.views)])
             if g.fit is not None:
-                pose = [f"{v:.6f}" for v in se3.pose7_from_matrix(g.fit.T_cam_gripper)]
-                track.append([frame, t_ns, g.gripper, *pose, "measured", "", used, f"{g.fit.reproj_px:.3f}"])
+                track.append(track_row(frame, t_ns, g.gripper, g.fit.T_cam_gripper, "measured", used, g.fit.reproj_px))
             else:
-                track.append([frame, t_ns, g.gripper, *[""] * 7, "lost", "", 0, ""])
+                track.append(track_row(frame, t_ns, g.gripper, None, "lost", 0, None))
     write_csv_atomic(folder / "tags.csv", TAG_COLUMNS, tags)
     write_csv_atomic(folder / "coverage.csv", COVERAGE_COLUMNS, coverage)
     write_csv_atomic(folder / "poses.csv", TRACK_COLUMNS, track)

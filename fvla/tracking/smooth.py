@@ -21,14 +21,13 @@ from typing import Callable
 
 import numpy as np
 
-from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import episode_dir, read_index
 from fvla.collect.raw import read_frames_csv
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
-from fvla.trackfile import TRACK_COLUMNS, read_track
+from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose, track_row
 from fvla.tracking import stage_state
 from fvla.tracking.detections import read_tags
 from fvla.tracking.smoother import (FrameCorners, SmoothConfig, SmoothResult, smooth_gripper,
@@ -57,8 +56,7 @@ def episode_inputs(folder: Path, camera: FisheyeCamera, grippers: list[Gripper]
     seeds: dict[str, dict[int, np.ndarray]] = {g.name: {} for g in grippers}
     for row in read_track(folder / "poses.csv"):
         if row["status"] == "measured" and row["gripper"] in seeds:
-            seeds[row["gripper"]][int(row["frame"])] = se3.matrix_from_pose7(
-                [float(row[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
+            seeds[row["gripper"]][int(row["frame"])] = row_pose(row)
     return stamps, corners, seeds
 
 
@@ -84,11 +82,9 @@ def write_smoothed(folder: Path, stamps: np.ndarray, results: dict[str, SmoothRe
         for name, r in results.items():
             f = r.frames[k]
             if f.T_cam_gripper is not None and f.trusted:
-                pose = [f"{v:.6f}" for v in se3.pose7_from_matrix(f.T_cam_gripper)]
-                reproj = "" if f.reproj_px is None else f"{f.reproj_px:.3f}"
-                track.append([k, t_ns, name, *pose, f.status, "", f.n_tags, reproj])
+                track.append(track_row(k, t_ns, name, f.T_cam_gripper, f.status, f.n_tags, f.reproj_px))
             else:
-                track.append([k, t_ns, name, *[""] * 7, "lost", "", f.n_tags, ""])
+                track.append(track_row(k, t_ns, name, None, "lost", f.n_tags, None))
             if f.T_cam_gripper is not None:
                 sigma.append([k, t_ns, name, f"{f.pos_sigma_mm:.3f}", f"{f.rot_sigma_deg:.3f}", int(f.trusted)])
             else:

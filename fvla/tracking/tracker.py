@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -77,6 +77,10 @@ class _Track:
     history: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (t_ns, T_cam_gripper)
     out_of_view: bool = False  # its last prediction left the valid field
 
+    def unseen_s(self, t_ns: int) -> float:
+        """Seconds since its last measurement (inf before the first)."""
+        return (t_ns - self.history[-1][0]) * 1e-9 if self.history else math.inf
+
 
 class GripperTracker:
     """Tracks the grippers of one episode: ``process(frame, t_ns, grey)`` per frame, in order."""
@@ -138,20 +142,18 @@ class GripperTracker:
     def _prediction(self, track: _Track, t_ns: int) -> np.ndarray | None:
         """Where to look for a gripper: its predicted pose while it is tracked or was lost only
         a moment ago; None once it has been gone longer than ``reacquire_s``."""
-        if not track.history:
-            return None
-        if (t_ns - track.history[-1][0]) * 1e-9 > self.config.reacquire_s:
+        if track.unseen_s(t_ns) > self.config.reacquire_s:
             return None
         return predict_pose(track.history, t_ns, self.config.max_prediction_s)
 
     def _fresh(self, track: _Track, t_ns: int) -> bool:
         """Whether the gripper's prediction is recent enough to settle a planar flip."""
-        return bool(track.history) and (t_ns - track.history[-1][0]) * 1e-9 <= self.config.max_prediction_s
+        return track.unseen_s(t_ns) <= self.config.max_prediction_s
 
     def _pad_rad(self, track: _Track, t_ns: int) -> float:
         """Extra half-angle for a gripper not seen for a while: it may have moved anywhere within
         its reach at a hand's speed (about 30° a second at working distances)."""
-        lost_s = max(0.0, (t_ns - track.history[-1][0]) * 1e-9 - 0.05)
+        lost_s = max(0.0, track.unseen_s(t_ns) - 0.05)
         return math.radians(min(30.0 * lost_s, 20.0))
 
     def _detect_view(self, grey: np.ndarray, view: VirtualView, name: str, track: _Track) -> list[TagSeen]:
@@ -172,8 +174,7 @@ class GripperTracker:
         if self._first:
             tiles = self.tiles
         else:
-            recent = any(t.history and (t_ns - t.history[-1][0]) * 1e-9 < self.config.idle_after_s
-                         for t in missing)
+            recent = any(t.unseen_s(t_ns) < self.config.idle_after_s for t in missing)
             k = self.config.search_tiles_per_frame if recent else self.config.idle_search_tiles_per_frame
             k = min(k, len(self.tiles))
             tiles = [self.tiles[(self._next_tile + j) % len(self.tiles)] for j in range(k)]
@@ -225,4 +226,4 @@ def _usable(tags: list[TagSeen]) -> bool:
 
 
 def _mark(s: TagSeen, why: str) -> TagSeen:
-    return TagSeen(s.tag_id, s.corners_px, s.decision_margin, s.hamming, s.view, why)
+    return replace(s, rejected=why)

@@ -20,7 +20,6 @@ view with 2D overlays, and the poses live in a 3D view of the camera frame.
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,10 +32,12 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import episode_dir, open_episode
 from fvla.errors import FvlaError
+from fvla.files import read_csv_rows
 from fvla.render.renderer import Renderer
 from fvla.render.views import point_view
-from fvla.trackfile import read_track
+from fvla.trackfile import read_track, row_pose
 from fvla.tracking.detections import read_tags
+from fvla.tracking.smooth import SIGMA_COLUMNS
 
 STATUS_RGB = {"measured": (60, 200, 90), "interpolated": (240, 170, 40), "lost": (200, 60, 60)}
 
@@ -55,20 +56,14 @@ class ViewConfig:
 
 
 def _poses(rows: list[dict[str, str]]) -> dict[tuple[int, str], tuple[np.ndarray | None, dict[str, str]]]:
-    out = {}
-    for r in rows:
-        T = None if r["status"] == "lost" else se3.matrix_from_pose7(
-            [float(r[c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
-        out[(int(r["frame"]), r["gripper"])] = (T, r)
-    return out
+    return {(int(r["frame"]), r["gripper"]): (row_pose(r), r) for r in rows}
 
 
-def _sigmas(path: Path) -> dict[tuple[int, str], float]:
+def _read_sigmas(path: Path) -> dict[tuple[int, str], float]:
     if not path.exists():
         return {}
-    with open(path, newline="") as f:
-        return {(int(r["frame"]), r["gripper"]): float(r["pos_sigma_mm"]) for r in csv.DictReader(f)
-                if r["pos_sigma_mm"]}
+    rows = read_csv_rows(path, SIGMA_COLUMNS, "track_sigma.csv", "run fvla-track smooth first")
+    return {(int(r["frame"]), r["gripper"]): float(r["pos_sigma_mm"]) for r in rows if r["pos_sigma_mm"]}
 
 
 def find_episode(path: str | Path) -> tuple[Path, str]:
@@ -92,7 +87,7 @@ def write_view(work: str | Path, episode: str, camera: FisheyeCamera, grippers: 
     track = _poses(read_track(folder / "track.csv"))
     per_frame = _poses(read_track(folder / "poses.csv")) if (folder / "poses.csv").exists() else {}
     tags = read_tags(folder / "tags.csv", used_only=False) if (folder / "tags.csv").exists() else []
-    sigma = _sigmas(folder / "track_sigma.csv")
+    sigma = _read_sigmas(folder / "track_sigma.csv")
     by_frame: dict[int, list] = {}
     for t in tags:
         by_frame.setdefault(t.frame, []).append(t)
