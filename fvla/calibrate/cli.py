@@ -4,13 +4,16 @@
                           [--config F] [--set name=value ...]
     fvla-calibrate gripper VIDEO --camera camera.json --gripper gripper.json --out gripper.json
     fvla-calibrate arms ROBOT_EPISODES --out arms.json [--camera camera.json] [--gripper G.json ...]
+    fvla-calibrate state CLIP --camera camera.json --gripper G.json --labels labels.csv --out G.state
+                         [--work DIR] [--config F] [--set name=value ...]
     fvla-calibrate bench [--synthetic-frames N] [--gripper-frames N] [--arm-poses N]
 
 ``camera`` fits the fisheye's intrinsics to a video (a well-spread subset of frames is chosen)
 or a folder of images of a checkerboard or AprilGrid, and writes camera.json and its report
 (``camera.report.json``, ``camera.report.png``); ``gripper`` finds where the tags of a gripper really
 sit from a video of it turned in front of the camera; ``arms`` finds each arm's base in the
-camera and its gripper on the flange from robot episodes (video + MCAP); ``bench`` compares the camera fit with
+camera and its gripper on the flange from robot episodes (video + MCAP); ``state`` trains a
+gripper's open/closed classifier on a short clip of it with labelled frame ranges; ``bench`` compares the camera fit with
 OpenCV on the shared real images and on a synthetic 220° AprilGrid recording, and checks the
 gripper layout against a synthetic gripper whose tags were glued off their nominal poses.
 """
@@ -56,6 +59,15 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--gripper", type=Path, action="append",
                    help="a gripper.json named after its arm (default: the folder's *.gripper.json)")
     add_config_arguments(a, "ArmsConfig")
+    s = sub.add_parser("state", help="a gripper's open/closed classifier from a labelled clip")
+    s.add_argument("clip", type=Path, help="a short video of the gripper opening and closing")
+    s.add_argument("--camera", type=Path, required=True, help="the calibrated camera.json")
+    s.add_argument("--gripper", type=Path, required=True, help="the gripper's gripper.json")
+    s.add_argument("--labels", type=Path, required=True,
+                   help="labels.csv: start_frame,end_frame,state (inclusive ranges, open or closed)")
+    s.add_argument("--out", type=Path, required=True, help="the state model to write (G.state)")
+    s.add_argument("--work", type=Path, help="keep the clip's tracking here (default: a temporary folder)")
+    add_config_arguments(s, "StateConfig")
     b = sub.add_parser("bench", help="compare with cv2.fisheye.calibrate; prints JSON")
     b.add_argument("--synthetic-frames", type=int, default=240,
                    help="frames of the synthetic AprilGrid recording (0: skip it)")
@@ -78,6 +90,13 @@ def run(args: argparse.Namespace) -> None:
     if args.command == "arms":
         config = load_config(ArmsConfig, args.config, overrides)
         summary = calibrate_arms(args.episodes, args.out, args.camera, args.gripper, config, log=log)
+    elif args.command == "state":
+        from fvla.tracking.config import StateConfig
+        from fvla.tracking.state_train import calibrate_state
+
+        config = load_config(StateConfig, args.config, overrides)
+        summary = calibrate_state(args.clip, args.camera, args.gripper, args.labels, args.out, config,
+                                  work=args.work, log=log)
     elif args.command == "gripper":
         config = load_config(LayoutConfig, args.config, overrides)
         summary = calibrate_gripper(args.video, args.camera, args.gripper, args.out, config, log=log)

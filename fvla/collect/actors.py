@@ -50,9 +50,10 @@ class HandheldGripper:
         lo, hi = corners.min(axis=0), corners.max(axis=0)
         return (lo + hi) / 2, np.maximum((hi - lo) / 2 - 0.001, 0.005)
 
-    def shapes(self, T_cam_gripper: np.ndarray, gap_m: float) -> tuple[list[Shape], list[Quad]]:
+    def shapes(self, T_cam_gripper: np.ndarray, gap_m: float, fingers: bool = True) -> tuple[list[Shape], list[Quad]]:
         """The shapes at a pose with the fingers ``gap_m`` apart, and the tag plates among them
-        (in the order of ``gripper.tag_ids``)."""
+        (in the order of ``gripper.tag_ids``); ``fingers=False`` leaves the two fingers out
+        (what can hide them)."""
         g = self.gripper
         T = np.asarray(T_cam_gripper, dtype=np.float64)
 
@@ -70,7 +71,7 @@ class HandheldGripper:
         shapes: list[Shape] = [Box(at(centre), half, self.body_rgb)]
         rail_half = (g.jaw.open_width_m / 2 + th, 0.011, 0.006)
         shapes.append(Box(at([0.0, 0.0, front + 0.006]), rail_half, self.finger_rgb))
-        for side in (-1.0, 1.0):
+        for side in (-1.0, 1.0) if fingers else ():
             shapes.append(Box(at([side * (gap_m / 2 + th / 2), 0.0, (front + 0.012) / 2]),
                               (th / 2, 0.01, (-(front + 0.012)) / 2), self.finger_rgb))
         if not self.held_by_hand:

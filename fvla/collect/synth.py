@@ -30,7 +30,7 @@ import numpy as np
 
 from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera, paper_camera
-from fvla.calibrate.gripper import BoxBody, Gripper, box_tag_layout
+from fvla.calibrate.gripper import BoxBody, Gripper, Jaw, box_tag_layout
 from fvla.calibrate.target import AprilGrid, Checkerboard, Target
 from fvla.collect.actors import Arm, HandheldGripper, Occluder
 from fvla.collect.furniture import REGIONS_M, Tabletop, printed_box, room
@@ -79,6 +79,9 @@ class SynthConfig:
     robot_episodes: int = 1  # two-arm robot episodes with their MCAP logs
     arm_calibration_poses: int = 0  # > 0: one more robot episode, "armcal", that turns the wrists
     tag_size_m: float = 0.03
+    jaw_open_width_m: float = 0.084  # the default grippers' jaw (gripper.json's "jaw")
+    jaw_closed_width_m: float = 0.012
+    finger_length_m: float = 0.085
 
     def sensor(self) -> SensorConfig:
         return SensorConfig(noise_sigma=self.noise_sigma, gain_step=self.gain_step)
@@ -607,9 +610,9 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
 
 # -- the session ----------------------------------------------------------------------------------
 
-def default_grippers(tag_size_m: float) -> tuple[Gripper, Gripper]:
+def default_grippers(tag_size_m: float, jaw: Jaw = Jaw()) -> tuple[Gripper, Gripper]:
     """Two GN01-like grippers with disjoint tag ids (0-5 left, 6-11 right)."""
-    return box_tag_layout("left", 0, tag_size_m), box_tag_layout("right", 6, tag_size_m)
+    return (box_tag_layout("left", 0, tag_size_m, jaw=jaw), box_tag_layout("right", 6, tag_size_m, jaw=jaw))
 
 
 def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
@@ -637,7 +640,8 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
     log(f"synth: {cam.width}x{cam.height} {cam.max_fov_deg:.0f}° camera; background cast in "
         f"{time.perf_counter() - start:.1f} s")
     body = None if grippers else BoxBody()
-    grippers = list(grippers or default_grippers(config.tag_size_m))
+    jaw = Jaw(config.jaw_open_width_m, config.jaw_closed_width_m, config.finger_length_m)
+    grippers = list(grippers or default_grippers(config.tag_size_m, jaw))
     frames = record_handheld(world, config, top, grippers, body, out / "handheld", log)
     robot_frames = 0
     if config.robot_episodes > 0 or config.arm_calibration_poses > 0:

@@ -61,10 +61,11 @@ class Setup:
 SETUPS = (Setup("1600px-210deg-26mm", 1600, 210.0, 26.0), Setup("1944px-220deg-30mm", 1944, 220.0, 30.0))
 
 
-def bench_session(cache: Path, setup: Setup, episodes: int, seconds: float) -> Path:
-    """The synthetic session (made once, kept in ``cache``); returns its handheld folder."""
-    config = SynthConfig(episodes=episodes, seconds=seconds, seed=SEED, calibration_frames=0,
-                         robot_episodes=0, tag_size_m=setup.tag_mm / 1000)
+def bench_session(cache: Path, setup: Setup, episodes: int, seconds: float, **synth_settings) -> Path:
+    """The synthetic session (made once, kept in ``cache``); returns its handheld folder.
+    ``synth_settings`` override the bench's :class:`SynthConfig` (seed, hands, jaw, ...)."""
+    config = SynthConfig(**{"episodes": episodes, "seconds": seconds, "seed": SEED, "calibration_frames": 0,
+                            "robot_episodes": 0, "tag_size_m": setup.tag_mm / 1000, **synth_settings})
     wanted = {"config": json.loads(json.dumps(config.__dict__)), "camera": setup.camera().to_dict()}
     try:
         if json.loads((cache / "bench.json").read_text()) == wanted:
@@ -163,8 +164,9 @@ class Detected:
     seconds: float  # the detect stage's run time (decoding included, ingest not)
 
 
-def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, work_name: str) -> Detected:
-    folder = bench_session(cache / setup.name, setup, episodes, seconds)
+def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, work_name: str,
+                     **synth_settings) -> Detected:
+    folder = bench_session(cache / setup.name, setup, episodes, seconds, **synth_settings)
     camera = load_camera(folder / "camera.json")
     grippers = [load_gripper(p) for p in sorted(folder.glob("*.gripper.json"))]
     work = cache / setup.name / work_name

@@ -1,17 +1,21 @@
 """``fvla-track``: the grippers' tracks from the episodes' videos.
 
     fvla-track detect|smooth|run RAW --camera camera.json --gripper G.json [--gripper G2.json] --out WORK
-                      [--episodes PATTERN] [--config F] [--set name=value ...]
+                      [--state-model G.state ...] [--episodes PATTERN] [--config F] [--set name=value ...]
+    fvla-track state RAW --camera camera.json --gripper G.json [...] --out WORK --state-model G.state [...]
     fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K]
     fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
     fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES]
+    fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--config F] [--set name=value ...]
 
 ``detect`` ingests RAW into WORK on the way (only what changed), then finds every gripper's tags
 in each episode (in magnified rectified views around the predicted gripper, searching the whole
 image when one is lost) and writes per episode ``tags.csv``, ``coverage.csv``, ``track.csv`` and
 ``detect.json`` under ``WORK/<episode>/``; ``smooth`` fuses each gripper's detections over the
 episode in a GTSAM smoother (gaps interpolated, a sigma per frame) and rewrites ``track.csv``;
-``run`` does both in order (``open`` stays empty until a state model exists); ``view`` writes one
+``state`` classifies each gripper's open/closed state from jaw views with its state model
+(``fvla-calibrate state``) and fills ``track.csv``'s ``open``; ``run`` does detect, smooth and,
+given ``--state-model``, state in order; ``view`` writes one
 episode's frames, detections, poses and plots to a Rerun recording. ``bench`` measures accuracy and speed on synthetic
 episodes with ground truth against the naive full-frame baseline, and prints JSON.
 """
@@ -24,7 +28,7 @@ import sys
 from pathlib import Path
 
 from fvla.config import add_config_arguments, load_configs
-from fvla.errors import run_command
+from fvla.errors import FvlaError, run_command
 
 PROG = "fvla-track"
 
@@ -34,7 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     for name, helptext, settings in (("detect", "tag detections and per-frame gripper poses", "DetectConfig"),
                                      ("smooth", "the detections fused over each episode (GTSAM)", "SmoothConfig"),
-                                     ("run", "detect, then smooth", "DetectConfig and SmoothConfig")):
+                                     ("state", "the open/closed state from jaw views", "StateConfig"),
+                                     ("run", "detect, smooth, then state (given --state-model)",
+                                      "DetectConfig, SmoothConfig and StateConfig")):
         d = sub.add_parser(name, help=helptext)
         d.add_argument("raw", type=Path, help="the raw folder (ingested into WORK on the way)")
         d.add_argument("--camera", type=Path, required=True, help="the calibrated camera.json")
@@ -42,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a gripper.json (once per gripper in the scene)")
         d.add_argument("--out", type=Path, required=True, help="the work folder")
         d.add_argument("--episodes", default="*", help="only episodes whose id matches this pattern")
+        d.add_argument("--state-model", type=Path, action="append", default=[], required=name == "state",
+                       help="a gripper's state model (fvla-calibrate state), once per gripper")
         add_config_arguments(d, settings)
     b = sub.add_parser("bench", help="accuracy and speed against the naive baseline; prints JSON")
     b.add_argument("--episodes", type=int, default=2, help="synthetic handheld episodes")
@@ -64,21 +72,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--setups", default="all", help="comma-separated setup names (default: all)")
     s.add_argument("--cache", type=Path, default=Path("out/bench-track"),
                    help="where the synthetic episodes are kept between runs")
+    t = sub.add_parser("bench-state", help="the open/closed state against plain crops; prints JSON")
+    t.add_argument("--episodes", type=int, default=4, help="synthetic two-handed episodes (the first is the clip)")
+    t.add_argument("--setups", default="1944px-220deg-30mm", help="comma-separated camera setups, or all")
+    t.add_argument("--jaws", default="all", help="comma-separated synthetic jaws (default-jaw, wide-jaw), or all")
+    t.add_argument("--label-gap", type=int, default=2, help="clip frames left unlabelled either side of a change")
+    t.add_argument("--cache", type=Path, default=Path("out/bench-state"),
+                   help="where the synthetic episodes are kept between runs")
+    add_config_arguments(t, "StateConfig")
     return parser
 
 
 def run_stages(args: argparse.Namespace) -> None:
     from fvla.calibrate.camera import load_camera
     from fvla.collect.ingest import ingest
-    from fvla.tracking.config import DetectConfig
+    from fvla.tracking.config import DetectConfig, StateConfig
     from fvla.tracking.detect import detect, load_grippers
+    from fvla.tracking.state import load_models, state
     from fvla.tracking.smooth import smooth
     from fvla.tracking.smoother import SmoothConfig
 
     log = lambda m: print(f"{PROG}: {m}", flush=True)  # noqa: E731
-    detect_config, smooth_config = load_configs((DetectConfig, SmoothConfig), args.config, args.set)
+    detect_config, smooth_config, state_config = load_configs((DetectConfig, SmoothConfig, StateConfig),
+                                                              args.config, args.set)
     camera = load_camera(args.camera)
     grippers = load_grippers(args.gripper)
+    if args.command == "detect" and args.state_model:
+        raise FvlaError("--state-model is for fvla-track state or run; detect does not classify")
+    load_models(args.state_model, grippers)  # a wrong model fails before hours of detection
     summary = {}
     if args.command in ("detect", "run"):
         ingested = ingest(args.raw, args.out, camera, camera_path=args.camera, log=log)
@@ -86,6 +107,8 @@ def run_stages(args: argparse.Namespace) -> None:
         summary["detect"] = detect(args.out, camera, grippers, detect_config, args.episodes, log=log)
     if args.command in ("smooth", "run"):
         summary["smooth"] = smooth(args.out, camera, grippers, smooth_config, args.episodes, log=log)
+    if args.command == "state" or (args.command == "run" and args.state_model):
+        summary["state"] = state(args.out, camera, grippers, args.state_model, state_config, args.episodes, log=log)
     print(f"{PROG}: {json.dumps(summary[args.command] if args.command != 'run' else summary)}")
 
 
@@ -108,6 +131,13 @@ def run(args: argparse.Namespace) -> None:
         from fvla.tracking.bench_smooth import main_bench_smooth
 
         main_bench_smooth(args.episodes, args.seconds, args.cache, args.setups)
+    elif args.command == "bench-state":
+        from fvla.config import load_config
+        from fvla.tracking.bench_state import main_bench_state
+        from fvla.tracking.config import StateConfig
+
+        main_bench_state(args.episodes, args.cache, args.setups, args.jaws,
+                         load_config(StateConfig, args.config, args.set), args.label_gap)
     else:
         run_stages(args)
 

@@ -57,3 +57,49 @@ class DetectConfig:
             raise ValueError("the pose thresholds must be positive")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")
+
+
+@dataclass(frozen=True)
+class StateConfig:
+    """The open/closed classifier: its views, its training (``fvla-calibrate state``) and the
+    temporal decoding (``fvla-track state``). A state model keeps the view settings it was
+    trained with; the decoding settings apply when it is used."""
+
+    # -- the jaw view (stored in the model) -------------------------------------------------------
+    view_px: int = 48  # the classifier's input, square
+    view_supersample: int = 2  # rendered this much larger, then area-averaged
+    view_margin: float = 1.4  # the view spans the jaw region's larger side times this
+
+    # -- training ----------------------------------------------------------------------------------
+    augment_copies: int = 6  # views per labelled frame, each at a pose jittered by ...
+    augment_pos_mm: float = 2.0  # ... at least this (the frame's own sigma from the smoother if larger)
+    augment_rot_deg: float = 1.5  # ... and this
+    augment_gain: float = 0.3  # brightness and contrast jitter, relative
+    augment_noise: float = 0.03  # added pixel noise, in [0, 1] grey units
+    epochs: int = 15
+    batch_size: int = 64
+    learning_rate: float = 3e-3
+    weight_decay: float = 1e-4
+    holdout_block_frames: int = 30  # every holdout_every-th block of this many frames is held out
+    holdout_every: int = 5  # to measure the model on frames it did not see (0: train on all)
+    min_frames_per_state: int = 10  # labelled, tracked frames each state needs in the clip
+    seed: int = 0
+
+    # -- temporal decoding (a two-state HMM) -----------------------------------------------------
+    switch_per_s: float = 0.2  # the prior rate of open/closed changes
+    p_floor: float = 0.02  # a frame's probability is clipped to [p_floor, 1 - p_floor]: no
+    # single frame is certain enough to outweigh its neighbours
+    batch_frames: int = 256  # views classified together
+
+    def __post_init__(self) -> None:
+        if self.view_px < 8 or self.view_supersample < 1 or self.view_margin <= 0:
+            raise ValueError("need view_px >= 8, view_supersample >= 1 and view_margin > 0")
+        if self.augment_copies < 1 or min(self.augment_pos_mm, self.augment_rot_deg, self.augment_gain,
+                                          self.augment_noise) < 0:
+            raise ValueError("augment_copies must be >= 1 and the augmentation sizes >= 0")
+        if min(self.epochs, self.batch_size, self.min_frames_per_state, self.batch_frames) < 1 or self.learning_rate <= 0:
+            raise ValueError("epochs, batch_size, min_frames_per_state, batch_frames and learning_rate must be positive")
+        if self.holdout_block_frames < 1 or self.holdout_every < 0 or self.holdout_every == 1:
+            raise ValueError("holdout_block_frames must be >= 1 and holdout_every 0 or >= 2")
+        if not self.switch_per_s > 0 or not 0 < self.p_floor < 0.5:
+            raise ValueError("switch_per_s must be positive and p_floor in (0, 0.5)")

@@ -12,7 +12,8 @@ On one time line (``frame``, and ``capture_time`` from the stamps):
   the track's TCP path coloured by status (measured green, interpolated amber, lost absent);
 - ``views/<gripper>``: the perspective local view at the TCP that the renderer makes from the frame;
 - ``plots/<gripper>/...``: reprojection error, position sigma, the open/closed state (when the
-  track has one) as time series.
+  track has one), and the state stage's per-frame P(open) and decoded posterior
+  (``p_open``, ``p_decoded``) as time series.
 
 Rerun has no fisheye camera model (its ``Pinhole`` is perspective only), so the image is a 2D
 view with 2D overlays, and the poses live in a 3D view of the camera frame.
@@ -88,6 +89,7 @@ def write_view(work: str | Path, episode: str, camera: FisheyeCamera, grippers: 
     per_frame = _poses(read_track(folder / "poses.csv")) if (folder / "poses.csv").exists() else {}
     tags = read_tags(folder / "tags.csv", used_only=False) if (folder / "tags.csv").exists() else []
     sigma = _read_sigmas(folder / "track_sigma.csv")
+    states = _read_states(folder / "state.csv")
     by_frame: dict[int, list] = {}
     for t in tags:
         by_frame.setdefault(t.frame, []).append(t)
@@ -122,11 +124,25 @@ def write_view(work: str | Path, episode: str, camera: FisheyeCamera, grippers: 
                 _log_frame(rec, g, k, frame.image, by_frame.get(k, []), track.get((k, g.name)),
                            per_frame.get((k, g.name)), sigma.get((k, g.name)), corners[g.name], camera,
                            renderer, config, log_view=k % config.every == 0)
+                for column, value in states.get((k, g.name), {}).items():
+                    rec.log(f"plots/{g.name}/{column}", rr.Scalars(value))
     if path is not None:
         rec.flush()
         rec.disconnect()
         tmp.replace(path)
     return path
+
+
+def _read_states(path: Path) -> dict[tuple[int, str], dict[str, float]]:
+    """(frame, gripper) -> the state stage's P(open) and posterior, where it wrote them."""
+    if not path.exists():
+        return {}
+    from fvla.tracking.state import STATE_COLUMNS
+
+    out = {}
+    for r in read_csv_rows(path, STATE_COLUMNS, "state.csv", "run fvla-track state first"):
+        out[(int(r["frame"]), r["gripper"])] = {c: float(r[c]) for c in ("p_open", "p_decoded") if r[c]}
+    return out
 
 
 def _log_trajectory(rec: rr.RecordingStream, name: str, track: dict) -> None:

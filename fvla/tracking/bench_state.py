@@ -1,0 +1,197 @@
+"""``fvla-track bench-state``: the open/closed state against the plain-crop baseline, on
+synthetic two-handed episodes with ground truth.
+
+The first episode is the labelled clip (its truth as ``labels.csv`` would give it: the ranges of
+each state, ``label_gap`` frames around every change left unlabelled, as a person marking ranges
+by eye would); each gripper's classifier is trained on it twice, on pose-normalised jaw views
+(ours) and on plain fixed-size crops around the projected TCP (the baseline: the same network,
+training and decoding; the crop's side is the clip's median jaw extent). Both are tested on the
+other episodes, tracked by ``fvla-track run``.
+
+Reported per method: frame accuracy of the decoded state on tracked frames (a pose in
+track.csv) and on every frame; the classifier's own accuracy per classified frame (before the
+HMM); the same on frames where the jaw can be seen at all (its fingers not hidden behind the
+body or the hand, by ray casting the synthetic gripper at its true pose: from straight behind, no
+image shows the opening); every true transition's error in frames (matched to the nearest
+decoded change of the same direction within ``match_frames``), misses and spurious changes; and
+the time per classified frame (rendering, network). Prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fvla.calibrate.gripper import BoxBody, Gripper
+from fvla.collect.actors import HandheldGripper
+from fvla.collect.ingest import read_index
+from fvla.errors import FvlaError
+from fvla.trackfile import read_track, row_pose
+from fvla.tracking.bench import SETUPS, Setup, detected_session
+from fvla.tracking.config import StateConfig
+from fvla.tracking.smooth import smooth
+from fvla.tracking.smoother import SmoothConfig
+from fvla.tracking.state import ViewTimer, classify_episode
+from fvla.tracking.state_decode import transitions
+from fvla.tracking.state_train import train_state_model
+
+SEED = 13  # neither the default session's nor the tracking benches'
+MATCH_FRAMES = 15
+# The synthetic grippers: the default (its closed fingers sit behind its 10 cm body, hidden from a
+# camera above and behind them), and a jaw that opens past the body's sides (as a 2F-140 does).
+JAWS = {"default-jaw": {}, "wide-jaw": {"jaw_open_width_m": 0.13, "jaw_closed_width_m": 0.02,
+                                         "finger_length_m": 0.10}}
+
+
+def truth_states(folder: Path, episode: str) -> dict[str, dict[int, tuple[int, np.ndarray]]]:
+    """gripper -> frame -> (open, true T_cam_gripper)."""
+    out: dict[str, dict[int, tuple[int, np.ndarray]]] = {}
+    for r in read_track(folder / "truth" / f"{episode}.truth.csv"):
+        out.setdefault(r["gripper"], {})[int(r["frame"])] = (int(r["open"]), row_pose(r))
+    return out
+
+
+def clip_labels(truth: dict[int, tuple[int, np.ndarray]], gap: int) -> np.ndarray:
+    """The truth as labelled ranges, ``gap`` frames either side of each change unlabelled."""
+    states = np.array([truth[k][0] for k in range(len(truth))], dtype=np.int8)
+    labels = states.copy()
+    for k in transitions(states):
+        labels[max(k - gap, 0):k + gap] = -1
+    return labels
+
+
+def jaw_visible(gripper: Gripper, T_cam_gripper: np.ndarray, is_open: int) -> bool:
+    """Whether most of the fingers' distal part can be seen: no other part of the gripper, its
+    grip or the hand holding it lies in front of it (the fingers may hide each other)."""
+    actor = HandheldGripper(gripper, BoxBody())
+    jaw = gripper.jaw
+    gap = jaw.open_width_m if is_open else jaw.closed_width_m
+    shapes = actor.shapes(T_cam_gripper, gap, fingers=False)[0]
+    x = gap / 2 + actor.finger_thickness_m / 2
+    z = -np.linspace(0.1, 0.6, 5) * jaw.finger_length_m
+    points_g = np.array([[s * x, 0.0, zz] for s in (-1.0, 1.0) for zz in z])
+    points = points_g @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
+    dist = np.linalg.norm(points, axis=1)
+    rays = (points / dist[:, None]).astype(np.float32)
+    nearest = np.min([s.hit(rays) for s in shapes], axis=0)
+    return bool(np.mean(nearest >= dist) >= 0.5)
+
+
+def transition_errors(true_open: np.ndarray, decoded: np.ndarray, match: int) -> tuple[list[int], int, int]:
+    """(signed errors in frames of the true changes that were matched, misses, spurious changes)."""
+    t_true, t_dec = transitions(true_open), list(transitions(decoded))
+    errors, misses = [], 0
+    for k in t_true:
+        same = [j for j in t_dec if decoded[j] == true_open[k] and abs(j - k) <= match]
+        if not same:
+            misses += 1
+            continue
+        j = min(same, key=lambda j: abs(j - k))
+        errors.append(int(j - k))
+        t_dec.remove(j)
+    return errors, misses, len(t_dec)
+
+
+def _rate(hits: list[bool]) -> float | None:
+    return round(float(np.mean(hits)), 4) if hits else None
+
+
+def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: list[Gripper], models: dict,
+             config: StateConfig, visible: dict) -> dict:
+    timer = ViewTimer()
+    tracked, every, raw, seen_ok, seen_raw, errors = [], [], [], [], [], []
+    misses = spurious = 0
+    for ep in episodes:
+        truth = truth_states(folder, ep)
+        rows, states = classify_episode(work, ep, camera, grippers, models, config, timer)
+        status = {(r["gripper"], int(r["frame"])): r["status"] for r in rows}
+        for name, s in states.items():
+            if not np.isfinite(s.p_open).any():
+                continue
+            t = np.array([truth[name][int(f)][0] for f in s.frames])
+            ok = s.open == t.astype(bool)
+            classified = np.isfinite(s.p_open)
+            for k, f in enumerate(s.frames):
+                every.append(bool(ok[k]))
+                if status[(name, int(f))] != "lost":
+                    tracked.append(bool(ok[k]))
+                    if visible[(ep, name, int(f))]:
+                        seen_ok.append(bool(ok[k]))
+                if classified[k]:
+                    right = bool((s.p_open[k] >= 0.5) == t[k])
+                    raw.append(right)
+                    if visible[(ep, name, int(f))]:
+                        seen_raw.append(right)
+            e, m, sp = transition_errors(t, s.open, MATCH_FRAMES)
+            errors += e
+            misses += m
+            spurious += sp
+    abs_e = np.abs(errors) if errors else np.zeros(0)
+    return {"accuracy_tracked": _rate(tracked), "accuracy_all_frames": _rate(every), "frames_tracked": len(tracked),
+            "frame_errors_tracked": int(len(tracked) - sum(tracked)),
+            "classifier_accuracy": _rate(raw), "accuracy_jaw_visible": _rate(seen_ok),
+            "classifier_accuracy_jaw_visible": _rate(seen_raw), "frames_jaw_visible": len(seen_ok),
+            "transitions": len(errors) + misses, "transition_errors_frames": sorted(errors, key=abs),
+            "transitions_within_2": _rate([bool(a <= 2) for a in abs_e] + [False] * misses),
+            "transitions_missed": misses, "spurious_transitions": spurious,
+            **timer.ms_per_view(), "ms_per_frame": round(1e3 * (timer.render_s + timer.classify_s) / max(timer.views, 1), 3)}
+
+
+def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,
+                      label_gap: int) -> dict:
+    d = detected_session(cache / jaw, setup, episodes, 0.0, "work", seed=SEED, hands=2, **JAWS[jaw])
+    smooth(d.work, d.camera, d.grippers, SmoothConfig())
+    names = [r.episode for r in read_index(d.work)]
+    clip, tests = names[0], names[1:]
+    if not tests:
+        raise FvlaError("bench-state needs at least two episodes: one clip and one to test on")
+    clip_truth = truth_states(d.folder, clip)
+    models: dict[str, dict] = {"ours": {}, "baseline": {}}
+    training = {}
+    for g in d.grippers:
+        if g.name not in clip_truth:
+            continue
+        labels = clip_labels(clip_truth[g.name], label_gap)
+        for method, kind in (("ours", "jaw"), ("baseline", "crop")):
+            started = time.perf_counter()
+            try:
+                models[method][g.name] = train_state_model(d.work, clip, d.camera, g, labels, config, kind=kind)
+            except FvlaError as exc:  # a gripper the clip shows in one state only
+                training[f"{method}/{g.name}"] = str(exc)
+                continue
+            training[f"{method}/{g.name}"] = {**models[method][g.name].summary,
+                                              "seconds": round(time.perf_counter() - started, 1)}
+    visible = {}
+    for ep in tests:
+        for name, frames in truth_states(d.folder, ep).items():
+            g = next(g for g in d.grippers if g.name == name)
+            for k, (is_open, T) in frames.items():
+                visible[(ep, name, k)] = jaw_visible(g, T, is_open)
+    result = {"video": f"{d.camera.width}x{d.camera.height}", "tag_mm": setup.tag_mm, "clip": clip,
+              "test_episodes": tests, "jaw_visible_fraction": _rate(list(visible.values())), "training": training}
+    for method in ("ours", "baseline"):
+        result[method] = evaluate(d.folder, d.work, tests, d.camera, d.grippers, models[method], config, visible)
+    o, b = result["ours"], result["baseline"]
+    result["frame_errors_ratio_baseline_to_ours"] = round(b["frame_errors_tracked"] / max(o["frame_errors_tracked"], 1), 2)
+    return result
+
+
+def main_bench_state(episodes: int, cache: Path, setups: str = "1944px-220deg-30mm", jaws: str = "all",
+                     config: StateConfig = StateConfig(), label_gap: int = 2) -> dict:
+    chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
+    if not chosen:
+        raise FvlaError(f"no bench setup named {setups!r}; choose from {', '.join(s.name for s in SETUPS)}")
+    jaw_names = [j for j in JAWS if jaws == "all" or j in jaws.split(",")]
+    if not jaw_names:
+        raise FvlaError(f"no bench jaw named {jaws!r}; choose from {', '.join(JAWS)}")
+    result = {"bench": "track-state", "cpu_cores": os.cpu_count(), "seed": SEED, "label_gap_frames": label_gap,
+              "targets": {"accuracy_tracked": 0.995, "transitions_within_2": 1.0, "ms_per_frame": 3.0,
+                          "fewer_errors_than_baseline": True},
+              **{f"{s.name}/{j}": bench_state_setup(s, j, episodes, cache, config, label_gap)
+                 for s in chosen for j in jaw_names}}
+    print(json.dumps(result), flush=True)
+    return result

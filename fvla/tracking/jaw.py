@@ -1,0 +1,128 @@
+"""Views of a gripper's fingers for the open/closed classifier.
+
+The pose-normalised jaw view is a small perspective view rendered with the project's renderer,
+looking at the centre of the finger region (``gripper.json``'s jaw: the fingers reach
+``finger_length_m`` back from the TCP and open to ``open_width_m``), rolled so that the
+gripper's jaw axis x runs along the image's u axis and its approach axis z down the image, and
+with a focal proportional to the region's distance, so that the region always spans the same
+pixels. Seen from the gripper's other side the image is mirrored back, so that +x is always to
+the right: the fingers look the same wherever the gripper is in the 220° field.
+
+The baseline the bench compares against is the plain crop: a fixed-size square of the fisheye
+image centred on the projected TCP, resized to the classifier's input.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.gripper import Jaw
+from fvla.render.renderer import Renderer
+from fvla.render.views import VirtualView
+
+VIEW_KINDS = ("jaw", "crop")  # pose-normalised jaw views, or the baseline's plain crops
+
+
+@dataclass(frozen=True)
+class JawViewConfig:
+    """How a jaw view is framed and sampled; a state model stores the one it was trained with."""
+
+    kind: str = "jaw"  # "jaw": pose-normalised; "crop": the plain TCP crop (the bench's baseline)
+    size_px: int = 48  # the classifier's input, square
+    supersample: int = 2  # rendered this many times larger, then area-averaged (no aliasing)
+    margin: float = 1.4  # the view spans the jaw region's larger side times this
+    crop_px: float = 0.0  # "crop": the square's side in fisheye pixels (0: not set yet)
+
+    def __post_init__(self) -> None:
+        if self.kind not in VIEW_KINDS:
+            raise ValueError(f"view kind must be one of {', '.join(VIEW_KINDS)}, got {self.kind!r}")
+        if self.size_px < 8 or self.supersample < 1 or self.margin <= 0 or self.crop_px < 0:
+            raise ValueError("need size_px >= 8, supersample >= 1, margin > 0 and crop_px >= 0")
+
+
+def jaw_centre_gripper(jaw: Jaw) -> np.ndarray:
+    """The finger region's centre in the gripper frame: halfway along the fingers."""
+    return np.array([0.0, 0.0, -jaw.finger_length_m / 2.0])
+
+
+def jaw_span_m(jaw: Jaw) -> float:
+    """The finger region's larger side: the open jaw's width or the fingers' length."""
+    return max(jaw.open_width_m, jaw.finger_length_m)
+
+
+@dataclass(frozen=True, eq=False)
+class JawView:
+    """A rendered view's geometry, and whether its image is mirrored back left-right."""
+
+    view: VirtualView
+    mirrored: bool
+
+
+def jaw_view(T_cam_gripper: np.ndarray, jaw: Jaw, config: JawViewConfig = JawViewConfig()) -> JawView:
+    """The pose-normalised view of the fingers at ``T_cam_gripper`` (rendered at
+    ``size_px * supersample``)."""
+    T = np.asarray(T_cam_gripper, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    centre_cam = R @ jaw_centre_gripper(jaw) + t
+    distance = float(np.linalg.norm(centre_cam))
+    size = config.size_px * config.supersample
+    focal = size * distance / (jaw_span_m(jaw) * config.margin)
+    upright = VirtualView(centre_cam, focal, size, size)
+    # Where the gripper's x and z axes point in the unrolled view (central differences).
+    step = 0.25 * jaw.finger_length_m
+    ends = centre_cam + np.stack([R[:, 0], -R[:, 0], R[:, 2], -R[:, 2]]) * step
+    uv, _ = upright.project_to_view(ends)
+    a_x, a_z = uv[0] - uv[1], uv[2] - uv[3]
+    mirrored = bool(a_x[0] * a_z[1] - a_x[1] * a_z[0] < 0.0)  # seen from the gripper's -y side
+    b_x = np.array([-1.0 if mirrored else 1.0, 0.0]) * np.linalg.norm(a_x)
+    b_z = np.array([0.0, 1.0]) * np.linalg.norm(a_z)
+    # The in-plane rotation taking (a_x, a_z) closest to (b_x, b_z) (2D Procrustes); an edge-on
+    # jaw axis projects short and the approach axis decides.
+    cross = a_x[0] * b_x[1] - a_x[1] * b_x[0] + a_z[0] * b_z[1] - a_z[1] * b_z[0]
+    dot = float(a_x @ b_x + a_z @ b_z)
+    psi = math.atan2(cross, dot)
+    # Rolling the view by r turns its image by -r.
+    return JawView(VirtualView(centre_cam, focal, size, size, roll_rad=-psi), mirrored)
+
+
+def crop_side_px(camera: FisheyeCamera, T_cam_gripper: np.ndarray, jaw: Jaw, margin: float) -> float:
+    """The fisheye pixels a square centred on the projected TCP needs to hold the jaw region
+    at this pose (the bench sizes the baseline's fixed crop from a clip's median)."""
+    T = np.asarray(T_cam_gripper, dtype=np.float64)
+    half_w, length = jaw.open_width_m / 2.0, jaw.finger_length_m
+    corners_g = np.array([[sx * half_w, 0.0, z] for sx in (-1.0, 1.0) for z in (0.0, -length)])
+    uv, _ = camera.project(corners_g @ T[:3, :3].T + T[:3, 3])
+    tcp, _ = camera.project(T[:3, 3][None])
+    return float(2.0 * np.abs(uv - tcp).max() * margin)
+
+
+class JawRenderer:
+    """Renders the classifier's input (size_px², float32 in [0, 1]) for a frame and a pose."""
+
+    def __init__(self, camera: FisheyeCamera, jaw: Jaw, config: JawViewConfig) -> None:
+        if config.kind == "crop" and not config.crop_px > 0:
+            raise ValueError("a crop view needs crop_px > 0")
+        self.camera = camera
+        self.jaw = jaw
+        self.config = config
+        self._renderer = Renderer(camera)
+
+    def render(self, grey: np.ndarray, T_cam_gripper: np.ndarray) -> np.ndarray:
+        c = self.config
+        if c.kind == "crop":
+            tcp, valid = self.camera.project(np.asarray(T_cam_gripper, dtype=np.float64)[:3, 3][None])
+            side = max(int(round(c.crop_px)), 2)
+            patch = cv2.getRectSubPix(grey, (side, side), tuple(float(v) for v in tcp[0])) if valid[0] \
+                else np.zeros((side, side), np.uint8)
+        else:
+            jv = jaw_view(T_cam_gripper, self.jaw, c)
+            patch = self._renderer.local_view(grey, jv.view)
+            if jv.mirrored:
+                patch = patch[:, ::-1]
+        out = cv2.resize(np.ascontiguousarray(patch), (c.size_px, c.size_px), interpolation=cv2.INTER_AREA)
+        return out.astype(np.float32) / 255.0

@@ -1,0 +1,161 @@
+"""The open/closed classifier of one gripper (``G.state``): a small CNN on jaw views, the views'
+settings it was trained with, and the gripper it belongs to.
+
+``G.state`` is a torch file holding only tensors and plain values (it loads with
+``weights_only=True``): the format and version, the gripper's name, tag ids and jaw, the
+:class:`~fvla.tracking.jaw.JawViewConfig`, the network's weights and the training summary.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from fvla.calibrate.gripper import Gripper
+from fvla.errors import FvlaError
+from fvla.files import write_bytes_atomic
+from fvla.tracking.config import StateConfig
+from fvla.tracking.jaw import JawViewConfig
+
+FORMAT = "fvla-state"
+VERSION = 1
+
+
+class JawNet(nn.Module):
+    """Three conv blocks and a small head: P(open) from one grey jaw view. Each view is
+    standardised first, so exposure and gain do not matter."""
+
+    def __init__(self, width: int = 16) -> None:
+        super().__init__()
+        w = width
+
+        def block(c_in: int, c_out: int) -> nn.Sequential:
+            return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.BatchNorm2d(c_out), nn.ReLU(),
+                                 nn.MaxPool2d(2))
+
+        self.features = nn.Sequential(block(1, w), block(w, 2 * w), block(2 * w, 2 * w), nn.AdaptiveAvgPool2d(4))
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(2 * w * 16, 32), nn.ReLU(), nn.Dropout(0.2),
+                                  nn.Linear(32, 1))
+
+    def forward(self, views: torch.Tensor) -> torch.Tensor:
+        """(N, S, S) views in [0, 1] to (N,) logits of P(open)."""
+        x = views[:, None]
+        mean = x.mean(dim=(2, 3), keepdim=True)
+        std = x.std(dim=(2, 3), keepdim=True).clamp_min(0.02)
+        return self.head(self.features((x - mean) / std))[:, 0]
+
+
+@dataclass(frozen=True, eq=False)
+class StateModel:
+    """A trained classifier and what it was trained for."""
+
+    gripper: str
+    tag_ids: tuple[int, ...]
+    jaw: dict
+    view: JawViewConfig
+    net: JawNet = field(repr=False)
+    summary: dict = field(default_factory=dict)
+
+    @classmethod
+    def for_gripper(cls, gripper: Gripper, view: JawViewConfig, net: JawNet, summary: dict) -> StateModel:
+        return cls(gripper.name, tuple(gripper.tag_ids), asdict(gripper.jaw), view, net, summary)
+
+    def check_gripper(self, gripper: Gripper, source: str = "the state model") -> None:
+        """A clear error unless this model was trained for ``gripper``."""
+        if gripper.name != self.gripper or tuple(gripper.tag_ids) != self.tag_ids:
+            raise FvlaError(f"{source} was trained for gripper {self.gripper!r} (tags {list(self.tag_ids)}), "
+                            f"not for {gripper.name!r} (tags {list(gripper.tag_ids)}); give each gripper its "
+                            "own model (fvla-calibrate state ... --gripper that gripper's json)")
+        if asdict(gripper.jaw) != self.jaw:
+            raise FvlaError(f"{source}: gripper {gripper.name!r}'s jaw in its gripper.json ({asdict(gripper.jaw)}) "
+                            f"differs from the one the model was trained with ({self.jaw}); recalibrate the state model")
+
+    def predict(self, views: np.ndarray, batch: int = 256) -> np.ndarray:
+        """P(open) of each of the (N, S, S) views."""
+        self.net.eval()
+        out = []
+        with torch.inference_mode():
+            for k in range(0, len(views), batch):
+                out.append(torch.sigmoid(self.net(torch.from_numpy(np.ascontiguousarray(views[k:k + batch])))))
+        return torch.cat(out).numpy().astype(np.float64) if out else np.zeros(0)
+
+    def save(self, path: str | Path) -> None:
+        buf = io.BytesIO()
+        torch.save({"format": FORMAT, "version": VERSION, "gripper": self.gripper, "tag_ids": list(self.tag_ids),
+                    "jaw": self.jaw, "view": asdict(self.view), "weights": self.net.state_dict(),
+                    "summary": self.summary}, buf)
+        write_bytes_atomic(path, buf.getvalue())
+
+
+def load_state_model(path: str | Path) -> StateModel:
+    path = Path(path)
+    if not path.is_file():
+        raise FvlaError(f"{path}: no such state model; make one with fvla-calibrate state")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a file that is not its own
+        raise FvlaError(f"{path}: not a state model ({type(exc).__name__}); make one with fvla-calibrate state") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise FvlaError(f"{path}: not a state model; make one with fvla-calibrate state")
+    if data.get("version") != VERSION:
+        raise FvlaError(f"{path}: state model version {data.get('version')} is not {VERSION}; recalibrate it")
+    net = JawNet()
+    try:
+        net.load_state_dict(data["weights"])
+        view = JawViewConfig(**data["view"])
+    except (RuntimeError, TypeError, ValueError, KeyError) as exc:
+        raise FvlaError(f"{path}: a damaged state model ({exc}); recalibrate it") from None
+    return StateModel(str(data["gripper"]), tuple(int(i) for i in data["tag_ids"]), dict(data["jaw"]), view, net,
+                      dict(data.get("summary", {})))
+
+
+def _augment(views: torch.Tensor, config: StateConfig, generator: torch.Generator) -> torch.Tensor:
+    """Brightness, contrast, noise and a left-right flip (the jaw is symmetric in x)."""
+    n = views.shape[0]
+    g = config.augment_gain
+    gain = 1.0 + (torch.rand(n, 1, 1, generator=generator) * 2 - 1) * g
+    offset = (torch.rand(n, 1, 1, generator=generator) * 2 - 1) * g * 0.5
+    out = views * gain + offset + torch.randn(views.shape, generator=generator) * config.augment_noise
+    flip = torch.rand(n, generator=generator) < 0.5
+    out[flip] = out[flip].flip(-1)
+    return out
+
+
+def train_net(views: np.ndarray, labels: np.ndarray, config: StateConfig) -> tuple[JawNet, dict]:
+    """Fit a :class:`JawNet` to (N, S, S) views and their 0/1 labels (1: open)."""
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    net = JawNet()
+    x = torch.from_numpy(np.ascontiguousarray(views, dtype=np.float32))
+    y = torch.from_numpy(np.asarray(labels, dtype=np.float32))
+    optimiser = torch.optim.AdamW(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    steps = config.epochs * max(1, int(np.ceil(len(x) / config.batch_size)))
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate, total_steps=steps)
+    # Weigh the states equally: a clip is mostly open.
+    pos = float(y.mean())
+    weight = torch.where(y > 0.5, 0.5 / max(pos, 1e-6), 0.5 / max(1 - pos, 1e-6))
+    loss_fn = nn.BCEWithLogitsLoss(reduction="none")
+    started = time.perf_counter()
+    net.train()
+    loss = torch.zeros(())
+    for _ in range(config.epochs):
+        order = torch.randperm(len(x), generator=generator)
+        for k in range(0, len(x), config.batch_size):
+            idx = order[k:k + config.batch_size]
+            if len(idx) < 2:  # batch norm needs two
+                continue
+            logits = net(_augment(x[idx], config, generator))
+            loss = (loss_fn(logits, y[idx]) * weight[idx]).mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+    net.eval()
+    return net, {"train_views": len(x), "epochs": config.epochs, "final_loss": round(float(loss.detach()), 4),
+                 "train_seconds": round(time.perf_counter() - started, 1)}

@@ -1,0 +1,196 @@
+"""``fvla-calibrate state``: a gripper's open/closed classifier from a short labelled clip.
+
+The clip is tracked like any episode (ingest, detect, smooth, into a work folder of its own);
+every labelled frame where the gripper was measured gives ``augment_copies`` jaw views at its
+pose jittered by the tracker's noise (the frame's sigma from the smoother, at least the
+configured floor), and the network is fitted to them. Blocks of frames are held out to report
+how it does on frames it did not see.
+
+``labels.csv``: ``start_frame,end_frame,state`` with inclusive frame ranges, state ``open`` or
+``closed``; frames in no range are unlabelled.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.gripper import Gripper
+from fvla.errors import FvlaError
+from fvla.files import read_csv_rows
+from fvla.tracking.config import StateConfig
+from fvla.tracking.jaw import JawRenderer, JawViewConfig, crop_side_px
+from fvla.tracking.state import ViewRequests, ViewTimer, episode_frames, measured_poses, render_requested
+from fvla.tracking.state_model import StateModel, train_net
+
+LABEL_COLUMNS = ("start_frame", "end_frame", "state")
+LABEL_STATES = {"closed": 0, "open": 1}
+UNLABELLED = -1
+
+
+def read_labels(path: str | Path, frames: int) -> np.ndarray:
+    """Per frame of a ``frames``-long clip: 1 open, 0 closed, -1 unlabelled."""
+    labels = np.full(frames, UNLABELLED, dtype=np.int8)
+    owner = np.full(frames, -1)
+    rows = read_csv_rows(path, LABEL_COLUMNS, "labels.csv", "write one: start_frame,end_frame,state per range")
+    if not rows:
+        raise FvlaError(f"{path}: no ranges; label at least one range of frames open and one closed")
+    for k, row in enumerate(rows, start=2):
+        try:
+            start, end = int(row["start_frame"]), int(row["end_frame"])
+        except ValueError:
+            raise FvlaError(f"{path}, line {k}: start_frame and end_frame must be whole frame numbers, "
+                            f"got {row['start_frame']!r}, {row['end_frame']!r}") from None
+        state = row["state"].strip().lower()
+        if state not in LABEL_STATES:
+            raise FvlaError(f"{path}, line {k}: state must be open or closed, got {row['state']!r}")
+        if not 0 <= start <= end:
+            raise FvlaError(f"{path}, line {k}: the range {start}-{end} must have 0 <= start_frame <= end_frame")
+        if end >= frames:
+            raise FvlaError(f"{path}, line {k}: the range {start}-{end} leaves the clip, whose frames are "
+                            f"0-{frames - 1}")
+        clash = owner[start:end + 1]
+        if (clash >= 0).any():
+            other = int(clash[clash >= 0][0])
+            raise FvlaError(f"{path}, line {k}: the range {start}-{end} overlaps the range on line {other}; "
+                            "each frame may have one label")
+        owner[start:end + 1] = k
+        labels[start:end + 1] = LABEL_STATES[state]
+    return labels
+
+
+def read_sigmas(folder: Path, gripper: str) -> dict[int, tuple[float, float]]:
+    """frame -> (position sigma m, rotation sigma rad) from the smoother, where it gave them."""
+    path = folder / "track_sigma.csv"
+    if not path.exists():
+        return {}
+    out = {}
+    for r in read_csv_rows(path, ("frame", "gripper", "pos_sigma_mm", "rot_sigma_deg"), "track_sigma.csv", ""):
+        if r["gripper"] == gripper and r["pos_sigma_mm"]:
+            out[int(r["frame"])] = (float(r["pos_sigma_mm"]) / 1e3, np.radians(float(r["rot_sigma_deg"])))
+    return out
+
+
+def jittered(T: np.ndarray, pos_sigma_m: float, rot_sigma_rad: float, rng: np.random.Generator) -> np.ndarray:
+    """``T_cam_gripper`` perturbed in the gripper frame, as the tracker's error would."""
+    dT = se3.transform(se3.rotation_from_rotvec(rng.normal(0.0, rot_sigma_rad, 3)), rng.normal(0.0, pos_sigma_m, 3))
+    return T @ dT
+
+
+def view_config_for(kind: str, config: StateConfig) -> JawViewConfig:
+    return JawViewConfig(kind=kind, size_px=config.view_px, supersample=config.view_supersample, margin=config.view_margin)
+
+
+def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: Gripper, labels: np.ndarray,
+                      config: StateConfig = StateConfig(), kind: str = "jaw") -> StateModel:
+    """Train on a tracked episode of ``work`` with per-frame ``labels`` (-1: unlabelled).
+    ``kind="crop"`` trains the same network on plain TCP crops (the bench's baseline)."""
+    folder = work.joinpath(*episode.split("/"))
+    poses = measured_poses(folder, gripper.name)
+    usable = {k: T for k, T in poses.items() if k < len(labels) and labels[k] >= 0}
+    if not poses:
+        raise FvlaError(f"gripper {gripper.name!r} is never tracked in the clip {episode!r}: its tags were not seen "
+                        "in any frame; record it in view of the camera (and check --gripper and --camera)")
+    counts = {s: sum(labels[k] == v for k in usable) for s, v in LABEL_STATES.items()}
+    short = [f"{s}: {n}" for s, n in counts.items() if n < config.min_frames_per_state]
+    if short:
+        raise FvlaError(f"the clip {episode!r} has too few labelled frames where gripper {gripper.name!r} is tracked "
+                        f"({', '.join(short)}; need {config.min_frames_per_state} per state); label more frames "
+                        "or record a longer clip")
+    view = view_config_for(kind, config)
+    if kind == "crop":
+        side = float(np.median([crop_side_px(camera, T, gripper.jaw, config.view_margin) for T in usable.values()]))
+        view = JawViewConfig(kind="crop", size_px=config.view_px, crop_px=side)
+    rng = np.random.default_rng(config.seed)
+    sigmas = read_sigmas(folder, gripper.name)
+    floor = (config.augment_pos_mm / 1e3, np.radians(config.augment_rot_deg))
+    requests = {}
+    for k, T in sorted(usable.items()):
+        s = sigmas.get(k, floor)
+        pos, rot = max(s[0], floor[0]), max(s[1], floor[1])
+        requests[k] = [T] + [jittered(T, pos, rot, rng) for _ in range(config.augment_copies - 1)]
+    req = ViewRequests(JawRenderer(camera, gripper.jaw, view), requests)
+    render_requested(episode_frames(work, episode), {gripper.name: req}, ViewTimer())
+    frames = sorted(req.views)
+    held = [k for k in frames if config.holdout_every and (k // config.holdout_block_frames) % config.holdout_every
+            == config.holdout_every - 1]
+    held_set = set(held)
+    train = [k for k in frames if k not in held_set]
+    x = np.concatenate([req.views[k] for k in train])
+    y = np.concatenate([np.full(len(req.views[k]), labels[k]) for k in train])
+    net, summary = train_net(x, y, config)
+    model = StateModel.for_gripper(gripper, view, net, {})
+    if held:
+        p = model.predict(np.stack([req.views[k][0] for k in held]))
+        summary["holdout_frames"] = len(held)
+        summary["holdout_accuracy"] = round(float(np.mean((p >= 0.5) == (labels[held] == 1))), 4)
+    summary.update({"clip": episode, "labelled_tracked_frames": {s: int(n) for s, n in counts.items()},
+                    "view": kind})
+    return StateModel.for_gripper(gripper, view, net, summary)
+
+
+def ingest_clip(clip: Path, camera: FisheyeCamera, camera_path: Path, work: Path,
+                log: Callable[[str], None]) -> tuple[str, int]:
+    """Ingest the clip into ``work / "work"``; returns its episode id and frame count."""
+    from fvla.collect.ingest import ingest, read_index
+
+    if not clip.is_file():
+        raise FvlaError(f"{clip}: no such video; give the labelled clip's video file")
+    raw = work / "raw"
+    raw.mkdir(parents=True, exist_ok=True)
+    for source in (clip, clip.with_name(f"{clip.stem}.frames.csv")):
+        link = raw / source.name
+        if source.exists() and not link.exists():
+            link.symlink_to(source.resolve())
+    ingested = ingest(raw, work / "work", camera, camera_path=camera_path, log=log)
+    if ingested.get("skipped"):
+        raise FvlaError(f"{clip}: not usable as a clip ({'; '.join(ingested['skipped'].values())})")
+    records = read_index(work / "work")
+    if not records:
+        raise FvlaError(f"{clip}: not usable as a clip: ingest found no video in it")
+    return records[0].episode, records[0].frames
+
+
+def track_clip(work: Path, camera: FisheyeCamera, gripper: Gripper, log: Callable[[str], None]) -> None:
+    """Detect and smooth the ingested clip of ``work / "work"``."""
+    from fvla.tracking.config import DetectConfig
+    from fvla.tracking.detect import detect
+    from fvla.tracking.smooth import smooth
+    from fvla.tracking.smoother import SmoothConfig
+
+    for stage in (detect(work / "work", camera, [gripper], DetectConfig(), log=log),
+                  smooth(work / "work", camera, [gripper], SmoothConfig(), log=log)):
+        if stage["failed"]:
+            raise FvlaError(f"tracking the clip failed: {'; '.join(stage['failures'].values())}")
+
+
+def calibrate_state(clip: str | Path, camera_path: str | Path, gripper_path: str | Path, labels_path: str | Path,
+                    out: str | Path, config: StateConfig = StateConfig(), work: str | Path | None = None,
+                    log: Callable[[str], None] = lambda m: None) -> dict:
+    """The ``state`` command as a function: tracks the clip (in ``work``, else a temporary
+    folder), trains and writes ``out``; returns the training summary."""
+    from fvla.calibrate.camera import load_camera
+    from fvla.calibrate.gripper import load_gripper
+    camera = load_camera(camera_path)
+    gripper = load_gripper(gripper_path)
+    clip, out = Path(clip), Path(out)
+    if work is None:
+        tmp = Path(tempfile.mkdtemp(prefix=".state-clip.", dir=out.parent if out.parent.exists() else None))
+    else:
+        tmp = Path(work)
+    try:
+        episode, frames = ingest_clip(clip, camera, Path(camera_path), tmp, log)
+        labels = read_labels(labels_path, frames)
+        track_clip(tmp, camera, gripper, log)
+        model = train_state_model(tmp / "work", episode, camera, gripper, labels, config)
+    finally:
+        if work is None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    model.save(out)
+    return {"out": str(out), "gripper": gripper.name, **model.summary}

@@ -1,0 +1,247 @@
+"""The open/closed state: jaw views normalised by the pose (the same image wherever the gripper
+is in the field), the HMM's decoding (one bad frame does not flip it), labels and state models
+checked, and ``fvla-calibrate state`` + ``fvla-track state`` on synthetic episodes."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import paper_camera
+from fvla.calibrate.cli import main as calibrate_main
+from fvla.calibrate.gripper import BoxBody, Jaw, box_tag_layout
+from fvla.collect.actors import HandheldGripper
+from fvla.collect.synth import SynthConfig, scaled_camera, synth
+from fvla.collect.world import World
+from fvla.errors import FvlaError
+from fvla.trackfile import read_track
+from fvla.tracking.cli import main as track_main
+from fvla.tracking.config import StateConfig
+from fvla.tracking.jaw import JawRenderer, JawViewConfig, jaw_centre_gripper, jaw_span_m, jaw_view
+from fvla.tracking.state import STATE_COLUMNS
+from fvla.tracking.state_decode import decode_states, transitions
+from fvla.tracking.state_model import JawNet, StateModel, load_state_model
+from fvla.tracking.state_train import read_labels
+
+JAW = Jaw()
+LEFT, RIGHT = box_tag_layout("left", 0), box_tag_layout("right", 6)
+
+
+def facing_pose(direction_cam, distance_m: float, spin_rad: float, flip: bool = False) -> np.ndarray:
+    """The jaw's centre at ``distance_m`` along ``direction_cam``, its x-z plane facing the
+    lens (its +y toward the camera, or away when ``flip``), turned by ``spin_rad`` in that plane."""
+    d = se3.normalize(np.asarray(direction_cam, dtype=np.float64))
+    y = d if flip else -d  # the gripper's +y (flip: -y) looks back at the lens
+    helper = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = se3.normalize(np.cross(y, helper))
+    z = np.cross(x, y)
+    c, s = np.cos(spin_rad), np.sin(spin_rad)
+    x, z = c * x + s * z, -s * x + c * z
+    R = np.column_stack((x, y, z))
+    centre = d * distance_m
+    return se3.transform(R, centre - R @ jaw_centre_gripper(JAW))
+
+
+@pytest.mark.parametrize("theta_deg", [0.0, 45.0, 100.0])
+@pytest.mark.parametrize("flip", [False, True])
+def test_jaw_view_looks_at_the_fingers_upright_and_at_a_fixed_scale(theta_deg, flip):
+    config = JawViewConfig()
+    for spin in (0.3, 2.0, -2.5):
+        for dist in (0.4, 0.9):
+            phi = 1.1
+            t = np.radians(theta_deg)
+            d = [np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)]
+            T = facing_pose(d, dist, spin, flip)
+            jv = jaw_view(T, JAW, config)
+            assert jv.mirrored == flip
+            v = jv.view
+            size = config.size_px * config.supersample
+            assert v.focal_px == pytest.approx(size * dist / (jaw_span_m(JAW) * config.margin))
+            centre = T[:3, :3] @ jaw_centre_gripper(JAW) + T[:3, 3]
+            uv, front = v.project_to_view(np.stack([centre, centre + T[:3, 0] * 0.01, centre + T[:3, 2] * 0.01]))
+            assert front.all()
+            np.testing.assert_allclose(uv[0], [(size - 1) / 2] * 2, atol=1e-6)
+            a_x, a_z = uv[1] - uv[0], uv[2] - uv[0]
+            sign = -1.0 if flip else 1.0  # mirrored back after rendering
+            assert np.degrees(np.arctan2(a_x[1], sign * a_x[0])) == pytest.approx(0.0, abs=0.5)
+            assert np.degrees(np.arctan2(a_z[1], a_z[0])) == pytest.approx(90.0, abs=0.5)
+
+
+def test_the_fingers_look_the_same_anywhere_in_the_field_but_plain_crops_do_not():
+    """Turning the gripper about the lens's centre changes nothing a central camera could
+    tell apart from its own rotation: the jaw views must agree, from the axis to past 90°."""
+    cam = scaled_camera(paper_camera(), 0.4)
+    world = World(cam, [], supersample=1)
+    actor = HandheldGripper(LEFT, BoxBody(), held_by_hand=False)
+    T0 = facing_pose([0.1, -0.2, 1.0], 0.45, 0.7)
+    T0 = T0 @ se3.transform(se3.rotation_from_rotvec([0.5, 0.2, 0.0]), np.zeros(3))  # oblique
+    crop_side = 60.0
+    views, crops = [], []
+    for axis, angle in (((1, 0, 0), 0.0), ((1, 1, 0), 1.0), ((0, 1, 0), -1.75)):
+        R = se3.rotation_from_rotvec(se3.normalize(np.array(axis, float)) * angle)
+        T = se3.transform(R, np.zeros(3)) @ T0
+        grey = cv2.cvtColor(world.render([actor.shapes(T, JAW.open_width_m)[0]]), cv2.COLOR_RGB2GRAY)
+        views.append(JawRenderer(cam, JAW, JawViewConfig()).render(grey, T))
+        crops.append(JawRenderer(cam, JAW, JawViewConfig(kind="crop", crop_px=crop_side)).render(grey, T))
+
+    def corr(a, b):
+        return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+
+    for k in (1, 2):
+        assert corr(views[0], views[k]) > 0.95
+        assert corr(crops[0], crops[k]) < 0.85
+
+
+# -- decoding ---------------------------------------------------------------------------------------
+
+STAMPS = np.arange(120) * 33_333_333
+
+
+def test_one_corrupted_frame_does_not_flip_the_state_but_a_real_change_does():
+    p = np.where(np.arange(120) < 60, 0.95, 0.05)
+    p[30] = 0.0  # one blurred frame, confidently wrong
+    p[90] = 1.0
+    states, posterior = decode_states(STAMPS, p, StateConfig().switch_per_s, StateConfig().p_floor)
+    assert transitions(states).tolist() == [60]
+    assert states[:60].all() and not states[60:].any()
+    assert posterior[30] > 0.5 and posterior[90] < 0.5
+
+
+def test_frames_without_a_view_take_their_neighbours_state_and_the_change_sits_where_the_views_change():
+    p = np.full(120, np.nan)
+    p[:40] = 0.9
+    p[70:] = 0.1
+    p[55] = 0.9  # the last view before the change
+    p[64] = 0.1
+    states, posterior = decode_states(STAMPS, p, 0.2, 0.02)
+    assert states[:56].all() and not states[64:].any()
+    assert 56 <= transitions(states)[0] <= 64
+    assert 0.0 < posterior[60] < 1.0  # uncertain in the gap, and says so
+    assert len(transitions(states)) == 1
+
+
+def test_decoding_follows_the_time_stamps_not_the_frame_count():
+    # a long dropout between two frames makes a change there likelier than between neighbours
+    p = np.array([0.9] * 10 + [0.3] + [0.9] * 10)
+    t = np.arange(21) * 33_333_333
+    states, _ = decode_states(t, p, 0.2, 0.02)
+    assert states.all()
+
+
+# -- labels and models ----------------------------------------------------------------------------
+
+def write_labels(path, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["start_frame", "end_frame", "state"])
+        w.writerows(rows)
+    return path
+
+
+def test_labels_are_read_per_frame_and_bad_ranges_are_refused(tmp_path):
+    labels = read_labels(write_labels(tmp_path / "ok.csv", [(0, 9, "open"), (15, 19, "closed")]), 25)
+    assert labels[:10].tolist() == [1] * 10 and labels[10:15].tolist() == [-1] * 5
+    assert labels[15:20].tolist() == [0] * 5 and labels[20:].tolist() == [-1] * 5
+    for rows, message in (([(0, 9, "open"), (5, 12, "closed")], "overlaps the range on line 2"),
+                          ([(0, 30, "open")], "leaves the clip"),
+                          ([(5, 2, "open")], "start_frame <= end_frame"),
+                          ([(0, 3, "half")], "must be open or closed"),
+                          ([("a", 3, "open")], "whole frame numbers")):
+        with pytest.raises(FvlaError, match=message):
+            read_labels(write_labels(tmp_path / "bad.csv", rows), 25)
+    (tmp_path / "cols.csv").write_text("first,last,label\n0,3,open\n")
+    with pytest.raises(FvlaError, match="missing column"):
+        read_labels(tmp_path / "cols.csv", 25)
+
+
+def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
+    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawNet(), {"note": 1})
+    path = tmp_path / "left.state"
+    model.save(path)
+    back = load_state_model(path)
+    views = np.random.default_rng(0).random((5, 48, 48), dtype=np.float32)
+    np.testing.assert_allclose(back.predict(views), model.predict(views), atol=1e-6)
+    assert back.gripper == "left" and back.view == JawViewConfig() and back.summary == {"note": 1}
+    back.check_gripper(LEFT)
+    with pytest.raises(FvlaError, match="trained for gripper 'left'.*not for 'right'"):
+        back.check_gripper(RIGHT)
+    (tmp_path / "junk.state").write_bytes(b"not a model")
+    with pytest.raises(FvlaError, match="not a state model"):
+        load_state_model(tmp_path / "junk.state")
+
+
+# -- the commands on synthetic episodes -----------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """Two one-handed episodes with a jaw that opens past its body's sides, tracked."""
+    root = tmp_path_factory.mktemp("state")
+    wide = box_tag_layout("left", 0, jaw=Jaw(open_width_m=0.13, closed_width_m=0.02, finger_length_m=0.10))
+    synth(root / "s", SynthConfig(episodes=2, seconds=0.0, scale=0.5, seed=4, calibration_frames=0,
+                                  robot_episodes=0, leave_field_prob=0.0, occluder_prob=0.0),
+          log=lambda m: None, grippers=[wide])
+    raw, work = root / "s" / "handheld", root / "work"
+    RIGHT.save(raw / "right.gripper.json")
+    truth = {ep: read_track(raw / "truth" / f"{ep}.truth.csv") for ep in ("ep000", "ep001")}
+    name, other = "left", "right"
+    labels = []
+    states = [int(r["open"]) for r in truth["ep000"] if r["gripper"] == name]
+    start = 0
+    for k in list(transitions(np.array(states))) + [len(states)]:
+        labels.append((start, k - 3, "open" if states[start] else "closed"))  # a few frames left unlabelled
+        start = k + 2
+    write_labels(root / "labels.csv", [r for r in labels if r[0] <= r[1]])
+    return root, raw, work, truth, name, other
+
+
+def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
+    root, raw, work, truth, name, other = session
+    gripper = raw / f"{name}.gripper.json"
+    model = root / f"{name}.state"
+    assert calibrate_main(["state", str(raw / "ep000.mp4"), "--camera", str(raw / "camera.json"), "--gripper",
+                           str(gripper), "--labels", str(root / "labels.csv"), "--out", str(model),
+                           "--set", "augment_copies=4"]) == 0
+    trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])
+    assert trained["gripper"] == name and trained["labelled_tracked_frames"]["closed"] >= 10
+    assert 0.0 <= trained["holdout_accuracy"] <= 1.0
+    assert model.exists() and not list(root.glob(".state-clip.*"))  # its temporary tracking is gone
+    args = ["run", str(raw), "--camera", str(raw / "camera.json"), "--gripper", str(gripper), "--out", str(work),
+            "--episodes", "ep001", "--state-model", str(model)]
+    assert track_main(args) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])
+    assert summary["state"]["done"] == 1 and summary["state"]["render_ms"] + summary["state"]["classify_ms"] < 10
+    rows = [r for r in read_track(work / "ep001" / "track.csv") if r["gripper"] == name]
+    true_open = {r["frame"]: r["open"] for r in truth["ep001"] if r["gripper"] == name}
+    assert all(r["open"] in ("0", "1") for r in rows)  # every row, lost ones too, gets the decoded state
+    right = [r["open"] == true_open[r["frame"]] for r in rows]
+    assert np.mean(right) > 0.85
+    decoded = np.array([int(r["open"]) for r in rows])
+    assert len(transitions(decoded)) <= len(transitions(np.array([int(true_open[r["frame"]]) for r in rows]))) + 1
+    with open(work / "ep001" / "state.csv", newline="") as f:
+        state_rows = list(csv.DictReader(f))
+    assert tuple(state_rows[0]) == STATE_COLUMNS and len(state_rows) == len(rows)
+    assert {r["source"] for r in state_rows} <= {"image", "decoded"}
+    assert all((r["source"] == "image") == (r["p_open"] != "") for r in state_rows)
+    # Again: nothing to do.
+    assert track_main(args) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])
+    assert again["state"]["unchanged"] == 1
+    # A model for another gripper is refused before anything runs.
+    code = track_main(["state", str(raw), "--camera", str(raw / "camera.json"), "--gripper",
+                       str(raw / f"{other}.gripper.json"), "--out", str(work), "--state-model", str(model)])
+    assert code != 0
+    assert f"trained for gripper {name!r}, which none of the --gripper files names" in capsys.readouterr().err
+
+
+def test_a_clip_where_the_gripper_is_never_tracked_is_refused(session, capsys):
+    root, raw, work, truth, name, other = session
+    code = calibrate_main(["state", str(raw / "ep000.mp4"), "--camera", str(raw / "camera.json"), "--gripper",
+                           str(raw / f"{other}.gripper.json"), "--labels", str(root / "labels.csv"),
+                           "--out", str(root / "other.state")])
+    assert code != 0 and not (root / "other.state").exists()
+    assert f"gripper {other!r} is never tracked in the clip" in capsys.readouterr().err
