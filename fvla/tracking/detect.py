@@ -9,7 +9,6 @@ whose fingerprint is unchanged is not redone.
 
 from __future__ import annotations
 
-import fnmatch
 import hashlib
 import json
 import time
@@ -22,7 +21,7 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
-from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode, read_index
+from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode
 from fvla.collect.raw import read_frames_csv
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
@@ -118,6 +117,7 @@ def detect_episode(work: Path, record: EpisodeRecord, camera: FisheyeCamera, gri
     folder = episode_dir(work, record.episode)
     camera.check_image_size(record.width, record.height, what=f"episode {record.episode}")
     stamps = read_frames_csv(folder / "frames.csv")
+    log(f"  {record.episode}: {record.frames} frames")
     started = time.perf_counter()
     last_note = [started]
 
@@ -131,7 +131,6 @@ def detect_episode(work: Path, record: EpisodeRecord, camera: FisheyeCamera, gri
         frames = ((f.index, f.t_ns, f.image) for f in reader)
         results, tracker, error = track_frames(frames, stamps, camera, grippers, config, progress)
     seconds = time.perf_counter() - started
-    stage_state.forget(folder, "detect")  # the files below no longer match it
     write_outputs(folder, stamps, results)
     summary = {"episode": record.episode, "frames": len(stamps), "seconds": round(seconds, 2),
                "frames_per_s": round(len(stamps) / max(seconds, 1e-9), 1),
@@ -149,33 +148,13 @@ def detect(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
     an episode that fails is reported and skipped. Returns the run's summary."""
     check_disjoint(grippers)
     work = Path(work)
-    started = time.perf_counter()
-    records = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
-    if not records:
-        raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
-    done, unchanged, failed, frames, measured = [], [], {}, 0, 0
-    for n, record in enumerate(records, 1):
-        folder = episode_dir(work, record.episode)
-        key = fingerprint(record, camera, grippers, config)
-        if stage_state.up_to_date(folder, "detect", key, FILES):
-            unchanged.append(record.episode)
-            continue
-        log(f"[{n}/{len(records)}] {record.episode}: {record.frames} frames")
-        try:
-            summary = detect_episode(work, record, camera, grippers, config, log)
-        except FvlaError as exc:
-            failed[record.episode] = str(exc)
-            log(f"  {record.episode}: failed: {exc}")
-            continue
-        stage_state.record(folder, "detect", key, summary)
-        done.append(record.episode)
-        frames += summary["frames"]
-        measured += sum(g["measured"] for g in summary["grippers"].values())
-        log("  " + _episode_line(summary))
-    seconds = time.perf_counter() - started
-    return {"episodes": len(records), "done": len(done), "unchanged": len(unchanged), "failed": len(failed),
-            "failures": failed, "frames": frames,
-            "gripper_frames_measured": measured, "seconds": round(seconds, 2)}
+    run, done = stage_state.run_episodes(
+        work, "detect", episodes, FILES,
+        key_of=lambda record, folder: fingerprint(record, camera, grippers, config),
+        process=lambda record, folder: detect_episode(work, record, camera, grippers, config, log),
+        describe=_episode_line, log=log)
+    return {**run, "frames": sum(s["frames"] for s in done),
+            "gripper_frames_measured": sum(g["measured"] for s in done for g in s["grippers"].values())}
 
 
 def _episode_line(summary: dict) -> str:
@@ -188,7 +167,7 @@ def _episode_line(summary: dict) -> str:
         parts.append(f"tag ids no gripper owns: {', '.join(unowned)} (check the --gripper files)")
     if "decode_error" in summary:
         parts.append(summary["decode_error"])
-    return f"{summary['episode']}: " + "; ".join(parts) + f"; {summary['frames_per_s']:g} frames/s"
+    return "; ".join(parts) + f"; {summary['frames_per_s']:g} frames/s"
 
 
 def load_grippers(paths: Iterable[str | Path]) -> list[Gripper]:

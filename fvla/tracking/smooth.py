@@ -10,10 +10,8 @@ of ``fvla-track detect``; writes ``track.csv`` (status ``measured``, ``interpola
 
 from __future__ import annotations
 
-import fnmatch
 import hashlib
 import json
-import time
 from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
@@ -23,10 +21,9 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
-from fvla.collect.ingest import episode_dir, read_index
 from fvla.collect.raw import read_frames_csv
 from fvla.errors import FvlaError
-from fvla.files import write_csv_atomic
+from fvla.files import read_csv_rows, write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose, track_row
 from fvla.tracking import stage_state
 from fvla.tracking.detections import read_tags
@@ -93,43 +90,36 @@ def write_smoothed(folder: Path, stamps: np.ndarray, results: dict[str, SmoothRe
     write_csv_atomic(folder / "track.csv", TRACK_COLUMNS, track)
 
 
+def read_sigmas(path: Path) -> dict[tuple[int, str], tuple[float, float]]:
+    """``track_sigma.csv``'s (frame, gripper) -> (position sigma mm, rotation sigma deg), for the
+    frames the smoother gave a pose; empty when the episode was not smoothed."""
+    if not path.exists():
+        return {}
+    rows = read_csv_rows(path, SIGMA_COLUMNS, "track_sigma.csv", "run fvla-track smooth first")
+    return {(int(r["frame"]), r["gripper"]): (float(r["pos_sigma_mm"]), float(r["rot_sigma_deg"]))
+            for r in rows if r["pos_sigma_mm"]}
+
+
 def smooth(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
            config: SmoothConfig = SmoothConfig(), episodes: str = "*",
            log: Callable[[str], None] = lambda m: None) -> dict:
     """Smooth every detected episode of ``work`` (matching ``episodes``); an episode that fails
     (or was never detected) is reported and skipped. Returns the run's summary."""
-    work = Path(work)
-    started = time.perf_counter()
-    records = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
-    if not records:
-        raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
-    done, unchanged, failed = [], [], {}
-    for n, record in enumerate(records, 1):
-        folder = episode_dir(work, record.episode)
+
+    def key_of(record, folder: Path) -> str:
         detected = stage_state.fingerprint_of(folder, "detect")
         if detected is None:
-            failed[record.episode] = "not detected yet; run fvla-track detect (or run) first"
-            log(f"skip {record.episode}: {failed[record.episode]}")
-            continue
-        key = hashlib.sha256(json.dumps({"detect": detected, "config": asdict(config),
-                                         "grippers": [g.to_dict() for g in grippers]}, sort_keys=True).encode()).hexdigest()
-        if stage_state.up_to_date(folder, "smooth", key, ("track.csv", "track_sigma.csv")):
-            unchanged.append(record.episode)
-            continue
-        try:
-            stage_state.forget(folder, "smooth")
-            summary = smooth_episode(folder, camera, grippers, config)
-        except FvlaError as exc:
-            failed[record.episode] = str(exc)
-            log(f"  {record.episode}: failed: {exc}")
-            continue
-        stage_state.record(folder, "smooth", key, summary)
-        done.append(record.episode)
-        log(f"[{n}/{len(records)}] {record.episode}: " + "; ".join(
-            f"{name} {s['segments']} segment(s), {s['measured']} measured, {s['interpolated']} interpolated, "
-            f"{s['untrusted']} untrusted, {s['lost']} lost" for name, s in summary.items()))
-    return {"episodes": len(records), "done": len(done), "unchanged": len(unchanged), "failed": len(failed),
-            "failures": failed, "seconds": round(time.perf_counter() - started, 2)}
+            raise FvlaError("not detected yet; run fvla-track detect (or run) first")
+        return hashlib.sha256(json.dumps({"detect": detected, "config": asdict(config),
+                                          "grippers": [g.to_dict() for g in grippers]}, sort_keys=True).encode()).hexdigest()
+
+    def describe(summary: dict) -> str:
+        return "; ".join(f"{name} {s['segments']} segment(s), {s['measured']} measured, {s['interpolated']} "
+                         f"interpolated, {s['untrusted']} untrusted, {s['lost']} lost" for name, s in summary.items())
+
+    return stage_state.run_episodes(Path(work), "smooth", episodes, ("track.csv", "track_sigma.csv"), key_of,
+                                    lambda record, folder: smooth_episode(folder, camera, grippers, config),
+                                    describe, log)[0]
 
 
 def _median(values: list[float]) -> float | None:

@@ -12,7 +12,6 @@ and last ``state.json``.
 
 from __future__ import annotations
 
-import fnmatch
 import hashlib
 import json
 import time
@@ -24,7 +23,7 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
-from fvla.collect.ingest import episode_dir, open_episode, read_index
+from fvla.collect.ingest import episode_dir, open_episode
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose
@@ -202,38 +201,25 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
     models, digests = load_models(model_paths, grippers)
     if not models:
         raise FvlaError("give at least one --state-model G.state (make one with fvla-calibrate state)")
-    started = time.perf_counter()
-    records = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
-    if not records:
-        raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
     decoding = {k: getattr(config, k) for k in ("switch_per_s", "p_floor")}
     timer = ViewTimer()
-    done, unchanged, failed = [], [], {}
-    for n, record in enumerate(records, 1):
-        folder = episode_dir(work, record.episode)
+
+    def key_of(record, folder: Path) -> str:
         tracked = {s: stage_state.fingerprint_of(folder, s) for s in ("detect", "smooth")}
         if tracked["detect"] is None:
-            failed[record.episode] = "not tracked yet; run fvla-track run (or detect) first"
-            log(f"skip {record.episode}: {failed[record.episode]}")
-            continue
-        key = hashlib.sha256(json.dumps({"tracked": tracked, "models": digests, "decoding": decoding},
-                                        sort_keys=True).encode()).hexdigest()
-        if stage_state.up_to_date(folder, "state", key, ("state.csv", "track.csv")):
-            unchanged.append(record.episode)
-            continue
-        try:
-            stage_state.forget(folder, "state")
-            rows, states = classify_episode(work, record.episode, camera, grippers, models, config, timer)
-            write_state(folder, rows, states)
-        except FvlaError as exc:
-            failed[record.episode] = str(exc)
-            log(f"  {record.episode}: failed: {exc}")
-            continue
-        summary = summarise(states)
-        stage_state.record(folder, "state", key, summary)
-        done.append(record.episode)
-        log(f"[{n}/{len(records)}] {record.episode}: " + "; ".join(
-            f"{name} {s['classified']}/{s['frames']} classified, transitions at {s['transitions'] or 'none'}"
-            if s["classified"] else f"{name} never measured: no state" for name, s in summary.items()))
-    return {"episodes": len(records), "done": len(done), "unchanged": len(unchanged), "failed": len(failed),
-            "failures": failed, **timer.ms_per_view(), "seconds": round(time.perf_counter() - started, 2)}
+            raise FvlaError("not tracked yet; run fvla-track run (or detect) first")
+        return hashlib.sha256(json.dumps({"tracked": tracked, "models": digests, "decoding": decoding},
+                                         sort_keys=True).encode()).hexdigest()
+
+    def process(record, folder: Path) -> dict:
+        rows, states = classify_episode(work, record.episode, camera, grippers, models, config, timer)
+        write_state(folder, rows, states)
+        return summarise(states)
+
+    def describe(summary: dict) -> str:
+        return "; ".join(f"{name} {s['classified']}/{s['frames']} classified, transitions at {s['transitions'] or 'none'}"
+                         if s["classified"] else f"{name} never measured: no state" for name, s in summary.items())
+
+    run, _ = stage_state.run_episodes(work, "state", episodes, ("state.csv", "track.csv"), key_of, process,
+                                      describe, log)
+    return {**run, **timer.ms_per_view()}

@@ -24,6 +24,7 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.errors import FvlaError
 from fvla.files import read_csv_rows
+from fvla.tracking.smooth import read_sigmas
 from fvla.tracking.config import StateConfig
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, crop_side_px
 from fvla.tracking.state import ViewRequests, ViewTimer, episode_frames, measured_poses, render_requested
@@ -65,18 +66,6 @@ def read_labels(path: str | Path, frames: int) -> np.ndarray:
     return labels
 
 
-def read_sigmas(folder: Path, gripper: str) -> dict[int, tuple[float, float]]:
-    """frame -> (position sigma m, rotation sigma rad) from the smoother, where it gave them."""
-    path = folder / "track_sigma.csv"
-    if not path.exists():
-        return {}
-    out = {}
-    for r in read_csv_rows(path, ("frame", "gripper", "pos_sigma_mm", "rot_sigma_deg"), "track_sigma.csv", ""):
-        if r["gripper"] == gripper and r["pos_sigma_mm"]:
-            out[int(r["frame"])] = (float(r["pos_sigma_mm"]) / 1e3, np.radians(float(r["rot_sigma_deg"])))
-    return out
-
-
 def jittered(T: np.ndarray, pos_sigma_m: float, rot_sigma_rad: float, rng: np.random.Generator) -> np.ndarray:
     """``T_cam_gripper`` perturbed in the gripper frame, as the tracker's error would."""
     dT = se3.transform(se3.rotation_from_rotvec(rng.normal(0.0, rot_sigma_rad, 3)), rng.normal(0.0, pos_sigma_m, 3))
@@ -108,12 +97,12 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
         side = float(np.median([crop_side_px(camera, T, gripper.jaw, config.view_margin) for T in usable.values()]))
         view = JawViewConfig(kind="crop", size_px=config.view_px, crop_px=side)
     rng = np.random.default_rng(config.seed)
-    sigmas = read_sigmas(folder, gripper.name)
-    floor = (config.augment_pos_mm / 1e3, np.radians(config.augment_rot_deg))
+    sigmas = read_sigmas(folder / "track_sigma.csv")
     requests = {}
     for k, T in sorted(usable.items()):
-        s = sigmas.get(k, floor)
-        pos, rot = max(s[0], floor[0]), max(s[1], floor[1])
+        pos_mm, rot_deg = sigmas.get((k, gripper.name), (0.0, 0.0))
+        pos = max(pos_mm, config.augment_pos_mm) / 1e3
+        rot = np.radians(max(rot_deg, config.augment_rot_deg))
         requests[k] = [T] + [jittered(T, pos, rot, rng) for _ in range(config.augment_copies - 1)]
     req = ViewRequests(JawRenderer(camera, gripper.jaw, view), requests)
     render_requested(episode_frames(work, episode), {gripper.name: req}, ViewTimer())
@@ -125,14 +114,14 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
     x = np.concatenate([req.views[k] for k in train])
     y = np.concatenate([np.full(len(req.views[k]), labels[k]) for k in train])
     net, summary = train_net(x, y, config)
-    model = StateModel.for_gripper(gripper, view, net, {})
+    model = StateModel.for_gripper(gripper, view, net, summary)
     if held:
         p = model.predict(np.stack([req.views[k][0] for k in held]))
         summary["holdout_frames"] = len(held)
         summary["holdout_accuracy"] = round(float(np.mean((p >= 0.5) == (labels[held] == 1))), 4)
     summary.update({"clip": episode, "labelled_tracked_frames": {s: int(n) for s, n in counts.items()},
                     "view": kind})
-    return StateModel.for_gripper(gripper, view, net, summary)
+    return model
 
 
 def ingest_clip(clip: Path, camera: FisheyeCamera, camera_path: Path, work: Path,

@@ -38,7 +38,7 @@ from fvla.render.renderer import Renderer
 from fvla.render.views import point_view
 from fvla.trackfile import read_track, row_pose
 from fvla.tracking.detections import read_tags
-from fvla.tracking.smooth import SIGMA_COLUMNS
+from fvla.tracking.smooth import read_sigmas
 
 STATUS_RGB = {"measured": (60, 200, 90), "interpolated": (240, 170, 40), "lost": (200, 60, 60)}
 
@@ -58,13 +58,6 @@ class ViewConfig:
 
 def _poses(rows: list[dict[str, str]]) -> dict[tuple[int, str], tuple[np.ndarray | None, dict[str, str]]]:
     return {(int(r["frame"]), r["gripper"]): (row_pose(r), r) for r in rows}
-
-
-def _read_sigmas(path: Path) -> dict[tuple[int, str], float]:
-    if not path.exists():
-        return {}
-    rows = read_csv_rows(path, SIGMA_COLUMNS, "track_sigma.csv", "run fvla-track smooth first")
-    return {(int(r["frame"]), r["gripper"]): float(r["pos_sigma_mm"]) for r in rows if r["pos_sigma_mm"]}
 
 
 def find_episode(path: str | Path) -> tuple[Path, str]:
@@ -88,7 +81,7 @@ def write_view(work: str | Path, episode: str, camera: FisheyeCamera, grippers: 
     track = _poses(read_track(folder / "track.csv"))
     per_frame = _poses(read_track(folder / "poses.csv")) if (folder / "poses.csv").exists() else {}
     tags = read_tags(folder / "tags.csv", used_only=False) if (folder / "tags.csv").exists() else []
-    sigma = _read_sigmas(folder / "track_sigma.csv")
+    sigma = {k: pos_mm for k, (pos_mm, _) in read_sigmas(folder / "track_sigma.csv").items()}
     states = _read_states(folder / "state.csv")
     by_frame: dict[int, list] = {}
     for t in tags:
