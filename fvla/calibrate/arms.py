@@ -15,8 +15,10 @@ Huber-robust so that a bad detection cannot drag the result.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import gtsam
@@ -213,3 +215,35 @@ def calibrate_arm(camera: FisheyeCamera, arm: str, pairs: list[ArmPair],
                 "turn the wrist about more axes" for k, v in std_mm.items() if v > 1.0]
     return ArmCalibration(arm, Z, X, len(pairs), med(pos), med(rot), med(tcp), corner_rms, (Z0, X0),
                           std_mm, warnings)
+
+
+@dataclass(frozen=True)
+class ArmMount:
+    """One arm's entry of ``arms.json``: where its base sits in the camera and where the tagged
+    gripper frame (the TCP) sits on its reported end effector."""
+
+    arm: str
+    T_cam_base: np.ndarray
+    T_ee_gripper: np.ndarray
+
+
+def load_arms(path: str | Path) -> dict[str, ArmMount]:
+    """Read ``arms.json`` (what ``fvla-calibrate arms`` writes); one-line errors."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FvlaError(f"{path}: no such arms file; run fvla-calibrate arms first") from None
+    except json.JSONDecodeError as exc:
+        raise FvlaError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(data, dict) or not data:
+        raise FvlaError(f"{path}: expected an object of arms, each with T_cam_base and T_ee_gripper")
+    mounts = {}
+    for arm, entry in data.items():
+        try:
+            mounts[arm] = ArmMount(arm, se3.matrix_from_pose7(np.array(entry["T_cam_base"], dtype=float)),
+                                   se3.matrix_from_pose7(np.array(entry["T_ee_gripper"], dtype=float)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise FvlaError(f"{path}: arm {arm!r} needs T_cam_base and T_ee_gripper as seven numbers "
+                            f"x y z qx qy qz qw ({exc})") from None
+    return mounts

@@ -1,0 +1,104 @@
+"""A sample's numbers: the state at frame t and the action chunk of the H frames after it.
+
+Per arm slot the state is 10 numbers, the TCP position (m), its rotation as the first two columns
+of R (the continuous "6D" form; an axis-angle of an absolute orientation jumps at 180°) and the
+gripper (0 closed .. 1 open). Per slot an action step is 7 numbers, an end-effector delta and the
+gripper command at that step:
+
+- ``relative`` (the default, as UMI and pi0.5's delta actions): step k against the pose at t,
+  ``Δp_k = p_{t+k} − p_t`` and ``Δr_k = log(R_{t+k} R_tᵀ)``, both in the shared frame, so that
+  every step of a chunk is anchored to the observation it is predicted from;
+- ``per_step``: step k against step k−1 (the increments a velocity controller would send).
+
+Two slots make the 14 numbers of the paper's actions (20 of the state). Masks say which numbers
+are real: a slot with no arm is masked whole, steps past the end of the arm's last pose are
+masked, and an unknown gripper state (no state model run) masks the gripper numbers only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fvla.calibrate import se3
+from fvla.dataset.trajectories import EpisodeTracks, SlotTrack
+
+STATE_PER_SLOT = 10
+ACTION_PER_SLOT = 7
+STATE_NAMES = ("x", "y", "z", "r11", "r21", "r31", "r12", "r22", "r32", "gripper")
+ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
+
+
+def slot_state(T_cam_tcp: np.ndarray, gripper: float) -> np.ndarray:
+    """(10,) position, the first two columns of R, gripper."""
+    return np.concatenate((T_cam_tcp[:3, 3], T_cam_tcp[:3, 0], T_cam_tcp[:3, 1], [gripper]))
+
+
+def pose_delta(T_from: np.ndarray, T_to: np.ndarray) -> np.ndarray:
+    """(6,) ``p_to − p_from`` and ``log(R_to R_fromᵀ)``, in the shared frame."""
+    return np.concatenate((T_to[:3, 3] - T_from[:3, 3],
+                           se3.rotvec_from_rotation(T_to[:3, :3] @ T_from[:3, :3].T)))
+
+
+def apply_delta(T_from: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """The pose that :func:`pose_delta` leads to from ``T_from`` (its inverse)."""
+    return se3.transform(se3.rotation_from_rotvec(delta[3:6]) @ T_from[:3, :3], T_from[:3, 3] + delta[:3])
+
+
+def sample_reason(slot: SlotTrack, t: int, horizon: int) -> str | None:
+    """Why frame t cannot be a sample for this slot, or None: its pose is ``lost``, or its chunk
+    would reach a frame without a pose that a later pose follows (``chunk_crosses_lost``)."""
+    if not slot.has_pose[t]:
+        return "lost"
+    end = min(t + horizon, slot.last_pose)
+    if end > t and not slot.has_pose[t + 1: end + 1].all():
+        return "chunk_crosses_lost"
+    return None
+
+
+def slot_chunk(slot: SlotTrack, t: int, horizon: int, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """(H, 7) actions and their (H, 7) mask for frame t (which :func:`sample_reason` accepted)."""
+    actions = np.zeros((horizon, ACTION_PER_SLOT))
+    mask = np.zeros((horizon, ACTION_PER_SLOT), dtype=bool)
+    previous = slot.T_cam_tcp[t]
+    for k in range(1, horizon + 1):
+        j = t + k
+        if j > slot.last_pose:
+            break
+        anchor = slot.T_cam_tcp[t] if mode == "relative" else previous
+        actions[k - 1, :6] = pose_delta(anchor, slot.T_cam_tcp[j])
+        mask[k - 1, :6] = True
+        if np.isfinite(slot.gripper[j]):
+            actions[k - 1, 6] = slot.gripper[j]
+            mask[k - 1, 6] = True
+        previous = slot.T_cam_tcp[j]
+    return actions, mask
+
+
+def frame_numbers(tracks: EpisodeTracks, t: int, horizon: int, mode: str) -> dict[str, np.ndarray]:
+    """State, actions and masks of frame t over all slots (float32 and bool arrays)."""
+    n_slots = len(tracks.slots)
+    state = np.zeros((n_slots, STATE_PER_SLOT))
+    state_mask = np.zeros((n_slots, STATE_PER_SLOT), dtype=bool)
+    actions = np.zeros((horizon, n_slots, ACTION_PER_SLOT))
+    action_mask = np.zeros((horizon, n_slots, ACTION_PER_SLOT), dtype=bool)
+    for s, slot in enumerate(tracks.slots):
+        if slot is None:
+            continue
+        g = slot.gripper[t]
+        state[s] = slot_state(slot.T_cam_tcp[t], g if np.isfinite(g) else 0.0)
+        state_mask[s] = True
+        state_mask[s, -1] = bool(np.isfinite(g))
+        actions[:, s], action_mask[:, s] = slot_chunk(slot, t, horizon, mode)
+    return {"state": state.reshape(-1).astype(np.float32), "state_mask": state_mask.reshape(-1),
+            "actions": actions.reshape(horizon, -1).astype(np.float32),
+            "action_mask": action_mask.reshape(horizon, -1)}
+
+
+def chunk_poses(T_cam_tcp_t: np.ndarray, slot_actions: np.ndarray, mode: str) -> np.ndarray:
+    """(H, 4, 4) the future TCP poses a slot's (H, 7) chunk stands for (for checks and plots)."""
+    out, previous = [], T_cam_tcp_t
+    for step in slot_actions:
+        anchor = T_cam_tcp_t if mode == "relative" else previous
+        previous = apply_delta(anchor, step[:6])
+        out.append(previous)
+    return np.array(out)

@@ -1,0 +1,134 @@
+"""One episode's samples: every usable frame rendered by the shared renderer (the global view and
+one focal-tracked local view per arm slot, with their token rays) beside its state and action
+chunk, written in frame order to ``WORK/<episode>/samples.tar``.
+
+Focal tracking is fed every frame in order and sees only the past (as in deployment). Frames that
+are not samples are counted by reason: ``lost`` (a slot's pose is missing), ``chunk_crosses_lost``
+(its chunk reaches a frame without a pose that a later pose follows), ``no_future`` (no slot has a
+step after t) and ``stride`` (skipped by ``frame_stride``).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.collect.reader import FrameReader
+from fvla.dataset.actions import frame_numbers, sample_reason
+from fvla.dataset.config import DatasetConfig
+from fvla.dataset.shards import TarWriter, encode_image, npy_bytes
+from fvla.dataset.trajectories import EpisodeTracks
+from fvla.errors import FvlaError
+from fvla.render.config import RenderConfig
+from fvla.render.focal import FocalTracker
+from fvla.render.renderer import Renderer
+from fvla.render.views import OPTICAL_AXIS, VirtualView, focal_from_fov
+
+SAMPLES_FILE = "samples.tar"  # WORK/<episode>/: its samples, in frame order
+REASONS = ("lost", "chunk_crosses_lost", "no_future", "stride")
+
+
+def sample_key(episode: str, frame: int) -> str:
+    """The WebDataset key: the episode id (dots made safe: WebDataset splits the suffix at the
+    first dot of a name) and the frame."""
+    return f"{episode.replace('.', '_')}/{frame:06d}"
+
+
+def frame_reason(tracks: EpisodeTracks, t: int, config: DatasetConfig) -> str | None:
+    if t % config.frame_stride:
+        return "stride"
+    present = [s for s in tracks.slots if s is not None]
+    for slot in present:
+        reason = sample_reason(slot, t, config.horizon)
+        if reason:
+            return reason
+    if not any(slot.last_pose > t for slot in present):
+        return "no_future"
+    return None
+
+
+def view_geometry(view: VirtualView) -> np.ndarray:
+    """(5,) direction (camera frame), focal (px), size (px)."""
+    return np.array([*view.direction_cam, view.focal_px, view.width_px], dtype=np.float32)
+
+
+class EpisodeRenderer:
+    """Turns an episode's frames and tracks into sample members; one per episode."""
+
+    def __init__(self, camera: FisheyeCamera, render_config: RenderConfig, config: DatasetConfig,
+                 tracks: EpisodeTracks, meta: dict) -> None:
+        self.renderer = Renderer(camera, render_config)
+        self.config = config
+        self.tracks = tracks
+        self.meta = meta
+        self.trackers = [FocalTracker(camera, render_config) for _ in tracks.slots]
+        size = render_config.view_size_px
+        # An absent slot still has a view's worth of rays (straight ahead), all marked invalid.
+        self._absent_view = VirtualView(OPTICAL_AXIS, focal_from_fov(size, render_config.nominal_fov_deg), size, size)
+        self._absent_image = np.zeros((size, size, 3), dtype=np.uint8)
+
+    def views_at(self, t: int) -> list[VirtualView | None]:
+        views = []
+        for slot, tracker in zip(self.tracks.slots, self.trackers):
+            x = slot.T_cam_tcp[t, :3, 3] if slot is not None and slot.has_pose[t] else None
+            views.append(tracker.update(int(self.tracks.t_ns[t]), x) if slot is not None else None)
+        return views
+
+    def sample(self, t: int, image: np.ndarray, views: list[VirtualView | None]) -> dict[str, bytes]:
+        present = [v is not None for v in views]
+        obs = self.renderer.observe(image, [v for v in views if v is not None])
+        local_iter = iter(zip(obs.local_images, obs.token_rays_cam[1:], obs.token_valid[1:]))
+        images, rays, valid, geometry = [obs.global_image], [obs.token_rays_cam[0]], [obs.token_valid[0]], []
+        for view, here in zip(views, present):
+            if here:
+                img, r, ok = next(local_iter)
+            else:
+                view = self._absent_view
+                img = self._absent_image
+                r, ok = self.renderer.local_token_rays(view)
+                ok = np.zeros_like(ok)
+            images.append(img)
+            rays.append(r)
+            valid.append(ok)
+            geometry.append(view_geometry(view))
+        numbers = frame_numbers(self.tracks, t, self.config.horizon, self.config.action_mode)
+        fmt = self.config.image_format
+        files = {f"{name}.{fmt}": encode_image(img, fmt, self.config.jpeg_quality)
+                 for name, img in zip(("global", "local0", "local1"), images)}
+        files["rays.npy"] = npy_bytes(np.stack(rays).astype(np.float32))
+        files["token_valid.npy"] = npy_bytes(np.stack(valid))
+        files["views.npy"] = npy_bytes(np.stack(geometry))
+        for name in ("state", "state_mask", "actions", "action_mask"):
+            files[f"{name}.npy"] = npy_bytes(numbers[name])
+        meta = {**self.meta, "frame": t, "t_ns": int(self.tracks.t_ns[t]), "image_format": fmt,
+                "slots_present": present}
+        files["json"] = json.dumps(meta, sort_keys=True).encode()
+        return files
+
+
+def render_episode(video: Path, tracks: EpisodeTracks, camera: FisheyeCamera, render_config: RenderConfig,
+                   config: DatasetConfig, meta: dict, out_tar: Path) -> dict:
+    """Write the episode's samples to ``out_tar``; returns its counts (samples and every reason)."""
+    n = len(tracks.t_ns)
+    reasons: Counter = Counter({r: 0 for r in REASONS})
+    renderer = EpisodeRenderer(camera, render_config, config, tracks, meta)
+    frames = 0
+    with FrameReader(video, "rgb", stamps_ns=tracks.t_ns) as reader, TarWriter(out_tar) as tar:
+        for frame in reader:
+            if frame.index >= n:
+                break
+            views = renderer.views_at(frame.index)
+            frames += 1
+            reason = frame_reason(tracks, frame.index, config)
+            if reason:
+                reasons[reason] += 1
+                continue
+            tar.add_sample(sample_key(meta["episode"], frame.index), renderer.sample(frame.index, frame.image, views))
+        if frames < n:
+            raise FvlaError(f"{video}: {frames} frames decode, frames.csv lists {n}; re-run fvla-collect ingest")
+        samples = tar.samples
+    return {"frames": n, "samples": samples, "reasons": dict(reasons)}
