@@ -78,7 +78,7 @@ def assemble_shards(work: Path, out: Path, summaries: dict[str, dict], config: D
         close()
     stats = {d: domain_stats(*(np.array(b[k]) for k in ("state", "state_mask", "actions", "action_mask")))
              for d, b in sorted(numbers.items())}
-    settings = asdict(config)
+    settings = {k: v for k, v in asdict(config).items() if k != "workers"}  # how, not what
     manifest = {
         "schema": SCHEMA,
         "dataset_config": settings, "render_config": asdict(render_config),

@@ -1,0 +1,323 @@
+"""The dataset stage: samples against the synthetic world's ground truth, masks and reasons,
+byte-identical rebuilds, per-domain statistics, the loader, and the errors bad input gets."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import load_camera
+from fvla.calibrate.gripper import load_gripper
+from fvla.collect.synth import SynthConfig, synth
+from fvla.dataset.actions import chunk_poses, frame_numbers, sample_reason, slot_chunk
+from fvla.dataset.build import build
+from fvla.dataset.config import DatasetConfig, LoaderConfig
+from fvla.dataset.manifest import read_manifest
+from fvla.dataset.pipeline import PipelineInputs, run_pipeline
+from fvla.dataset.shards import decode_sample, iter_tar_samples
+from fvla.dataset.stats import Normaliser
+from fvla.dataset.trajectories import EpisodeTracks, SlotTrack
+from fvla.errors import FvlaError
+from fvla.render.config import RenderConfig
+from fvla.tracking.config import DetectConfig, StateConfig
+from fvla.tracking.smoother import SmoothConfig
+from fvla.trackfile import read_track, row_pose
+
+H = 30
+
+
+# -- the numbers, on hand-made tracks ---------------------------------------------------------
+
+def moving_slot(n: int, has: np.ndarray | None = None, name: str = "left") -> SlotTrack:
+    """A TCP moving along x and turning about z, with known poses."""
+    T = np.array([se3.transform(se3.rotation_about_z(0.02 * k), [0.01 * k, 0.0, 0.5]) for k in range(n)])
+    has = np.ones(n, bool) if has is None else has
+    T[~has] = np.nan
+    return SlotTrack(name, T, has, np.where(np.arange(n) < n // 2, 1.0, 0.0))
+
+
+def test_relative_and_per_step_chunks_give_back_the_future_poses():
+    slot = moving_slot(50)
+    for mode in ("relative", "per_step"):
+        actions, mask = slot_chunk(slot, 5, H, mode)
+        assert mask.all()
+        poses = chunk_poses(slot.T_cam_tcp[5], actions, mode)
+        np.testing.assert_allclose(poses, slot.T_cam_tcp[6:6 + H], atol=1e-12)
+    relative, _ = slot_chunk(slot, 5, H, "relative")
+    np.testing.assert_allclose(relative[:, 0], 0.01 * np.arange(1, H + 1), atol=1e-12)  # against t
+    np.testing.assert_allclose(relative[:, 5], 0.02 * np.arange(1, H + 1), atol=1e-12)
+    per_step, _ = slot_chunk(slot, 5, H, "per_step")
+    np.testing.assert_allclose(per_step[:, 0], 0.01, atol=1e-12)  # against the step before
+    np.testing.assert_allclose(relative[:, 6], slot.gripper[6:6 + H])  # the gripper is absolute
+
+
+def test_lost_frames_and_chunks_that_cross_them_are_not_samples_but_a_track_ending_is_masked():
+    has = np.ones(100, bool)
+    has[40:45] = False  # a gap the track comes back from
+    has[80:] = False  # the hand leaves for good
+    slot = moving_slot(100, has)
+    assert sample_reason(slot, 42, H) == "lost"
+    assert sample_reason(slot, 20, H) == "chunk_crosses_lost"  # 21..50 reaches the gap
+    assert sample_reason(slot, 9, H) is None  # 10..39 stops short of it
+    assert sample_reason(slot, 60, H) is None  # 61..90 runs past the last pose at 79: masked
+    _, mask = slot_chunk(slot, 60, H, "relative")
+    assert mask[:19].all() and not mask[19:].any()
+
+
+def test_an_empty_slot_is_masked_whole_and_an_unknown_gripper_masks_its_numbers_only():
+    slot = moving_slot(60)
+    slot = SlotTrack(slot.name, slot.T_cam_tcp, slot.has_pose, np.full(60, np.nan))
+    tracks = EpisodeTracks(np.arange(60) * 33_333_333, (slot, None), "track.csv")
+    numbers = frame_numbers(tracks, 10, H, "relative")
+    assert numbers["actions"].shape == (H, 14) and numbers["state"].shape == (20,)
+    assert numbers["action_mask"][:, :6].all() and not numbers["action_mask"][:, 6].any()
+    assert not numbers["action_mask"][:, 7:].any() and not numbers["state_mask"][10:].any()
+    assert numbers["state_mask"][:9].all() and not numbers["state_mask"][9]
+
+
+def test_quantile_normalisation_maps_q01_q99_to_the_unit_interval_and_back():
+    stats = {"human": {k: {"mean": [1.0, 2.0], "std": [2.0, 4.0], "q01": [0.0, -1.0], "q99": [4.0, 3.0], "count": [5, 5]}
+                       for k in ("state", "actions")}}
+    n = Normaliser(stats, "quantile")
+    x = np.array([[0.0, 3.0], [4.0, -1.0]], dtype=np.float32)
+    y = n("human", "actions", x, np.ones_like(x, bool))
+    np.testing.assert_allclose(y, [[-1, 1], [1, -1]])
+    np.testing.assert_allclose(n.unnormalise("human", "actions", y), x, atol=1e-6)
+    assert n("human", "actions", x, np.zeros_like(x, bool)).sum() == 0  # masked numbers are 0
+    with pytest.raises(FvlaError, match="domain 'robot'"):
+        n("robot", "actions", x, np.ones_like(x, bool))
+
+
+# -- a built dataset from the synthetic world ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """Two-handed and one-handed handheld episodes and a robot episode, through the pipeline."""
+    root = tmp_path_factory.mktemp("dataset")
+    raw = root / "raw"
+    small = dict(seconds=2.5, scale=0.45, calibration_frames=0, seed=3, tag_size_m=0.038)  # tags big enough at 875 px
+    synth(raw / "two", SynthConfig(episodes=1, hands=2, robot_episodes=1, **small), log=lambda m: None)
+    synth(raw / "one", SynthConfig(episodes=1, hands=1, robot_episodes=0, **small), log=lambda m: None)
+    hand = raw / "two" / "handheld"
+    shutil.rmtree(raw / "one" / "robot", ignore_errors=True)
+    inputs = PipelineInputs(raw, hand / "camera.json", [hand / "left.gripper.json", hand / "right.gripper.json"],
+                            root / "work", arms=raw / "two" / "robot" / "truth" / "arms.json", view=False)
+    # At 875 px a tag's depth is uncertain by more than the default 5 mm: trust a little more.
+    configs = (DetectConfig(), SmoothConfig(max_sigma_mm=15.0), StateConfig(), RenderConfig(),
+               DatasetConfig(val_fraction=0.0, workers=2))
+    result = run_pipeline(inputs, configs)
+    return {"root": root, "raw": raw, "work": root / "work", "dataset": root / "work" / "dataset",
+            "camera": load_camera(hand / "camera.json"), "result": result, "inputs": inputs, "configs": configs}
+
+
+def samples_of(dataset: Path) -> list[dict]:
+    manifest = read_manifest(dataset)
+    return [decode_sample(k, f, s["name"]) for s in manifest["shards"] for k, f in iter_tar_samples(dataset / s["name"])]
+
+
+def truth_poses(raw: Path, episode: str) -> dict[tuple[int, str], np.ndarray]:
+    session, _, name = episode.rpartition("/")
+    return {(int(r["frame"]), r["gripper"]): row_pose(r) for r in read_track(raw / session / "truth" / f"{name}.truth.csv")}
+
+
+def test_the_pipeline_counts_every_frame_and_fills_the_slots(built):
+    manifest = read_manifest(built["dataset"])
+    episodes = manifest["episodes"]
+    assert set(episodes) == {"one/handheld/ep000", "two/handheld/ep000", "two/robot/ep000"}
+    for e in episodes.values():
+        assert e["samples"] + sum(e["reasons"].values()) == e["frames"]
+        assert e["samples"] > 0.3 * e["frames"]
+    assert episodes["two/robot/ep000"]["source"] == "mcap" and episodes["two/robot/ep000"]["domain"] == "robot"
+    assert episodes["one/handheld/ep000"]["slots"].count(None) == 1
+    assert "coverage" in built["result"]["table"] and "build" in built["result"]["seconds"]
+    for s in samples_of(built["dataset"]):
+        assert [im.shape for im in s["images"]] == [(224, 224, 3)] * 3
+        assert s["rays"].shape == (3, 256, 3) and s["actions"].shape == (H, 14)
+        np.testing.assert_allclose(np.linalg.norm(s["rays"], axis=-1), 1.0, atol=1e-5)
+        present = s["meta"]["slots_present"]
+        for k, here in enumerate(present):
+            assert s["token_valid"][1 + k].any() == here
+            assert s["action_mask"][:, 7 * k].any() == here
+        if not all(present):
+            assert s["images"][1 + present.index(False)].max() == 0
+
+
+def test_actions_reproduce_the_true_motion_within_the_tracking_error(built):
+    mode = built["configs"][4].action_mode
+    errors = {"human": [], "robot": []}
+    tracking = []
+    for s in samples_of(built["dataset"]):
+        meta = s["meta"]
+        truth = truth_poses(built["raw"], meta["episode"])
+        for k, name in enumerate(meta["slots"]):
+            if name is None:
+                continue
+            state = s["state"][10 * k: 10 * k + 10].astype(np.float64)
+            T0 = se3.transform(np.column_stack((state[3:6], state[6:9], np.cross(state[3:6], state[6:9]))), state[:3])
+            tracking.append(np.linalg.norm(T0[:3, 3] - truth[(meta["frame"], name)][:3, 3]))
+            steps = s["action_mask"][:, 7 * k]
+            poses = chunk_poses(T0, s["actions"][steps, 7 * k: 7 * k + 7].astype(np.float64), mode)
+            for j, T in zip(np.flatnonzero(steps) + 1, poses):
+                errors[meta["domain"]].append(np.linalg.norm(T[:3, 3] - truth[(meta["frame"] + j, name)][:3, 3]))
+    human, robot = (np.array(errors[d]) * 1000 for d in ("human", "robot"))
+    assert len(human) > 1000 and len(robot) > 1000
+    # Human actions come from the tags: as far from the truth as the track itself is.
+    track_mm = np.array(tracking) * 1000
+    assert np.median(human) < 2.0 * np.median(track_mm) + 1.0 and np.median(human) < 15.0
+    # Robot actions come from the robot through arms.json: exact up to float32 and interpolation.
+    assert np.percentile(robot, 99) < 0.5
+
+
+def test_rebuilding_gives_byte_identical_shards_and_manifest(built, tmp_path):
+    work, camera = built["work"], built["camera"]
+    config = built["configs"][4]
+    for record_file in work.glob("*/*/ep000/samples.json"):
+        record_file.unlink()  # force every episode to be rendered again
+    again = tmp_path / "again"
+    grippers = [load_gripper(p) for p in built["inputs"].grippers]
+    build(work, camera, again, RenderConfig(), replace(config, workers=1), built["inputs"].arms, grippers)
+    first = sorted(p.name for p in built["dataset"].iterdir())
+    assert first == sorted(p.name for p in again.iterdir())
+    for name in first:
+        assert (built["dataset"] / name).read_bytes() == (again / name).read_bytes(), name
+
+
+def test_statistics_are_per_domain_and_the_loader_applies_each_domains_own(built):
+    manifest = read_manifest(built["dataset"])
+    stats = manifest["stats"]
+    assert set(stats) == {"human", "robot"}
+    samples = samples_of(built["dataset"])
+    for domain in ("human", "robot"):
+        mine = [s for s in samples if s["meta"]["domain"] == domain]
+        actions = np.concatenate([s["actions"] for s in mine])
+        mask = np.concatenate([s["action_mask"] for s in mine])
+        col = actions[mask[:, 0], 0]
+        assert stats[domain]["actions"]["count"][0] == len(col)
+        np.testing.assert_allclose(stats[domain]["actions"]["mean"][0], col.mean(), rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(stats[domain]["actions"]["q99"][0], np.quantile(col, 0.99), rtol=1e-4, atol=1e-7)
+    assert stats["human"]["actions"]["std"][0] != stats["robot"]["actions"]["std"][0]
+    from fvla.dataset.loader import ShardDataset
+
+    data = ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=0))
+    normaliser = Normaliser(stats, "quantile")
+    by_key = {(s["meta"]["episode"], s["meta"]["frame"]): s for s in samples}
+    for item in data:
+        raw = by_key[(item["episode"], int(item["frame"]))]
+        domain = raw["meta"]["domain"]
+        back = normaliser.unnormalise(domain, "actions", item["actions"].numpy())
+        m = raw["action_mask"]
+        np.testing.assert_allclose(back[m], raw["actions"][m], atol=2e-5)
+
+
+def test_the_loader_splits_shards_across_workers_and_ranks_and_shuffles_by_epoch(built):
+    from fvla.dataset.loader import ShardDataset
+
+    total = read_manifest(built["dataset"])["splits"]["train"]["samples"]
+    seen = []
+    for batch in DataLoader(ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=64)),
+                            batch_size=16, num_workers=2):
+        assert batch["images"].dtype == torch.uint8 and batch["images"].shape[1:] == (3, 3, 224, 224)
+        assert batch["token_rays"].shape[1:] == (3, 256, 3) and batch["actions"].shape[1:] == (H, 14)
+        seen += [(e, int(f)) for e, f in zip(batch["episode"], batch["frame"])]
+    assert len(seen) == total and len(set(seen)) == total  # every sample once
+    parts = [[(s["episode"], int(s["frame"])) for s in ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=0), rank=r, world_size=2)]
+             for r in range(2)]
+    assert not set(parts[0]) & set(parts[1]) and len(parts[0]) + len(parts[1]) == total
+    data = ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=64, seed=1))
+    order = lambda: [int(s["frame"]) for s in data]  # noqa: E731
+    first = order()
+    assert first == order()  # same seed and epoch, same order
+    data.set_epoch(1)
+    assert first != order()
+
+
+def test_a_truncated_shard_is_named_by_the_loader(built, tmp_path):
+    from fvla.dataset.loader import ShardDataset
+
+    copy = tmp_path / "ds"
+    shutil.copytree(built["dataset"], copy)
+    shard = copy / read_manifest(copy)["shards"][0]["name"]
+    data = shard.read_bytes()
+    shard.write_bytes(data[: len(data) // 2])
+    with pytest.raises(FvlaError, match=f"{shard.name}.*truncated"):
+        ShardDataset(copy, "train")
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["shards"][0]["bytes"] = len(data) // 2  # a manifest that agrees on the size
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(FvlaError, match=f"{shard.name}.*(truncated|damaged)"):
+        list(ShardDataset(copy, "train", LoaderConfig(shuffle_buffer=0)))
+
+
+def test_a_camera_other_than_the_datasets_is_refused(built):
+    from fvla.dataset.loader import ShardDataset
+
+    other = replace(built["camera"], max_fov_deg=200.0)
+    with pytest.raises(FvlaError, match="another camera.json"):
+        ShardDataset(built["dataset"], "train", camera=other)
+
+
+def test_rerendering_with_no_jitter_reproduces_the_stored_views_and_with_jitter_moves_images_and_rays_together(built):
+    from fvla.dataset.loader import ShardDataset
+    from fvla.render.renderer import Renderer
+    from fvla.render.views import VirtualView
+
+    camera = built["camera"]
+    tiny = LoaderConfig(shuffle_buffer=0, jitter_direction_deg=1e-9)
+    plain = {(s["episode"], int(s["frame"])): s for s in ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=0))}
+    for k, s in enumerate(ShardDataset(built["dataset"], "train", tiny, camera=camera, frames_from=built["work"])):
+        if k % 25:
+            continue
+        p = plain[(s["episode"], int(s["frame"]))]
+        np.testing.assert_allclose(s["token_rays"], p["token_rays"], atol=1e-6)
+        diff = (s["images"][1:].float() - p["images"][1:].float()).abs().mean()
+        assert diff < 4.0  # the stored views went through JPEG
+    jitter = LoaderConfig(shuffle_buffer=0, jitter_direction_deg=3.0, jitter_focal=0.1)
+    s = next(iter(ShardDataset(built["dataset"], "train", jitter, camera=camera, frames_from=built["work"])))
+    p = plain[(s["episode"], int(s["frame"]))]
+    k = int(np.flatnonzero([bool(p["token_valid"][1 + j].any()) for j in range(2)])[0])  # a present slot
+    g = s["view_geometry"][k].numpy().astype(np.float64)
+    view = VirtualView(g[:3], float(g[3]), int(g[4]), int(g[4]))
+    rays, _ = Renderer(camera).local_token_rays(view)
+    np.testing.assert_allclose(s["token_rays"][1 + k].numpy(), rays, atol=1e-6)  # the rays are the new view's
+    assert not np.allclose(s["token_rays"][1 + k], p["token_rays"][1 + k], atol=1e-3)
+    with pytest.raises(FvlaError, match="camera.json and the work folder"):
+        ShardDataset(built["dataset"], "train", jitter)
+
+
+def test_bad_episodes_are_reported_and_skipped(built, tmp_path):
+    work = tmp_path / "work"
+    shutil.copytree(built["work"], work, ignore=shutil.ignore_patterns("dataset", "samples.*"))
+    track = work / "two" / "handheld" / "ep000" / "track.csv"
+    lines = track.read_text().splitlines()
+    lines.append(lines[-1].replace(lines[-1].split(",")[0], "9999", 1))
+    track.write_text("\n".join(lines) + "\n")
+    arms = json.loads(built["inputs"].arms.read_text())
+    del arms["right"]
+    (tmp_path / "arms.json").write_text(json.dumps(arms))
+    summary = build(work, built["camera"], tmp_path / "ds", RenderConfig(), replace(built["configs"][4], workers=1),
+                    tmp_path / "arms.json")
+    assert summary["failed"] == 2
+    assert "frame 9999 is not in the video" in summary["failures"]["two/handheld/ep000"]
+    assert "arms.json lacks" in summary["failures"]["two/robot/ep000"] and "right" in summary["failures"]["two/robot/ep000"]
+    assert read_manifest(tmp_path / "ds")["splits"]["train"]["episodes"] == ["one/handheld/ep000"]
+    assert not list((tmp_path / "ds").glob(".*.tmp"))
+
+
+def test_the_contact_sheet_and_the_command_line(built, tmp_path, capsys):
+    from fvla.dataset.cli import main
+
+    out = tmp_path / "sheet.png"
+    assert main(["view", str(built["dataset"]), "--out", str(out), "--samples", "3"]) == 0
+    import cv2
+
+    assert cv2.imread(str(out)).shape[1] == 3 * 448 + 12
+    assert main(["view", str(tmp_path), "--out", str(out)]) == 2
+    assert "not a dataset" in capsys.readouterr().err
