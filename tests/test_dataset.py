@@ -224,7 +224,7 @@ def test_the_loader_splits_shards_across_workers_and_ranks_and_shuffles_by_epoch
     seen = []
     for batch in DataLoader(ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=64)),
                             batch_size=16, num_workers=2):
-        assert batch["images"].dtype == torch.uint8 and batch["images"].shape[1:] == (3, 3, 224, 224)
+        assert batch["images"].dtype == torch.uint8 and batch["images"].shape[1:] == (3, 224, 224, 3)
         assert batch["token_rays"].shape[1:] == (3, 256, 3) and batch["actions"].shape[1:] == (H, 14)
         seen += [(e, int(f)) for e, f in zip(batch["episode"], batch["frame"])]
     assert len(seen) == total and len(set(seen)) == total  # every sample once
@@ -321,3 +321,109 @@ def test_the_contact_sheet_and_the_command_line(built, tmp_path, capsys):
     assert cv2.imread(str(out)).shape[1] == 3 * 448 + 12
     assert main(["view", str(tmp_path), "--out", str(out)]) == 2
     assert "not a dataset" in capsys.readouterr().err
+
+
+# -- the LeRobot export -------------------------------------------------------------------------
+
+LEROBOT_VENVS = Path(__file__).resolve().parents[1] / ".lerobot-venvs"
+
+
+def video_frames(path: Path) -> int:
+    import av
+
+    with av.open(str(path)) as c:
+        return sum(1 for _ in c.decode(video=0))
+
+
+def check_layout(root: Path, version: str, samples: list[dict]) -> None:
+    """The export against the format's specification (what each LeRobot version reads)."""
+    import pyarrow.parquet as pq
+
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == version and info["total_frames"] == len(samples)
+    feats = info["features"]
+    videos = [k for k, f in feats.items() if f["dtype"] == "video"]
+    columns = sorted(k for k, f in feats.items() if f["dtype"] != "video")
+    fps = info["fps"]
+    if version == "v2.1":
+        episodes = [json.loads(line) for line in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
+        stats = [json.loads(line) for line in (root / "meta" / "episodes_stats.jsonl").read_text().splitlines()]
+        assert len(stats) == len(episodes) == info["total_episodes"]
+        for e, s in zip(episodes, stats):
+            chunk = e["episode_index"] // info["chunks_size"]
+            table = pq.read_table(root / info["data_path"].format(episode_chunk=chunk, episode_index=e["episode_index"]))
+            assert sorted(table.column_names) == columns and table.num_rows == e["length"]
+            np.testing.assert_allclose(table["timestamp"].to_numpy(), np.arange(e["length"]) / fps, atol=1e-4)
+            for key in videos:
+                path = root / info["video_path"].format(episode_chunk=chunk, video_key=key, episode_index=e["episode_index"])
+                assert video_frames(path) == e["length"]
+                assert np.array(s["stats"][key]["mean"]).shape == (3, 1, 1)
+            assert set(s["stats"]) == set(feats)
+        rows = [r for e in episodes for r in pq.read_table(root / info["data_path"].format(
+            episode_chunk=e["episode_index"] // info["chunks_size"], episode_index=e["episode_index"])).to_pylist()]
+    else:
+        import pandas as pd
+
+        episodes = pq.read_table(root / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+        assert [e["episode_index"] for e in episodes] == list(range(info["total_episodes"]))
+        table = pq.read_table(root / info["data_path"].format(chunk_index=0, file_index=0))
+        assert sorted(table.column_names) == columns and table.num_rows == len(samples)
+        for key in videos:
+            assert video_frames(root / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)) == len(samples)
+        start = 0
+        for e in episodes:
+            assert (e["dataset_from_index"], e["dataset_to_index"]) == (start, start + e["length"])
+            assert e[f"videos/{videos[0]}/from_timestamp"] == pytest.approx(start / fps)
+            start += e["length"]
+        tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
+        assert set(tasks.index) == {s["meta"]["instruction"] for s in samples}
+        rows = table.to_pylist()
+    stats = json.loads((root / "meta" / "stats.json").read_text())
+    assert {"q01", "q99"} <= set(stats["action"]) and np.array(stats[videos[0]]["std"]).shape == (3, 1, 1)
+    for row, s in zip(rows, samples):
+        np.testing.assert_allclose(row["action"], s["actions"][0], atol=1e-6)
+        np.testing.assert_allclose(row["action_chunk"], s["actions"].reshape(-1), atol=1e-6)
+        assert row["source_frame"] == s["meta"]["frame"] and row["t_ns"] == s["meta"]["t_ns"]
+    by_domain = json.loads((root / "meta" / "fvla.json").read_text())["stats_by_domain"]
+    assert set(by_domain) == {"human", "robot"}
+
+
+def test_the_lerobot_export_follows_both_layouts_and_loads_in_lerobot(built, tmp_path):
+    import subprocess
+
+    from fvla.dataset.lerobot import export_lerobot
+
+    out = tmp_path / "lerobot"
+    summary = export_lerobot(built["dataset"], out, "both")
+    manifest = read_manifest(built["dataset"])
+    samples = [decode_sample(k, f, s) for split in ("train", "val") for s in manifest["splits"][split]["shards"]
+               for k, f in iter_tar_samples(built["dataset"] / s)]
+    # Runs of consecutive frames become LeRobot episodes: at least one per source episode.
+    assert summary["v2.1"]["episodes"] == summary["v3.0"]["episodes"] >= len(manifest["episodes"])
+    for version in ("v2.1", "v3.0"):
+        check_layout(out / version, version, samples)
+    picks = (0, len(samples) // 2, len(samples) - 1)
+    expected = {"horizon": H, "items": {str(i): {
+        "global_mean_rgb": samples[i]["images"][0].reshape(-1, 3).mean(0).tolist(),
+        "action": samples[i]["actions"][0].tolist(), "rays_head": samples[i]["rays"].reshape(-1)[:6].tolist(),
+        "task": samples[i]["meta"]["instruction"]} for i in picks}}
+    (tmp_path / "expected.json").write_text(json.dumps(expected))
+    ran = []
+    for version in ("v2.1", "v3.0"):
+        python = LEROBOT_VENVS / version / "bin" / "python"
+        if not python.exists():
+            continue  # tests/lerobot/setup.sh makes them; .ci/run does
+        done = subprocess.run([str(python), str(Path(__file__).parent / "lerobot" / "load_export.py"),
+                               str(out / version), str(tmp_path / "expected.json")],
+                              capture_output=True, text=True, timeout=300,
+                              env={"HF_HOME": str(tmp_path / "hf"), "PATH": "/usr/bin:/bin"})
+        assert done.returncode == 0, done.stderr[-2000:]
+        report = json.loads(done.stdout.strip().splitlines()[-1])
+        assert report["frames"] == len(samples) and report["episodes"] == summary[version]["episodes"]
+        assert report["chunk_shape"] == [H, 14]
+        for check in report["checks"]:
+            assert check["action_ok"] and check["rays_ok"] and check["task_ok"], check
+            assert check["image_shape"] == [3, 224, 224] and check["image_mean_error"] < 3.0, check
+        ran.append(report["lerobot"])
+    if not ran:
+        pytest.skip("layouts checked against the specification; run tests/lerobot/setup.sh to load them in lerobot")

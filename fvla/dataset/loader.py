@@ -5,7 +5,7 @@ else by sample), read in a seeded order that changes with :meth:`ShardDataset.se
 a shuffle buffer, normalised per domain with the manifest's statistics, and handed on as tensors:
 
 =================  =====================  ===============================================
-``images``         uint8 (3, 3, S, S)     global, local0, local1; channels first, RGB
+``images``         uint8 (3, S, S, 3)     global, local0, local1; RGB, channels last (as openpi)
 ``token_rays``     float32 (3, T, 3)      unit rays of the views' tokens, camera frame
 ``token_valid``    bool (3, T)            the token looks inside the valid field (and its slot is present)
 ``view_geometry``  float32 (2, 5)         per local view: direction, focal px, size px
@@ -128,9 +128,8 @@ class ShardDataset(IterableDataset):
     def to_tensors(self, sample: dict) -> dict:
         meta = sample["meta"]
         domain = meta["domain"]
-        images = np.stack(sample["images"]).transpose(0, 3, 1, 2)
         return {
-            "images": torch.from_numpy(np.ascontiguousarray(images)),
+            "images": torch.from_numpy(np.stack(sample["images"])),
             "token_rays": torch.from_numpy(sample["rays"]),
             "token_valid": torch.from_numpy(sample["token_valid"]),
             "view_geometry": torch.from_numpy(sample["views"]),

@@ -16,7 +16,7 @@ import tarfile
 import tempfile
 from functools import lru_cache
 from pathlib import Path
-from typing import Iterator
+from typing import BinaryIO, Iterator
 
 import cv2
 import numpy as np
@@ -106,22 +106,63 @@ class TarWriter(CommitOnSuccess):
         Path(self._tmp).unlink(missing_ok=True)
 
 
+def _octal(field: bytes) -> int:
+    if field[:1] == b"\x80":  # GNU base-256, for members over 8 GB
+        return int.from_bytes(field[1:], "big")
+    return int(field.rstrip(b" \x00") or b"0", 8)
+
+
+def tar_members(f: BinaryIO) -> Iterator[tuple[str, bytes]]:
+    """``(name, data)`` of a tar's regular files, in order. ``tarfile`` spends about half a
+    millisecond per sample on its general header handling, a quarter of the loader's budget; the
+    format's blocks are simple enough to read directly. Handles ustar prefixes and GNU long names;
+    a header whose checksum fails or a member cut short raises ``tarfile.ReadError``."""
+    long_name = None
+    while True:
+        header = f.read(512)
+        if len(header) < 512:
+            if header:
+                raise tarfile.ReadError("unexpected end of data in a header")
+            return  # no end-of-archive blocks: tolerated, as tarfile does
+        if header == b"\0" * 512:
+            return
+        stored = _octal(header[148:156])
+        if stored != sum(header[:148]) + 256 + sum(header[156:]):
+            raise tarfile.ReadError("bad header checksum")
+        size, kind = _octal(header[124:136]), header[156:157]
+        data = f.read(size)
+        if len(data) < size:
+            raise tarfile.ReadError("unexpected end of data")
+        f.read((-size) % 512)
+        if kind == b"L":
+            long_name = data.rstrip(b"\0").decode()
+            continue
+        if kind == b"x":  # a pax header: only its path matters here
+            for record in data.split(b"\n"):
+                field = record.partition(b" ")[2]
+                if field.startswith(b"path="):
+                    long_name = field[5:].decode()
+            continue
+        name = long_name or header[:100].rstrip(b"\0").decode()
+        if header[257:262] == b"ustar" and header[345:500].strip(b"\0") and long_name is None:
+            name = header[345:500].rstrip(b"\0").decode() + "/" + name
+        long_name = None
+        if kind in (b"0", b"\0", b"7"):
+            yield name, data
+
+
 def iter_tar_samples(path: str | Path) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """``(key, {suffix: bytes})`` for every sample of a tar, in order; a damaged or truncated
-    file is an FvlaError that names it."""
+    """``(key, {suffix: bytes})`` for every sample of a tar, in order, grouped as WebDataset
+    groups them (the key is the name up to the first dot of its last part); a damaged or
+    truncated file is an FvlaError that names it."""
     path = Path(path)
     key, files = None, {}
     try:
-        with tarfile.open(path, mode="r|") as tar:
-            for member in tar:
-                if not member.isfile():
-                    continue
-                folder, _, name = member.name.rpartition("/")
+        with open(path, "rb", buffering=1 << 20) as f:
+            for member_name, data in tar_members(f):
+                folder, _, name = member_name.rpartition("/")
                 base, _, suffix = name.partition(".")
                 member_key = f"{folder}/{base}" if folder else base
-                data = tar.extractfile(member).read()
-                if len(data) != member.size:
-                    raise tarfile.ReadError("unexpected end of data")
                 if member_key != key and key is not None:
                     yield key, files
                     files = {}
@@ -129,7 +170,7 @@ def iter_tar_samples(path: str | Path) -> Iterator[tuple[str, dict[str, bytes]]]
                 files[suffix] = data
     except FileNotFoundError:
         raise FvlaError(f"{path}: no such shard; rebuild the dataset with fvla-dataset build") from None
-    except (tarfile.TarError, EOFError, OSError) as exc:
+    except (tarfile.TarError, ValueError, UnicodeDecodeError, OSError) as exc:
         raise FvlaError(f"{path}: damaged or truncated shard ({exc}); rebuild it with fvla-dataset build") from None
     if key is not None:
         yield key, files
