@@ -18,6 +18,7 @@ masked, and an unknown gripper state (no state model run) masks the gripper numb
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from fvla.calibrate import se3
 from fvla.dataset.trajectories import EpisodeTracks, SlotTrack
@@ -33,14 +34,8 @@ def slot_state(T_cam_tcp: np.ndarray, gripper: float) -> np.ndarray:
     return np.concatenate((T_cam_tcp[:3, 3], T_cam_tcp[:3, 0], T_cam_tcp[:3, 1], [gripper]))
 
 
-def pose_delta(T_from: np.ndarray, T_to: np.ndarray) -> np.ndarray:
-    """(6,) ``p_to − p_from`` and ``log(R_to R_fromᵀ)``, in the shared frame."""
-    return np.concatenate((T_to[:3, 3] - T_from[:3, 3],
-                           se3.rotvec_from_rotation(T_to[:3, :3] @ T_from[:3, :3].T)))
-
-
 def apply_delta(T_from: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """The pose that :func:`pose_delta` leads to from ``T_from`` (its inverse)."""
+    """The pose a step's (6,) delta leads to from ``T_from``: ``p + Δp`` and ``exp(Δr) R``."""
     return se3.transform(se3.rotation_from_rotvec(delta[3:6]) @ T_from[:3, :3], T_from[:3, 3] + delta[:3])
 
 
@@ -59,18 +54,20 @@ def slot_chunk(slot: SlotTrack, t: int, horizon: int, mode: str) -> tuple[np.nda
     """(H, 7) actions and their (H, 7) mask for frame t (which :func:`sample_reason` accepted)."""
     actions = np.zeros((horizon, ACTION_PER_SLOT))
     mask = np.zeros((horizon, ACTION_PER_SLOT), dtype=bool)
-    previous = slot.T_cam_tcp[t]
-    for k in range(1, horizon + 1):
-        j = t + k
-        if j > slot.last_pose:
-            break
-        anchor = slot.T_cam_tcp[t] if mode == "relative" else previous
-        actions[k - 1, :6] = pose_delta(anchor, slot.T_cam_tcp[j])
-        mask[k - 1, :6] = True
-        if np.isfinite(slot.gripper[j]):
-            actions[k - 1, 6] = slot.gripper[j]
-            mask[k - 1, 6] = True
-        previous = slot.T_cam_tcp[j]
+    steps = max(0, min(horizon, slot.last_pose - t))
+    if steps == 0:
+        return actions, mask
+    future = slot.T_cam_tcp[t + 1: t + 1 + steps]
+    anchors = (np.broadcast_to(slot.T_cam_tcp[t], future.shape) if mode == "relative"
+               else slot.T_cam_tcp[t: t + steps])
+    actions[:steps, :3] = future[:, :3, 3] - anchors[:, :3, 3]
+    # log(R_to R_fromᵀ) for all steps at once (scipy's is batched; ours is per matrix).
+    actions[:steps, 3:6] = Rotation.from_matrix(future[:, :3, :3] @ anchors[:, :3, :3].transpose(0, 2, 1)).as_rotvec()
+    mask[:steps, :6] = True
+    gripper = slot.gripper[t + 1: t + 1 + steps]
+    known = np.isfinite(gripper)
+    actions[:steps, 6] = np.where(known, gripper, 0.0)
+    mask[:steps, 6] = known
     return actions, mask
 
 

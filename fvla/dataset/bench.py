@@ -3,10 +3,16 @@
 - **build**: samples per second rendered from 1944x1944 synthetic episodes (decode, focal
   tracking, the global and two local views, token rays, JPEG encoding, the tar), on this
   machine's cores with 1 and with 2 worker processes; the floor it is measured against is the
-  video decoding alone (RGB frames, one process), which every sample needs. Target: 60 samples/s.
-- **loader**: samples per second into a training step (a float conversion and a reduction over
-  the batch) through ``DataLoader(ShardDataset, batch_size=32, num_workers=2)``, against
-  rendering samples from the raw frames, the path shards save. Target: 1,000 samples/s.
+  video decoding alone (RGB frames, one process), which every sample needs. Twice: on the
+  synthetic world's own videos (x264 at crf 18 over sensor noise: about 65 Mbit/s, far above a
+  camera's) and on the same frames re-encoded at 20 Mbit/s, a typical 1944x1944 camera's rate.
+  Target: 60 samples/s.
+- **loader**: samples per second into a training step through ``DataLoader(ShardDataset,
+  batch_size=32, num_workers=2)``, the bench's shards read over and over as one long epoch (so
+  that worker start-up and epoch ends do not dominate), against rendering samples from the raw
+  frames, the path shards save. The step takes a scalar of every tensor (a GPU step would copy
+  the batch and return); a second figure adds a CPU pass over every pixel (a float conversion
+  and a mean), which on this 2-core machine competes with the workers. Target: 1,000 samples/s.
 """
 
 from __future__ import annotations
@@ -46,26 +52,54 @@ def decode_rgb_fps(videos: list[Path]) -> tuple[float, int]:
     return n / (time.perf_counter() - started), n
 
 
-def loader_throughput(dataset: Path, samples: int, workers: int, batch: int = 32) -> float:
-    import torch
+def loader_throughput(dataset: Path, samples: int, workers: int, pixel_pass: bool, batch: int = 32) -> float:
     from torch.utils.data import DataLoader
 
     from fvla.dataset.loader import ShardDataset
 
     data = ShardDataset(dataset, "train", LoaderConfig(shuffle_buffer=256))
-    loader = DataLoader(data, batch_size=batch, num_workers=workers, persistent_workers=workers > 0)
-    seen, epoch, started = 0, 0, None
-    while seen < samples:
-        data.set_epoch(epoch)
-        for batch_ in loader:
-            if started is None:  # the clock starts at the first batch: worker start-up is not throughput
-                started = time.perf_counter()
-                continue
-            step = batch_["images"].float().div_(255.0).mean() + batch_["actions"].sum() + batch_["token_rays"].sum()
-            torch.as_tensor(step).item()
-            seen += len(batch_["frame"])
-        epoch += 1
+    per_pass = max(sum(s["samples"] for s in data.shards), 1)
+    data.shards = data.shards * max(2, -(-samples // per_pass))  # one long epoch
+    seen, started = 0, None
+    for batch_ in DataLoader(data, batch_size=batch, num_workers=workers):
+        if started is None:  # the clock starts at the first batch: worker start-up is not throughput
+            started = time.perf_counter()
+            continue
+        step = sum(float(v.view(-1)[0]) for v in batch_.values() if hasattr(v, "view"))
+        if pixel_pass:
+            step += float(batch_["images"].float().div_(255.0).mean())
+        seen += len(batch_["frame"])
+        if seen >= samples:
+            break
     return seen / (time.perf_counter() - started)
+
+
+def reencoded_work(cache: Path, folder: Path, work: Path, mbps: float) -> Path:
+    """The bench's episodes re-encoded at ``mbps`` (same frames, same time stamps) and ingested,
+    with the original tracks: a work folder to build from as if a camera had recorded them."""
+    import av
+
+    raw = cache / f"handheld-{mbps:g}mbps"
+    if not (raw / "episodes.csv").exists():
+        raw.mkdir(parents=True, exist_ok=True)
+        for path in folder.iterdir():
+            if path.suffix == ".mp4":
+                with av.open(str(path)) as src, av.open(str(raw / path.name), "w") as dst:
+                    stream = dst.add_stream("libx264", rate=30)
+                    stream.width, stream.height, stream.pix_fmt = src.streams.video[0].width, src.streams.video[0].height, "yuv420p"
+                    stream.bit_rate, stream.options = int(mbps * 1e6), {"preset": "veryfast"}
+                    for frame in src.decode(video=0):
+                        for packet in stream.encode(av.VideoFrame.from_ndarray(frame.to_ndarray(format="rgb24"), format="rgb24")):
+                            dst.mux(packet)
+                    for packet in stream.encode():
+                        dst.mux(packet)
+            elif path.is_file():
+                shutil.copy(path, raw / path.name)
+    again = cache / f"work-{mbps:g}mbps"
+    ingest(raw, again, load_camera(raw / "camera.json"))
+    for record in read_index(again):
+        shutil.copy(episode_dir(work, record.episode) / "track.csv", episode_dir(again, record.episode) / "track.csv")
+    return again
 
 
 def main_bench(episodes: int, seconds: float, loader_samples: int, cache: Path) -> None:
@@ -77,31 +111,33 @@ def main_bench(episodes: int, seconds: float, loader_samples: int, cache: Path) 
     ingest(folder, work, camera)
     detect(work, camera, grippers, DetectConfig())
     smooth(work, camera, grippers, SmoothConfig())
-    records = read_index(work)
-    videos = [folder / r.source for r in records]
-    decode_fps, frames = decode_rgb_fps(videos)
     results = {}
-    for workers in (1, 2):
-        for r in records:
-            stage_state.forget(episode_dir(work, r.episode), "samples")
-        out = cache / setup.name / "dataset"
-        shutil.rmtree(out, ignore_errors=True)
-        started = time.perf_counter()
-        summary = build(work, camera, out, RenderConfig(), replace(DatasetConfig(), workers=workers, val_fraction=0.0))
-        seconds_ = time.perf_counter() - started
-        results[workers] = summary
-        emit({"bench": "dataset-build", "setup": setup.name, "workers": workers, "frames": frames,
-              "samples": summary["samples"], "seconds": round(seconds_, 2),
-              "samples_per_s": round(summary["samples"] / seconds_, 1),
-              "frames_per_s": round(frames / seconds_, 1), "shards_s": summary["shards_s"],
-              "baseline_decode_rgb_frames_per_s": round(decode_fps, 1),
-              "vs_decode_floor": round(frames / seconds_ / decode_fps, 2), "target_samples_per_s": 60,
-              "met": summary["samples"] / seconds_ >= 60, "reasons": summary["reasons"]})
-    dataset = cache / setup.name / "dataset"
-    rendered_per_s = results[1]["samples"] / results[1]["seconds"]  # one process, as a loader worker would
-    for workers in (0, 2):
-        rate = loader_throughput(dataset, loader_samples, workers)
-        emit({"bench": "dataset-loader", "workers": workers, "batch": 32, "samples_per_s": round(rate, 1),
-              "baseline_render_from_raw_samples_per_s": round(rendered_per_s, 1),
+    for video, source in (("synthetic-65mbps", work), ("camera-20mbps", reencoded_work(cache / setup.name, folder, work, 20))):
+        records = read_index(source)
+        decode_fps, frames = decode_rgb_fps([Path(json.loads((source / "ingest.json").read_text())["raw"]) / r.source
+                                             for r in records])
+        for workers in (1, 2):
+            for r in records:
+                stage_state.forget(episode_dir(source, r.episode), "samples")
+            out = cache / setup.name / f"dataset-{video}"
+            shutil.rmtree(out, ignore_errors=True)
+            started = time.perf_counter()
+            summary = build(source, camera, out, RenderConfig(), replace(DatasetConfig(), workers=workers, val_fraction=0.0))
+            seconds_ = time.perf_counter() - started
+            results[(video, workers)] = summary
+            emit({"bench": "dataset-build", "setup": setup.name, "video": video, "workers": workers, "frames": frames,
+                  "samples": summary["samples"], "seconds": round(seconds_, 2),
+                  "samples_per_s": round(summary["samples"] / seconds_, 1),
+                  "frames_per_s": round(frames / seconds_, 1), "shards_s": summary["shards_s"],
+                  "baseline_decode_rgb_frames_per_s": round(decode_fps, 1),
+                  "vs_decode_floor": round(frames / seconds_ / decode_fps, 2), "target_samples_per_s": 60,
+                  "met": summary["samples"] / seconds_ >= 60, "reasons": summary["reasons"]})
+    dataset = cache / setup.name / "dataset-camera-20mbps"
+    one = results[("camera-20mbps", 1)]
+    rendered_per_s = one["samples"] / one["seconds"]  # one process, as a loader worker would
+    for workers, pixel_pass in ((0, False), (2, False), (2, True)):
+        rate = loader_throughput(dataset, loader_samples, workers, pixel_pass)
+        emit({"bench": "dataset-loader", "workers": workers, "batch": 32, "cpu_pixel_pass": pixel_pass,
+              "samples_per_s": round(rate, 1), "baseline_render_from_raw_samples_per_s": round(rendered_per_s, 1),
               "vs_baseline": round(rate / rendered_per_s, 1), "target_samples_per_s": 1000,
               "met": rate >= 1000 if workers == 2 else None})

@@ -87,8 +87,8 @@ def _render_job(work: str, episode: str, camera_dict: dict, render_config: Rende
                 config: DatasetConfig, mounts: dict[str, ArmMount] | None) -> dict:
     """One episode's samples (run in a worker process; everything it needs comes as arguments)."""
     import cv2
+    from threadpoolctl import threadpool_limits
 
-    cv2.setNumThreads(1)  # the parallelism is across episodes
     work_path = Path(work)
     record = next(r for r in read_index(work_path) if r.episode == episode)
     tracks = load_tracks(work_path, record, config, mounts)
@@ -96,8 +96,16 @@ def _render_job(work: str, episode: str, camera_dict: dict, render_config: Rende
             "slots": [s.name if s else None for s in tracks.slots]}
     video = raw_folder(work_path) / record.source
     started = time.perf_counter()
-    summary = render_episode(video, tracks, FisheyeCamera.from_dict(camera_dict), render_config, config, meta,
-                             episode_dir(work_path, episode) / SAMPLES_FILE)
+    # The decoder's threads already fill the cores: OpenCV's and BLAS's own threads only contend
+    # with them (a single thread each renders 10-15% faster here).
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(1):
+            summary = render_episode(video, tracks, FisheyeCamera.from_dict(camera_dict), render_config, config,
+                                     meta, episode_dir(work_path, episode) / SAMPLES_FILE)
+    finally:
+        cv2.setNumThreads(threads)
     return {**summary, "domain": record.domain, "instruction": record.instruction, "source": tracks.source,
             "slots": meta["slots"], "render_s": round(time.perf_counter() - started, 2)}
 
@@ -136,7 +144,7 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
             f"in {summary['render_s']} s")
 
     args = lambda ep: (str(work), ep, camera.to_dict(), render_config, config, mounts)  # noqa: E731
-    if config.workers == 1 or len(jobs) <= 1:
+    if config.processes == 1 or len(jobs) <= 1:
         for episode in jobs:
             try:
                 finish(episode, _render_job(*args(episode)))
@@ -145,7 +153,7 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
                 log(f"  {episode}: failed: {exc}")
     else:
         context = multiprocessing.get_context("spawn")  # the parent may hold decoder threads
-        with ProcessPoolExecutor(min(config.workers, len(jobs)), mp_context=context) as pool:
+        with ProcessPoolExecutor(min(config.processes, len(jobs)), mp_context=context) as pool:
             futures = {ep: pool.submit(_render_job, *args(ep)) for ep in jobs}
             for episode, future in futures.items():
                 try:

@@ -23,11 +23,11 @@ class DatasetConfig:
     val_fraction: float = 0.1  # of the episodes, by a hash of their id: deterministic, order-free
     split_salt: str = "fvla"  # change it to draw another split
     robot_max_gap_s: float = 0.1  # robot samples further apart are not interpolated across
-    workers: int = 2  # episodes rendered in parallel (processes)
+    workers: int = 0  # episodes rendered in parallel processes; 0: one per two cores (a decoder keeps two busy)
 
     def __post_init__(self) -> None:
-        if self.horizon < 1 or self.frame_stride < 1 or self.workers < 1:
-            raise ValueError("horizon, frame_stride and workers must be at least 1")
+        if self.horizon < 1 or self.frame_stride < 1 or self.workers < 0:
+            raise ValueError("horizon and frame_stride must be at least 1, workers at least 0")
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.image_format not in IMAGE_FORMATS:
@@ -40,6 +40,12 @@ class DatasetConfig:
             raise ValueError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
         if len(self.slots) != 2 or len(set(self.slots)) != 2:
             raise ValueError(f"arm_slots must name two different slots (left,right), got {self.arm_slots!r}")
+
+    @property
+    def processes(self) -> int:
+        import os
+
+        return self.workers or max(1, (os.cpu_count() or 2) // 2)
 
     @property
     def slots(self) -> tuple[str, ...]:
