@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from torch.utils.data import DataLoader
 
 from fvla.calibrate import se3
 from fvla.calibrate.camera import load_camera
@@ -218,12 +217,11 @@ def test_statistics_are_per_domain_and_the_loader_applies_each_domains_own(built
 
 
 def test_the_loader_splits_shards_across_workers_and_ranks_and_shuffles_by_epoch(built):
-    from fvla.dataset.loader import ShardDataset
+    from fvla.dataset.loader import ShardDataset, make_loader
 
     total = read_manifest(built["dataset"])["splits"]["train"]["samples"]
     seen = []
-    for batch in DataLoader(ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=64)),
-                            batch_size=16, num_workers=2):
+    for batch in make_loader(ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=64)), 16, workers=2):
         assert batch["images"].dtype == torch.uint8 and batch["images"].shape[1:] == (3, 224, 224, 3)
         assert batch["token_rays"].shape[1:] == (3, 256, 3) and batch["actions"].shape[1:] == (H, 14)
         seen += [(e, int(f)) for e, f in zip(batch["episode"], batch["frame"])]
@@ -231,6 +229,7 @@ def test_the_loader_splits_shards_across_workers_and_ranks_and_shuffles_by_epoch
     parts = [[(s["episode"], int(s["frame"])) for s in ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=0), rank=r, world_size=2)]
              for r in range(2)]
     assert not set(parts[0]) & set(parts[1]) and len(parts[0]) + len(parts[1]) == total
+    assert [len(ShardDataset(built["dataset"], "train", rank=r, world_size=2)) for r in range(2)] == [len(p) for p in parts]
     data = ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=64, seed=1))
     order = lambda: [int(s["frame"]) for s in data]  # noqa: E731
     first = order()

@@ -7,8 +7,8 @@
   synthetic world's own videos (x264 at crf 18 over sensor noise: about 65 Mbit/s, far above a
   camera's) and on the same frames re-encoded at 20 Mbit/s, a typical 1944x1944 camera's rate.
   Target: 60 samples/s.
-- **loader**: samples per second into a training step through ``DataLoader(ShardDataset,
-  batch_size=32, num_workers=2)``, the bench's shards read over and over as one long epoch (so
+- **loader**: samples per second into a training step through ``make_loader(ShardDataset,
+  batch_size=32, workers=2)``, the bench's shards read over and over as one long epoch (so
   that worker start-up and epoch ends do not dominate), against rendering samples from the raw
   frames, the path shards save. The step takes a scalar of every tensor (a GPU step would copy
   the batch and return); a second figure adds a CPU pass over every pixel (a float conversion
@@ -53,15 +53,13 @@ def decode_rgb_fps(videos: list[Path]) -> tuple[float, int]:
 
 
 def loader_throughput(dataset: Path, samples: int, workers: int, pixel_pass: bool, batch: int = 32) -> float:
-    from torch.utils.data import DataLoader
-
-    from fvla.dataset.loader import ShardDataset
+    from fvla.dataset.loader import ShardDataset, make_loader
 
     data = ShardDataset(dataset, "train", LoaderConfig(shuffle_buffer=256))
     per_pass = max(sum(s["samples"] for s in data.shards), 1)
     data.shards = data.shards * max(2, -(-samples // per_pass))  # one long epoch
     seen, started = 0, None
-    for batch_ in DataLoader(data, batch_size=batch, num_workers=workers):
+    for batch_ in make_loader(data, batch, workers):
         if started is None:  # the clock starts at the first batch: worker start-up is not throughput
             started = time.perf_counter()
             continue

@@ -10,6 +10,7 @@ The same inputs give byte-identical shards and manifest.
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import json
 import multiprocessing
@@ -115,14 +116,13 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
                   log: Callable[[str], None] = lambda m: None) -> tuple[dict, dict[str, dict]]:
     """Render every episode whose samples are not up to date; returns the run's summary and,
     per usable episode, its sample summary (from this run or the last)."""
-    import fnmatch
-
     started = time.perf_counter()
     records = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
     if not records:
         raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
     failed: dict[str, str] = {}
     jobs: dict[str, str] = {}
+    unchanged = 0
     for rec in records:
         folder = episode_dir(work, rec.episode)
         try:
@@ -131,7 +131,9 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
             failed[rec.episode] = str(exc)
             log(f"  {rec.episode}: failed: {exc}")
             continue
-        if not stage_state.up_to_date(folder, "samples", key, (SAMPLES_FILE,)):
+        if stage_state.up_to_date(folder, "samples", key, (SAMPLES_FILE,)):
+            unchanged += 1
+        else:
             stage_state.forget(folder, "samples")
             jobs[rec.episode] = key
     done = 0
@@ -170,8 +172,8 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
         except (OSError, ValueError, KeyError):
             failed.setdefault(rec.episode, "no samples")
     rendered = [s for e, s in summaries.items() if e in jobs]
-    return ({"episodes": len(records), "rendered": len(rendered), "unchanged": len(records) - len(jobs) - len(
-        [e for e in failed if e not in jobs]), "failed": len(failed), "failures": failed,
+    return ({"episodes": len(records), "rendered": len(rendered), "unchanged": unchanged,
+             "failed": len(failed), "failures": failed,
              "samples": sum(s["samples"] for s in summaries.values()),
              "seconds": round(time.perf_counter() - started, 2)}, summaries)
 

@@ -29,7 +29,7 @@ from typing import Iterator
 
 import numpy as np
 import torch
-from torch.utils.data import IterableDataset, get_worker_info
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.dataset.config import LoaderConfig
@@ -50,7 +50,7 @@ def _rank_and_world(rank: int | None, world_size: int | None) -> tuple[int, int]
 
 
 class ShardDataset(IterableDataset):
-    """``DataLoader(ShardDataset(folder, "train"), batch_size=B, num_workers=2)``."""
+    """``make_loader(ShardDataset(folder, "train"), batch_size=B)``, or any DataLoader."""
 
     def __init__(self, folder: str | Path, split: str = "train", config: LoaderConfig = LoaderConfig(),
                  camera: FisheyeCamera | None = None, frames_from: str | Path | None = None,
@@ -77,21 +77,31 @@ class ShardDataset(IterableDataset):
             self.rerender = Rerenderer(camera, self.manifest, Path(frames_from), config)
 
     def __len__(self) -> int:
-        return self.manifest["splits"][self.split]["samples"]
+        """This rank's samples per epoch (all of them without distribution)."""
+        shards, offset, stride = self._rank_part()
+        return sum(max(0, -(-(s["samples"] - offset) // stride)) for s in shards)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
+    def _rank_part(self) -> tuple[list[dict], int, int]:
+        """This rank's shards, and which of their samples (``count % stride == offset``). The
+        partition is fixed (only the order changes with the epoch), so each rank's length is too."""
+        if len(self.shards) >= self.world_size:
+            return self.shards[self.rank::self.world_size], 0, 1
+        return list(self.shards), self.rank, self.world_size
+
     def _my_part(self) -> tuple[list[dict], int, int]:
-        """My shards, and (when shards are fewer than readers) which samples of them are mine."""
+        """This worker's part of this rank's: by shard when there are enough, else by sample."""
         info = get_worker_info()
         workers, worker = (info.num_workers, info.id) if info is not None else (1, 0)
-        readers, me = self.world_size * workers, self.rank * workers + worker
-        order = list(self.shards)
-        random.Random(self.config.seed + 1000003 * self.epoch).shuffle(order)
-        if len(order) >= readers:
-            return order[me::readers], 0, 1
-        return order, me, readers
+        shards, offset, stride = self._rank_part()
+        if len(shards) >= workers:
+            shards = shards[worker::workers]
+        else:
+            offset, stride = offset + stride * worker, stride * workers
+        random.Random(self.config.seed + 1000003 * self.epoch).shuffle(shards)
+        return shards, offset, stride
 
     def _samples(self) -> Iterator[dict]:
         shards, offset, stride = self._my_part()
@@ -110,17 +120,21 @@ class ShardDataset(IterableDataset):
         rng = random.Random(self.config.seed * 7919 + self.epoch * 104729 + self.rank * 131 +
                             (get_worker_info().id if get_worker_info() else 0))
         buffer: list[dict] = []
-        for sample in self._samples():
+        try:
+            for sample in self._samples():
+                if self.rerender is not None:
+                    sample = self.rerender(sample, rng)
+                if self.config.shuffle_buffer <= 1:
+                    yield self.to_tensors(sample)
+                    continue
+                buffer.append(sample)
+                if len(buffer) >= self.config.shuffle_buffer:
+                    k = rng.randrange(len(buffer))
+                    buffer[k], buffer[-1] = buffer[-1], buffer[k]
+                    yield self.to_tensors(buffer.pop())
+        finally:
             if self.rerender is not None:
-                sample = self.rerender(sample, rng)
-            if self.config.shuffle_buffer <= 1:
-                yield self.to_tensors(sample)
-                continue
-            buffer.append(sample)
-            if len(buffer) >= self.config.shuffle_buffer:
-                k = rng.randrange(len(buffer))
-                buffer[k], buffer[-1] = buffer[-1], buffer[k]
-                yield self.to_tensors(buffer.pop())
+                self.rerender.close()
         rng.shuffle(buffer)
         for sample in buffer:
             yield self.to_tensors(sample)
@@ -141,3 +155,13 @@ class ShardDataset(IterableDataset):
             "instruction": meta["instruction"], "episode": meta["episode"],
             "frame": torch.tensor(meta["frame"]), "t_ns": torch.tensor(meta["t_ns"]),
         }
+
+
+def make_loader(dataset: ShardDataset, batch_size: int, workers: int = 2, **options) -> DataLoader:
+    """A DataLoader whose workers are spawned, not forked: a training process that has decoded a
+    video or logged to Rerun holds threads (FFmpeg's, Rerun's, the allocator's), and a child
+    forked from it can deadlock on a lock one of them held (seen in this project's tests)."""
+    if workers:
+        options.setdefault("multiprocessing_context", "spawn")
+        options.setdefault("persistent_workers", True)
+    return DataLoader(dataset, batch_size=batch_size, num_workers=workers, **options)

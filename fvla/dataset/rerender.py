@@ -45,11 +45,18 @@ class Rerenderer:
         self.config = config
         self._readers: dict[str, FrameReader] = {}
 
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_readers": {}}  # open readers (and their threads) stay behind
+
+    def close(self) -> None:
+        for reader in self._readers.values():
+            reader.close()
+        self._readers = {}
+
     def frame(self, episode: str, index: int) -> np.ndarray:
         reader = self._readers.get(episode)
         if reader is None:
-            for old in self._readers.values():
-                old.close()
+            self.close()
             self._readers = {episode: open_episode(self.work, episode, "rgb")}
             reader = self._readers[episode]
         return reader.read(index).image
