@@ -58,11 +58,12 @@ def loader_throughput(dataset: Path, samples: int, workers: int, pixel_pass: boo
     data = ShardDataset(dataset, "train", LoaderConfig(shuffle_buffer=256))
     per_pass = max(sum(s["samples"] for s in data.shards), 1)
     data.shards = data.shards * max(2, -(-samples // per_pass))  # one long epoch
-    seen, started = 0, None
-    for batch_ in make_loader(data, batch, workers):
-        if started is None:  # the clock starts at the first batch: worker start-up is not throughput
-            started = time.perf_counter()
+    seen, started, warm_up = 0, None, 4 * max(workers, 1)
+    for k, batch_ in enumerate(make_loader(data, batch, workers)):
+        if k < warm_up:  # the clock starts once every worker delivers: start-up is not throughput
             continue
+        if started is None:
+            started = time.perf_counter()
         step = sum(float(v.view(-1)[0]) for v in batch_.values() if hasattr(v, "view"))
         if pixel_pass:
             step += float(batch_["images"].float().div_(255.0).mean())
