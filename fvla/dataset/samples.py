@@ -119,15 +119,15 @@ def render_episode(video: Path, tracks: EpisodeTracks, camera: FisheyeCamera, re
     frames = 0
     with FrameReader(video, "rgb", stamps_ns=tracks.t_ns) as reader, TarWriter(out_tar) as tar:
         for frame in reader:
-            if frame.index >= n:
-                break
             views = renderer.views_at(frame.index)
             frames += 1
             reason = frame_reason(tracks, frame.index, config)
             if reason:
                 reasons[reason] += 1
-                continue
-            tar.add_sample(sample_key(meta["episode"], frame.index), renderer.sample(frame.index, frame.image, views))
+            else:
+                tar.add_sample(sample_key(meta["episode"], frame.index), renderer.sample(frame.index, frame.image, views))
+            if frames == n:  # the usable frames end here (ingest may have cut a damaged tail)
+                break
         if frames < n:
             raise FvlaError(f"{video}: {frames} frames decode, frames.csv lists {n}; re-run fvla-collect ingest")
         samples = tar.samples
