@@ -1,0 +1,75 @@
+"""``fvla-train``: policies from shards.
+
+    fvla-train pretrain SHARDS --out RUN [--model NAME] [--config F] [--set name=value ...]
+    fvla-train finetune SHARDS --init RUN --out RUN2 [--model NAME] [...]
+    fvla-train eval RUN SHARDS [--split val]
+
+``pretrain`` trains the built-in policy (``--model``: fisheye-vla, no-ray-encoding, global-only)
+on the shards' train split, or resumes the run in RUN exactly where its checkpoint left it;
+``finetune`` starts from another run's EMA weights; ``eval`` prints the action-chunk endpoint
+error on a split with an episode-clustered bootstrap 95% interval. Settings: ``ModelConfig`` and
+``TrainConfig`` (``--set steps=... batch_size=... lr=...``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from fvla.config import add_config_arguments, load_configs
+from fvla.errors import FvlaError, run_command
+
+PROG = "fvla-train"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from fvla.train.config import NAMED
+
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in ("pretrain", "finetune"):
+        p = sub.add_parser(name, help=f"{name} the policy on shards")
+        p.add_argument("shards", type=Path, help="a dataset folder (fvla-dataset build)")
+        p.add_argument("--out", type=Path, required=True, help="the run folder (resumed if it holds a checkpoint)")
+        if name == "finetune":
+            p.add_argument("--init", type=Path, required=True, help="the run to start from")
+        p.add_argument("--model", default="fisheye-vla", choices=sorted(NAMED), help="a named model configuration")
+        add_config_arguments(p, "ModelConfig and TrainConfig")
+    e = sub.add_parser("eval", help="endpoint error on a split, with a bootstrap interval")
+    e.add_argument("run", type=Path)
+    e.add_argument("shards", type=Path)
+    e.add_argument("--split", default="val")
+    return parser
+
+
+def run(args: argparse.Namespace) -> None:
+    if args.command == "eval":
+        from fvla.train.evaluate import evaluate
+
+        print(f"{PROG}: {json.dumps(evaluate(args.run, args.shards, args.split))}")
+        return
+    from fvla.train.config import NAMED, ModelConfig, TrainConfig
+    from fvla.train.trainer import train
+
+    model_defaults, train_config = load_configs((ModelConfig, TrainConfig), args.config, args.set)
+    named = NAMED[args.model]
+    changed = {k: v for k, v in model_defaults.__dict__.items() if v != getattr(ModelConfig(), k)}
+    model_config = replace(named, **changed)
+    init = getattr(args, "init", None)
+    if init is not None and not init.exists():
+        raise FvlaError(f"{init}: no such run to fine-tune from")
+    summary = train(args.shards, args.out, model_config, train_config, init,
+                    log=lambda m: print(f"{PROG}: {m}", flush=True))
+    print(f"{PROG}: {json.dumps({k: v for k, v in summary.items() if k != 'losses'})}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_command(PROG, lambda: run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

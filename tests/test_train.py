@@ -1,0 +1,186 @@
+"""The policy side: the ray encoding's properties (the paper's Eq. 2), the policy's shapes and
+masks, overfitting a handful of samples, exact resume, and the errors bad input gets."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.collect.ingest import episode_dir
+from fvla.dataset.config import DatasetConfig
+from fvla.dataset.manifest import assemble_shards
+from fvla.dataset.samples import SAMPLES_FILE, sample_key
+from fvla.dataset.shards import TarWriter, encode_image, npy_bytes
+from fvla.errors import FvlaError
+from fvla.render.config import RenderConfig
+from fvla.train.config import ModelConfig, TrainConfig
+from fvla.train.policy import FisheyeVLA
+from fvla.train.rays import RayEncoding, fourier_features
+from fvla.train.trainer import train
+
+TINY = ModelConfig(width=32, vit_depth=1, vit_heads=2, expert_depth=1, ray_hidden=32)
+
+
+def unit(x: torch.Tensor) -> torch.Tensor:
+    return torch.nn.functional.normalize(x, dim=-1)
+
+
+# -- the ray encoding ---------------------------------------------------------------------------
+
+def test_the_ray_encoding_is_zero_at_init_and_a_function_of_the_ray_alone():
+    torch.manual_seed(0)
+    enc = RayEncoding(width=64, bands=4)
+    rays = unit(torch.randn(2, 3, 256, 3))
+    assert fourier_features(rays, 4).shape[-1] == 27  # the ray, then sin and cos of 2^k π r, k < 4
+    assert torch.count_nonzero(enc(rays)) == 0  # W2 = 0: a pretrained encoder's features unchanged
+    with torch.no_grad():
+        enc.w2.weight.normal_()
+    codes = enc(rays)
+    # A direction seen by the global view and by a local view (any pixel) gets the same code.
+    rays2 = rays.clone()
+    rays2[1, 2, 17] = rays[0, 0, 200]
+    np.testing.assert_allclose(enc(rays2)[1, 2, 17].detach(), codes[0, 0, 200].detach(), atol=1e-6)
+    assert not torch.allclose(codes[0, 0, 200], codes[0, 0, 201])
+
+
+def test_gradients_reach_w1_once_w2_moves():
+    torch.manual_seed(0)
+    enc = RayEncoding(width=16, bands=4, hidden=8)
+    opt = torch.optim.SGD(enc.parameters(), lr=0.1)
+    rays = unit(torch.randn(64, 3))
+    target = torch.randn(64, 16)
+    loss = ((enc(rays) - target) ** 2).mean()
+    loss.backward()
+    assert torch.count_nonzero(enc.w1.weight.grad) == 0 and torch.count_nonzero(enc.w2.weight.grad) > 0
+    opt.step()
+    opt.zero_grad()
+    ((enc(rays) - target) ** 2).mean().backward()
+    assert torch.count_nonzero(enc.w1.weight.grad) > 0
+
+
+# -- the policy ---------------------------------------------------------------------------------
+
+def fake_batch(b: int, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    valid = torch.ones(b, 3, 256, dtype=torch.bool)
+    valid[0, 2] = False  # an empty slot: its view has no valid token
+    mask = torch.ones(b, 30, 14, dtype=torch.bool)
+    mask[0, :, 7:] = False
+    mask[1, 20:] = False  # steps past the end of the track
+    return {"images": torch.randint(0, 255, (b, 3, 224, 224, 3), dtype=torch.uint8, generator=g),
+            "token_rays": unit(torch.randn(b, 3, 256, 3, generator=g)), "token_valid": valid,
+            "state": torch.randn(b, 20, generator=g), "state_mask": torch.ones(b, 20, dtype=torch.bool),
+            "actions": torch.randn(b, 30, 14, generator=g).clamp(-1, 1) * mask, "action_mask": mask,
+            "instruction": [f"put the cube {k} in the bowl" for k in range(b)]}
+
+
+def test_shapes_and_masks_end_to_end():
+    torch.manual_seed(0)
+    policy = FisheyeVLA(TINY)
+    batch = fake_batch(3)
+    loss = policy.loss(batch, torch.Generator().manual_seed(1))
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    chunk = policy.sample_actions(batch, torch.Generator().manual_seed(2))
+    assert chunk.shape == (3, 30, 14) and torch.isfinite(chunk).all()
+    # What the masks hide does not count: masked targets changed, same loss.
+    other = dict(batch, actions=torch.where(batch["action_mask"], batch["actions"], torch.full_like(batch["actions"], 9.0)))
+    again = policy.loss(other, torch.Generator().manual_seed(1))
+    assert float(again.detach()) == pytest.approx(float(loss.detach()), rel=1e-6)
+    # Masked tokens do not reach the chunk: scrambling the empty slot's pixels changes nothing.
+    scrambled = dict(batch, images=batch["images"].clone())
+    scrambled["images"][0, 2] = 255 - scrambled["images"][0, 2]
+    a = policy.sample_actions(batch, torch.Generator().manual_seed(3))
+    b = policy.sample_actions(scrambled, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a, b)
+    # The global-only and no-ray ablations run on the same batches.
+    for config in (replace(TINY, views="global"), replace(TINY, ray_encoding=False)):
+        assert FisheyeVLA(config).sample_actions(batch).shape == (3, 30, 14)
+
+
+def test_a_handful_of_samples_is_overfitted():
+    torch.manual_seed(0)
+    policy = FisheyeVLA(replace(TINY, width=64, expert_depth=2))
+    batch = fake_batch(4, seed=5)
+    batch["token_valid"][:] = True
+    batch["action_mask"][:] = True
+    optimiser = torch.optim.AdamW(policy.parameters(), lr=2e-3)
+    generator = torch.Generator().manual_seed(0)
+    first = None
+    for _ in range(400):
+        loss = policy.loss(batch, generator)
+        first = first or float(loss.detach())
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    assert float(loss.detach()) < 0.2 * first
+    chunk = policy.eval().sample_actions(batch, torch.Generator().manual_seed(1))
+    assert float((chunk - batch["actions"]).abs().mean()) < 0.35 * float(batch["actions"].abs().mean())
+
+
+# -- training on shards -------------------------------------------------------------------------
+
+def fake_shards(root: Path, episodes: int = 2, frames: int = 20) -> Path:
+    """A dataset folder written by the dataset stage's own writer from made-up samples."""
+    rng = np.random.default_rng(0)
+    work = root / "work"
+    summaries = {}
+    for e in range(episodes):
+        name = f"ep{e:03d}"
+        with TarWriter(episode_dir(work, name) / SAMPLES_FILE) as tar:
+            for t in range(frames):
+                image = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
+                files = {f"{v}.jpg": encode_image(image, "jpg", 90) for v in ("global", "local0", "local1")}
+                rays = rng.normal(size=(3, 256, 3)).astype(np.float32)
+                files["rays.npy"] = npy_bytes(rays / np.linalg.norm(rays, axis=-1, keepdims=True))
+                files["token_valid.npy"] = npy_bytes(np.ones((3, 256), bool))
+                files["views.npy"] = npy_bytes(np.zeros((2, 5), np.float32))
+                files["state.npy"] = npy_bytes(rng.normal(size=20).astype(np.float32))
+                files["state_mask.npy"] = npy_bytes(np.ones(20, bool))
+                files["actions.npy"] = npy_bytes((rng.normal(size=(30, 14)) * 0.01).astype(np.float32))
+                files["action_mask.npy"] = npy_bytes(np.ones((30, 14), bool))
+                files["json"] = json.dumps({"episode": name, "frame": t, "t_ns": t * 33_000_000, "domain": "human",
+                                            "instruction": "pick", "image_format": "jpg",
+                                            "slots": ["left", "right"], "slots_present": [True, True]}).encode()
+                tar.add_sample(sample_key(name, t), files)
+        summaries[name] = {"domain": "human", "instruction": "pick", "frames": frames, "samples": frames,
+                           "slots": ["left", "right"], "source": "track.csv", "reasons": {}}
+    camera = FisheyeCamera(width=640, height=640, K=[[180.0, 0, 319.5], [0, 180.0, 319.5], [0, 0, 1]],
+                           D=[0.0, 0.0, 0.0, 0.0], max_fov_deg=200.0)
+    assemble_shards(work, root / "dataset", summaries, DatasetConfig(val_fraction=0.0), RenderConfig(), camera,
+                    {"camera": "", "grippers": {}, "arms": None})
+    return root / "dataset"
+
+
+def test_a_resumed_run_takes_the_uninterrupted_runs_next_steps(tmp_path):
+    shards = fake_shards(tmp_path)
+    config = TrainConfig(steps=6, batch_size=8, workers=0, log_every=1, checkpoint_every=3, warmup_steps=2,
+                         shuffle_buffer=16)
+    whole = train(shards, tmp_path / "whole", TINY, config)["losses"]
+    train(shards, tmp_path / "parts", TINY, replace(config, steps=3))
+    rest = train(shards, tmp_path / "parts", TINY, config)["losses"]
+    assert len(whole) == 6 and len(rest) == 3
+    np.testing.assert_allclose(rest, whole[3:], rtol=1e-5)  # 40 samples: the resume crosses an epoch end
+    lines = [json.loads(x) for x in (tmp_path / "parts" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2, 3, 4, 5, 6]
+
+
+def test_bad_runs_get_one_line_errors(tmp_path):
+    shards = fake_shards(tmp_path, episodes=1, frames=10)
+    with pytest.raises(FvlaError, match="no such vision checkpoint"):
+        FisheyeVLA(replace(TINY, vit_checkpoint=str(tmp_path / "missing.pt")))
+    with pytest.raises(FvlaError, match="chunks of 30x14.*expects 20x14"):
+        train(shards, tmp_path / "r", replace(TINY, horizon=20), TrainConfig(steps=1, workers=0))
+    manifest = json.loads((shards / "manifest.json").read_text())
+    manifest["schema"] = "fvla-dataset/0"
+    (shards / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(FvlaError, match="schema 'fvla-dataset/0'"):
+        train(shards, tmp_path / "r", TINY, TrainConfig(steps=1, workers=0))
+    from fvla.train.cli import main
+
+    assert main(["finetune", str(shards), "--init", str(tmp_path / "nothing"), "--out", str(tmp_path / "r2")]) == 2
