@@ -3,6 +3,7 @@
     fvla-train pretrain SHARDS --out RUN [--model NAME] [--config F] [--set name=value ...]
     fvla-train finetune SHARDS --init RUN --out RUN2 [--model NAME] [...]
     fvla-train eval RUN SHARDS [--split val]
+    fvla-train bench [--seeds 3] [--pretrain-steps N] [--robot-steps N]
 
 ``pretrain`` trains the built-in policy (``--model``: fisheye-vla, no-ray-encoding, global-only)
 on the shards' train split, or resumes the run in RUN exactly where its checkpoint left it;
@@ -38,6 +39,15 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--init", type=Path, required=True, help="the run to start from")
         p.add_argument("--model", default="fisheye-vla", choices=sorted(NAMED), help="a named model configuration")
         add_config_arguments(p, "ModelConfig and TrainConfig")
+    b = sub.add_parser("bench", help="handheld pretraining and the ray encoding against robot-only training; JSON")
+    b.add_argument("--seeds", type=int, default=3)
+    b.add_argument("--pretrain-steps", type=int, default=400)
+    b.add_argument("--robot-steps", type=int, default=200)
+    b.add_argument("--human-episodes", type=int, default=8)
+    b.add_argument("--robot-episodes", type=int, default=6)
+    b.add_argument("--seconds", type=float, default=6.0)
+    b.add_argument("--cache", type=Path, default=Path("out/bench-train"))
+    b.add_argument("--plot", type=Path, default=Path("out/bench-train.png"))
     e = sub.add_parser("eval", help="endpoint error on a split, with a bootstrap interval")
     e.add_argument("run", type=Path)
     e.add_argument("shards", type=Path)
@@ -46,6 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> None:
+    if args.command == "bench":
+        from fvla.train.bench import main_bench
+
+        main_bench(args.seeds, args.pretrain_steps, args.robot_steps, args.human_episodes, args.robot_episodes,
+                   args.seconds, args.cache, args.plot)
+        return
     if args.command == "eval":
         from fvla.train.evaluate import evaluate
 

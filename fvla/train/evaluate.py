@@ -4,7 +4,8 @@ For every sample of the split, the policy's chunk (EMA weights, the samples' own
 statistics undone) against the recorded one: per present arm slot, the distance in mm between
 the predicted and the true tool-point displacement at the chunk's last real step (in ``per_step``
 mode the steps' sum). The mean comes with an episode-clustered bootstrap 95% interval: episodes,
-not frames, are resampled, since frames of one episode are far from independent.
+not frames, are resampled, since frames of one episode are far from independent. For scale, the
+error of predicting no motion at all (``no_motion_mm``).
 """
 
 from __future__ import annotations
@@ -63,15 +64,18 @@ def evaluate(run: str | Path, shards: str | Path, split: str = "val", batch_size
     mode = data.manifest["layout"]["action_mode"]
     generator = torch.Generator().manual_seed(seed)
     per_episode: dict[str, list[float]] = {}
+    still: list[float] = []  # the reference a policy must beat: predicting no motion at all
     for batch in make_loader(data, batch_size, workers):
         predicted = policy.sample_actions(batch, generator).numpy()
         for k in range(len(batch["frame"])):
             domain = DOMAINS[int(batch["domain"][k])]
             p = normaliser.unnormalise(domain, "actions", predicted[k])
             t = normaliser.unnormalise(domain, "actions", batch["actions"][k].numpy())
-            per_episode.setdefault(batch["episode"][k], []).extend(
-                endpoint_errors_mm(p, t, batch["action_mask"][k].numpy(), mode))
+            m = batch["action_mask"][k].numpy()
+            per_episode.setdefault(batch["episode"][k], []).extend(endpoint_errors_mm(p, t, m, mode))
+            still.extend(endpoint_errors_mm(np.zeros_like(t), t, m, mode))
     values = [v for vs in per_episode.values() for v in vs]
     low, high = bootstrap_interval(per_episode, seed=seed)
     return {"run": str(run), "split": split, "samples": len(data), "episodes": len(per_episode),
-            "endpoint_error_mm": round(float(np.mean(values)), 3), "ci95_mm": [round(low, 3), round(high, 3)]}
+            "endpoint_error_mm": round(float(np.mean(values)), 3), "ci95_mm": [round(low, 3), round(high, 3)],
+            "no_motion_mm": round(float(np.mean(still)), 3)}

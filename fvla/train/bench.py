@@ -1,0 +1,147 @@
+"""``fvla-train bench``: what handheld pretraining and the ray encoding buy, on the synthetic world.
+
+A session of handheld (human) and robot episodes in the paper's widest region (R3, where crops
+sweep the widest range of directions), at a third of the paper camera's resolution so that it
+runs here; each through ``fvla-dataset run`` (the robot's arms from the world's truth). Per seed:
+
+- ``pretrain+finetune``: ``pretrain_steps`` on the human shards, then ``robot_steps`` on the
+  robot shards' train split;
+- ``robot-only``: ``robot_steps`` on the robot shards from scratch;
+- ``robot-only, no ray encoding``: the same without the ray residual.
+
+Each is evaluated on the robot shards' held-out episodes (endpoint error in mm with an
+episode-clustered bootstrap 95% interval); across seeds the mean and the spread of the seeds'
+means are reported, as JSON lines and a bar chart (``bench-train.png``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from fvla.collect.synth import SynthConfig, synth
+from fvla.dataset.config import DatasetConfig
+from fvla.dataset.manifest import read_manifest
+from fvla.dataset.pipeline import CONFIGS, PipelineInputs, run_pipeline
+from fvla.files import write_bytes_atomic, write_text_atomic
+from fvla.render.config import RenderConfig
+from fvla.train.config import ModelConfig, TrainConfig
+from fvla.train.evaluate import evaluate
+from fvla.train.trainer import train
+
+BENCH_MODEL = ModelConfig(width=64, vit_depth=2, vit_heads=4, expert_depth=2, ray_hidden=64)
+CONDITIONS = ("pretrain+finetune", "robot-only", "robot-only-no-rays")
+
+
+def emit(line: dict) -> None:
+    print(json.dumps(line), flush=True)
+
+
+def bench_datasets(cache: Path, human: int, robot: int, seconds: float) -> tuple[Path, Path]:
+    """The human and robot shards (made once, kept in ``cache``)."""
+    config = SynthConfig(episodes=human, robot_episodes=robot, seconds=seconds, scale=1 / 3, region="R3",
+                         calibration_frames=0, seed=21, tag_size_m=0.04)
+    wanted = json.loads(json.dumps(config.__dict__))
+    try:
+        if json.loads((cache / "bench.json").read_text()) == wanted:
+            return cache / "human" / "dataset", cache / "robot" / "dataset"
+    except (OSError, ValueError):
+        pass
+    session = cache / "session"
+    synth(session, config, log=lambda m: print(f"fvla-train bench: {m}", flush=True))
+    hand = session / "handheld"
+    grippers = [hand / "left.gripper.json", hand / "right.gripper.json"]
+    detect, smooth, state = (c() for c in CONFIGS[:3])
+    smooth = replace(smooth, max_sigma_mm=15.0)  # at 648 px a tag's depth is uncertain by more than 5 mm
+    for name, raw, val, arms in (("human", hand, 0.0, None), ("robot", session / "robot", 0.34,
+                                                                session / "robot" / "truth" / "arms.json")):
+        salt = next(f"bench{k}" for k in range(100) if _split_ok(raw, val, f"bench{k}"))
+        run_pipeline(PipelineInputs(raw, hand / "camera.json", grippers, cache / name, arms=arms, view=False),
+                     (detect, smooth, state, RenderConfig(), DatasetConfig(val_fraction=val, split_salt=salt)),
+                     log=lambda m: None)
+    write_text_atomic(cache / "bench.json", json.dumps(wanted))
+    return cache / "human" / "dataset", cache / "robot" / "dataset"
+
+
+def _split_ok(raw: Path, val_fraction: float, salt: str) -> bool:
+    """A salt that leaves at least one held-out and two training robot episodes."""
+    from fvla.dataset.manifest import split_of
+
+    if val_fraction == 0.0:
+        return True
+    config = DatasetConfig(val_fraction=val_fraction, split_salt=salt)
+    splits = [split_of(p.stem, config) for p in sorted(raw.glob("*.mp4"))]
+    return splits.count("val") >= 1 and splits.count("train") >= 2
+
+
+def bar_chart(results: dict[str, dict], path: Path) -> None:
+    """Mean endpoint error per condition with the seeds' spread (min..max) as whiskers."""
+    width, height, margin = 720, 420, 60
+    image = np.full((height, width, 3), 255, np.uint8)
+    top = max(max(r["seed_means_mm"]) for r in results.values()) * 1.15
+    colours = [(60, 110, 235), (230, 60, 60), (150, 150, 150)]
+    slot = (width - 2 * margin) // len(results)
+    for k, (name, r) in enumerate(results.items()):
+        x0 = margin + k * slot + slot // 4
+        y = lambda v: int(height - margin - (height - 2 * margin) * v / top)  # noqa: E731
+        cv2.rectangle(image, (x0, y(r["endpoint_error_mm"])), (x0 + slot // 2, y(0)), colours[k % 3], -1)
+        cx = x0 + slot // 4
+        cv2.line(image, (cx, y(min(r["seed_means_mm"]))), (cx, y(max(r["seed_means_mm"]))), (0, 0, 0), 2)
+        cv2.putText(image, name, (x0 - slot // 6, height - margin + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        cv2.putText(image, f"{r['endpoint_error_mm']:.1f} mm", (x0, y(r["endpoint_error_mm"]) - 8),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(image, "robot validation endpoint error (mean over seeds; whiskers: seeds' range)", (margin, 30),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+    write_bytes_atomic(path, cv2.imencode(".png", image)[1].tobytes())
+
+
+def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, robot: int, seconds: float,
+               cache: Path, plot: Path) -> dict:
+    started = time.perf_counter()
+    human_shards, robot_shards = bench_datasets(cache, human, robot, seconds)
+    sizes = {n: read_manifest(d)["splits"] for n, d in (("human", human_shards), ("robot", robot_shards))}
+    emit({"bench": "train-data", "human_train_samples": sizes["human"]["train"]["samples"],
+          "robot_train_samples": sizes["robot"]["train"]["samples"], "robot_val_samples": sizes["robot"]["val"]["samples"],
+          "robot_val_episodes": sizes["robot"]["val"]["episodes"], "seconds": round(time.perf_counter() - started, 1)})
+    per: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
+    for seed in range(seeds):
+        config = TrainConfig(batch_size=8, lr=1e-3, warmup_steps=20, workers=0, seed=seed, log_every=50,
+                             checkpoint_every=10**6, shuffle_buffer=256, ema_decay=0.99)
+        runs = cache / "runs" / f"seed{seed}"
+        t0 = time.perf_counter()
+        pre = train(human_shards, runs / "human", BENCH_MODEL, replace(config, steps=pretrain_steps))
+        fine = train(robot_shards, runs / "finetune", BENCH_MODEL, replace(config, steps=robot_steps), init=runs / "human")
+        scratch = train(robot_shards, runs / "scratch", BENCH_MODEL, replace(config, steps=robot_steps))
+        plain = replace(BENCH_MODEL, ray_encoding=False)
+        no_rays = train(robot_shards, runs / "no-rays", plain, replace(config, steps=robot_steps))
+        train_s = time.perf_counter() - t0
+        samples = 8 * (pretrain_steps + 3 * robot_steps)
+        for condition, run in zip(CONDITIONS, ("finetune", "scratch", "no-rays")):
+            result = evaluate(runs / run, robot_shards, "val", seed=seed)
+            per[condition].append(result)
+            emit({"bench": "train-run", "seed": seed, "condition": condition, **{k: result[k] for k in (
+                "endpoint_error_mm", "ci95_mm", "no_motion_mm", "samples", "episodes")}})
+        emit({"bench": "train-throughput", "seed": seed, "samples_per_s": round(samples / train_s, 1),
+              "final_losses": {"pretrain": pre["final_loss"], "finetune": fine["final_loss"],
+                               "robot-only": scratch["final_loss"], "no-rays": no_rays["final_loss"]}})
+    summary = {}
+    for condition, results in per.items():
+        means = [r["endpoint_error_mm"] for r in results]
+        summary[condition] = {"endpoint_error_mm": round(float(np.mean(means)), 3), "seed_means_mm": means,
+                              "seed_ci95_mm": [r["ci95_mm"] for r in results]}
+    a, b, c = (summary[k]["endpoint_error_mm"] for k in CONDITIONS)
+    line = {"bench": "train", "seeds": seeds, "no_motion_mm": per[CONDITIONS[0]][0]["no_motion_mm"], "pretrain_steps": pretrain_steps, "robot_steps": robot_steps,
+            "model": "width 64, 2+2 layers", "conditions": summary,
+            "pretraining_helps": a < b and all(x < y for x, y in zip(summary[CONDITIONS[0]]["seed_means_mm"],
+                                                                   summary[CONDITIONS[1]]["seed_means_mm"])),
+            "rays_help": b < c and all(x < y for x, y in zip(summary[CONDITIONS[1]]["seed_means_mm"],
+                                                            summary[CONDITIONS[2]]["seed_means_mm"])),
+            "seconds": round(time.perf_counter() - started, 1)}
+    emit(line)
+    bar_chart(summary, plot)
+    return line
