@@ -79,12 +79,13 @@ def _split_ok(raw: Path, val_fraction: float, salt: str) -> bool:
     return splits.count("val") >= 1 and splits.count("train") >= 2
 
 
-def bar_chart(results: dict[str, dict], path: Path) -> None:
-    """Mean endpoint error per condition with the seeds' spread (min..max) as whiskers."""
+def bar_chart(results: dict[str, dict], path: Path, reference_mm: float) -> None:
+    """Mean endpoint error per condition with the seeds' spread (min..max) as whiskers, and the
+    no-motion reference as a dashed line."""
     width, height, margin = 720, 420, 60
     image = np.full((height, width, 3), 255, np.uint8)
-    top = max(max(r["seed_means_mm"]) for r in results.values()) * 1.15
-    colours = [(60, 110, 235), (230, 60, 60), (150, 150, 150)]
+    top = max(max(max(r["seed_means_mm"]) for r in results.values()), reference_mm) * 1.15
+    colours = [(235, 110, 60), (60, 60, 230), (150, 150, 150)]  # BGR
     slot = (width - 2 * margin) // len(results)
     for k, (name, r) in enumerate(results.items()):
         x0 = margin + k * slot + slot // 4
@@ -93,8 +94,13 @@ def bar_chart(results: dict[str, dict], path: Path) -> None:
         cx = x0 + slot // 4
         cv2.line(image, (cx, y(min(r["seed_means_mm"]))), (cx, y(max(r["seed_means_mm"]))), (0, 0, 0), 2)
         cv2.putText(image, name, (x0 - slot // 6, height - margin + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-        cv2.putText(image, f"{r['endpoint_error_mm']:.1f} mm", (x0, y(r["endpoint_error_mm"]) - 8),
+        cv2.putText(image, f"{r['endpoint_error_mm']:.1f} mm", (x0 + slot // 2 + 4, y(r["endpoint_error_mm"]) + 14),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    level = int(height - margin - (height - 2 * margin) * reference_mm / top)
+    for x in range(margin, width - margin, 14):
+        cv2.line(image, (x, level), (x + 7, level), (0, 0, 0), 1)
+    cv2.putText(image, f"dashed: predicting no motion, {reference_mm:.1f} mm", (margin, 52),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     cv2.putText(image, "robot validation endpoint error (mean over seeds; whiskers: seeds' range)", (margin, 30),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
     write_bytes_atomic(path, cv2.imencode(".png", image)[1].tobytes())
@@ -143,5 +149,5 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
                                                             summary[CONDITIONS[2]]["seed_means_mm"])),
             "seconds": round(time.perf_counter() - started, 1)}
     emit(line)
-    bar_chart(summary, plot)
+    bar_chart(summary, plot, line["no_motion_mm"])
     return line

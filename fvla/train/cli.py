@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--robot-episodes", type=int, default=6)
     b.add_argument("--seconds", type=float, default=6.0)
     b.add_argument("--cache", type=Path, default=Path("out/bench-train"))
-    b.add_argument("--plot", type=Path, default=Path("out/bench-train.png"))
+    b.add_argument("--plot", type=Path, default=Path("docs/bench-train.png"))
     e = sub.add_parser("eval", help="endpoint error on a split, with a bootstrap interval")
     e.add_argument("run", type=Path)
     e.add_argument("shards", type=Path)
