@@ -168,6 +168,10 @@ def test_a_resumed_run_takes_the_uninterrupted_runs_next_steps(tmp_path):
     np.testing.assert_allclose(rest, whole[3:], rtol=1e-5)  # 40 samples: the resume crosses an epoch end
     lines = [json.loads(x) for x in (tmp_path / "parts" / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == [1, 2, 3, 4, 5, 6]
+    from rerun.chunk import RrdReader
+
+    summary = RrdReader(tmp_path / "parts" / "metrics.rrd").store().summary()
+    assert "/train/loss" in summary and "rows=6" in summary.split("/train/loss")[1].splitlines()[0]
 
 
 def test_bad_runs_get_one_line_errors(tmp_path):

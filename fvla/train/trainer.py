@@ -5,13 +5,15 @@ deployed), bf16 autocast on a GPU. The run folder holds ``run.json`` (the settin
 their manifest's hash, what it was initialised from), ``checkpoint.pt`` (every
 ``checkpoint_every`` steps and at the end: model, EMA, optimiser, schedule, step, the data
 position and the noise generator, so that a resumed run takes the same steps the uninterrupted
-one would have), ``metrics.jsonl`` (one line per ``log_every`` steps: step, loss, lr, samples/s)
-and ``policy.pt`` (the EMA weights and the model settings, for ``eval`` and deployment).
+one would have), ``metrics.jsonl`` (one line per ``log_every`` steps: step, loss, lr, samples/s),
+the same as plots in ``metrics.rrd`` (open it with ``rerun``) and ``policy.pt`` (the EMA weights
+and the model settings, for ``eval`` and deployment).
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import time
@@ -30,7 +32,7 @@ from fvla.files import write_bytes_atomic, write_text_atomic
 from fvla.train.config import ModelConfig, TrainConfig
 from fvla.train.policy import FisheyeVLA
 
-CHECKPOINT, POLICY, RUN, METRICS = "checkpoint.pt", "policy.pt", "run.json", "metrics.jsonl"
+CHECKPOINT, POLICY, RUN, METRICS, PLOTS = "checkpoint.pt", "policy.pt", "run.json", "metrics.jsonl", "metrics.rrd"
 
 
 def check_layout(manifest: dict, config: ModelConfig, shards: Path) -> None:
@@ -53,11 +55,28 @@ def schedule(config: TrainConfig) -> Callable[[int], float]:
 
 
 def _save(path: Path, obj: dict) -> None:
-    import io
-
     buf = io.BytesIO()
     torch.save(obj, buf)
     write_bytes_atomic(path, buf.getvalue())
+
+
+def write_plots(run: Path) -> Path:
+    """``metrics.rrd`` from ``metrics.jsonl`` (the file of record; a resumed run appends to it)."""
+    import rerun as rr
+
+    path = run / PLOTS
+    tmp = path.with_name(f".{path.name}.part")
+    rec = rr.RecordingStream("fvla-train", recording_id=f"fvla-train/{run.name}")
+    rec.save(tmp)
+    for line in (run / METRICS).read_text().splitlines():
+        row = json.loads(line)
+        rec.set_time("step", sequence=row["step"])
+        for key in ("loss", "lr", "samples_per_s"):
+            rec.log(f"train/{key}", rr.Scalars(float(row[key])))
+    rec.flush()
+    rec.disconnect()
+    tmp.replace(path)
+    return path
 
 
 def load_policy(run: str | Path) -> FisheyeVLA:
@@ -162,4 +181,5 @@ def train(shards: str | Path, out: str | Path, model_config: ModelConfig = Model
             else:
                 epoch, consumed = epoch + 1, 0
     _save(out / POLICY, {"ema": ema.module.state_dict(), "model_config": asdict(model_config)})
+    write_plots(out)
     return {"out": str(out), "steps": step, "losses": losses, "final_loss": losses[-1] if losses else None}
