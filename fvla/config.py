@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
 from fvla.errors import FvlaError
+from fvla.files import read_json
 
 C = TypeVar("C")
 
@@ -77,12 +77,7 @@ def load_config(cls: type[C], path: str | Path | None = None,
 
 
 def _read_json_object(path: Path) -> dict[str, Any]:
-    try:
-        loaded = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FvlaError(f"config file not found: {path}") from None
-    except json.JSONDecodeError as exc:
-        raise FvlaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    loaded = read_json(path, f"config file not found: {path}")
     if not isinstance(loaded, dict):
         raise FvlaError(f"{path}: expected a JSON object of settings")
     return loaded

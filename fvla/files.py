@@ -1,10 +1,11 @@
-"""Atomic file writes (readers see the old file or the whole new one, never half of it), and CSV
-files read back with their columns checked."""
+"""Atomic file writes (readers see the old file or the whole new one, never half of it), CSV
+files read back with their columns checked, and JSON files read with one-line errors."""
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -75,3 +76,17 @@ def read_csv_rows(path: str | Path, columns: Sequence[str], kind: str, if_missin
         raise FvlaError(f"{path}: no such file; {if_missing}") from None
     except UnicodeDecodeError:
         raise FvlaError(f"{path}: not a text CSV file") from None
+
+
+def read_json(path: str | Path, if_missing: str):
+    """A JSON file's contents; ``if_missing`` is the whole message when it does not exist (what
+    the file is and how to make it), and text that is not JSON says where it breaks."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FvlaError(if_missing) from None
+    except UnicodeDecodeError:
+        raise FvlaError(f"{path}: not a text file, so not valid JSON") from None
+    except json.JSONDecodeError as exc:
+        raise FvlaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None

@@ -15,7 +15,6 @@ Huber-robust so that a bad detection cannot drag the result.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ from fvla.calibrate.pnp import pose_from_rays
 from fvla.calibrate.layout import TagSighting
 from fvla.collect.recording import PoseTrack
 from fvla.errors import FvlaError
+from fvla.files import read_json
 
 Z_KEY, X_KEY = gtsam.symbol("z", 0), gtsam.symbol("x", 0)
 
@@ -230,12 +230,7 @@ class ArmMount:
 def load_arms(path: str | Path) -> dict[str, ArmMount]:
     """Read ``arms.json`` (what ``fvla-calibrate arms`` writes); one-line errors."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FvlaError(f"{path}: no such arms file; run fvla-calibrate arms first") from None
-    except json.JSONDecodeError as exc:
-        raise FvlaError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    data = read_json(path, f"{path}: no such arms file; run fvla-calibrate arms first")
     if not isinstance(data, dict) or not data:
         raise FvlaError(f"{path}: expected an object of arms, each with T_cam_base and T_ee_gripper")
     mounts = {}

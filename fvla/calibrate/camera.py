@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from fvla.errors import FvlaError
-from fvla.files import write_text_atomic
+from fvla.files import read_json, write_text_atomic
 
 MODEL_NAME = "opencv_fisheye"
 REQUIRED_KEYS = ("model", "width", "height", "K", "D", "max_fov_deg")
@@ -247,12 +247,7 @@ class FisheyeCamera:
 def load_camera(path: str | Path) -> FisheyeCamera:
     """Read a ``camera.json``; every problem is a one-line :class:`FvlaError`."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FvlaError(f"camera file not found: {path}; pass --camera camera.json") from None
-    except json.JSONDecodeError as exc:
-        raise FvlaError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    data = read_json(path, f"camera file not found: {path}; pass --camera camera.json")
     return FisheyeCamera.from_dict(data, source=str(path))
 
 

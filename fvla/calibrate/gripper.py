@@ -15,6 +15,7 @@ import numpy as np
 
 from fvla.calibrate import se3
 from fvla.errors import FvlaError
+from fvla.files import read_json, write_text_atomic
 
 
 def tag_corners_tag(tag_size_m: float) -> np.ndarray:
@@ -86,17 +87,11 @@ class Gripper:
         }
 
     def save(self, path: str | Path) -> None:
-        from fvla.files import write_text_atomic
         write_text_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n")
 
 
 def load_gripper(path: str | Path) -> Gripper:
-    try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise FvlaError(f"{path}: no such gripper file") from None
-    except json.JSONDecodeError as exc:
-        raise FvlaError(f"{path}: not JSON ({exc})") from None
+    data = read_json(path, f"{path}: no such gripper file")
     return Gripper.from_dict(data, source=str(path))
 
 

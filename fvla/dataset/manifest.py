@@ -23,7 +23,7 @@ from fvla.dataset.samples import REASONS, SAMPLES_FILE
 from fvla.dataset.shards import IMAGE_KEYS, TarWriter, iter_tar_samples, load_npy
 from fvla.dataset.stats import domain_stats
 from fvla.errors import FvlaError
-from fvla.files import write_text_atomic
+from fvla.files import read_json, write_text_atomic
 from fvla.render.config import RenderConfig
 
 SCHEMA = "fvla-dataset/1"
@@ -108,12 +108,7 @@ def assemble_shards(work: Path, out: Path, summaries: dict[str, dict], config: D
 def read_manifest(folder: str | Path) -> dict:
     folder = Path(folder)
     path = folder / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FvlaError(f"{folder}: not a dataset (no {MANIFEST}); build one with fvla-dataset build") from None
-    except json.JSONDecodeError as exc:
-        raise FvlaError(f"{path}: not JSON ({exc.msg}); rebuild the dataset") from None
+    manifest = read_json(path, f"{folder}: not a dataset (no {MANIFEST}); build one with fvla-dataset build")
     if manifest.get("schema") != SCHEMA:
         raise FvlaError(f"{path}: schema {manifest.get('schema')!r}, this version reads {SCHEMA!r}; "
                         "rebuild the dataset with this version")
