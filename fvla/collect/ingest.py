@@ -414,10 +414,19 @@ def read_index(work: str | Path) -> list[EpisodeRecord]:
         return [load_record(work, row["episode"]) for row in csv.DictReader(f)]
 
 
+def raw_folder(work: str | Path) -> Path:
+    """The raw folder a work folder was ingested from (``ingest.json`` records it)."""
+    work = Path(work)
+    try:
+        return Path(json.loads((work / "ingest.json").read_text())["raw"])
+    except (OSError, ValueError, KeyError):
+        raise FvlaError(f"{work}: no ingest.json; run fvla-collect ingest (or fvla-dataset run) first") from None
+
+
 def open_episode(work: str | Path, episode: str, colour: str = "rgb", raw: str | Path | None = None) -> FrameReader:
     """A frame reader over an ingested episode's usable frames, with its time stamps."""
     work = Path(work)
     record = load_record(work, episode)
     stamps = read_frames_csv(episode_dir(work, episode) / "frames.csv")
-    raw = Path(raw) if raw is not None else Path(json.loads((work / "ingest.json").read_text())["raw"])
+    raw = Path(raw) if raw is not None else raw_folder(work)
     return FrameReader(raw / record.source, colour, stamps_ns=stamps)

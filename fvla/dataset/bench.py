@@ -25,7 +25,7 @@ from pathlib import Path
 
 from fvla.calibrate.camera import load_camera
 from fvla.calibrate.gripper import load_gripper
-from fvla.collect.ingest import episode_dir, ingest, read_index
+from fvla.collect.ingest import episode_dir, ingest, raw_folder, read_index
 from fvla.collect.reader import FrameReader
 from fvla.dataset.build import build
 from fvla.dataset.config import DatasetConfig, LoaderConfig
@@ -113,8 +113,7 @@ def main_bench(episodes: int, seconds: float, loader_samples: int, cache: Path) 
     results = {}
     for video, source in (("synthetic-65mbps", work), ("camera-20mbps", reencoded_work(cache / setup.name, folder, work, 20))):
         records = read_index(source)
-        decode_fps, frames = decode_rgb_fps([Path(json.loads((source / "ingest.json").read_text())["raw"]) / r.source
-                                             for r in records])
+        decode_fps, frames = decode_rgb_fps([raw_folder(source) / r.source for r in records])
         for workers in (1, 2):
             for r in records:
                 stage_state.forget(episode_dir(source, r.episode), "samples")

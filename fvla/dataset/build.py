@@ -11,7 +11,6 @@ The same inputs give byte-identical shards and manifest.
 from __future__ import annotations
 
 import fnmatch
-import hashlib
 import json
 import multiprocessing
 import time
@@ -22,11 +21,11 @@ from typing import Callable
 
 from fvla.calibrate.arms import ArmMount, load_arms
 from fvla.calibrate.camera import FisheyeCamera
-from fvla.collect.ingest import EpisodeRecord, episode_dir, read_index, sha256_file
+from fvla.collect.ingest import EpisodeRecord, episode_dir, raw_folder, read_index, sha256_file
 from fvla.collect.raw import read_frames_csv
 from fvla.collect.recording import read_robot_recording
 from fvla.dataset.config import DatasetConfig
-from fvla.dataset.manifest import assemble_shards
+from fvla.dataset.manifest import arms_record, assemble_shards, calibration_hashes, json_digest
 from fvla.dataset.samples import SAMPLES_FILE, render_episode
 from fvla.dataset.trajectories import EpisodeTracks, human_tracks, robot_tracks
 from fvla.errors import FvlaError
@@ -37,13 +36,6 @@ VERSION = 1
 # Settings that change what a sample holds (the others only change how shards are cut).
 SAMPLE_SETTINGS = ("horizon", "action_mode", "arm_slots", "frame_stride", "image_format", "jpeg_quality",
                    "robot_max_gap_s")
-
-
-def raw_folder(work: Path) -> Path:
-    try:
-        return Path(json.loads((work / "ingest.json").read_text())["raw"])
-    except (OSError, ValueError, KeyError):
-        raise FvlaError(f"{work}: no ingest.json; run fvla-collect ingest (or fvla-dataset run) first") from None
 
 
 def episode_source(work: Path, record: EpisodeRecord, mounts: dict[str, ArmMount] | None) -> tuple[str, Path]:
@@ -79,9 +71,8 @@ def fingerprint(work: Path, record: EpisodeRecord, camera: FisheyeCamera, render
             "dataset": {k: getattr(config, k) for k in SAMPLE_SETTINGS}, "poses": sha256_file(path),
             "stamps": sha256_file(episode_dir(work, record.episode) / "frames.csv")}
     if kind == "robot":
-        data["arms"] = {a: [m.T_cam_base.round(9).tolist(), m.T_ee_gripper.round(9).tolist()]
-                        for a, m in sorted(mounts.items())}
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+        data["arms"] = arms_record(mounts)
+    return json_digest(data)
 
 
 def _render_job(work: str, episode: str, camera_dict: dict, render_config: RenderConfig,
@@ -176,14 +167,6 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
              "failed": len(failed), "failures": failed,
              "samples": sum(s["samples"] for s in summaries.values()),
              "seconds": round(time.perf_counter() - started, 2)}, summaries)
-
-
-def calibration_hashes(camera: FisheyeCamera, grippers: list | None, mounts: dict[str, ArmMount] | None) -> dict:
-    digest = lambda obj: hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()  # noqa: E731
-    return {"camera": digest(camera.to_dict()),
-            "grippers": {g.name: digest(g.to_dict()) for g in grippers or []},
-            "arms": None if mounts is None else digest(
-                {a: [m.T_cam_base.round(9).tolist(), m.T_ee_gripper.round(9).tolist()] for a, m in sorted(mounts.items())})}
 
 
 def build(work: str | Path, camera: FisheyeCamera, out: str | Path | None = None,

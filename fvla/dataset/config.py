@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fvla.collect.raw import DOMAINS
+
+DOMAIN_IDS = {domain: k for k, domain in enumerate(DOMAINS)}  # a sample's domain as a number: human 0, robot 1
+
 ACTION_MODES = ("relative", "per_step")
 IMAGE_FORMATS = ("jpg", "png")
 NORMALISATIONS = ("quantile", "mean_std", "none")

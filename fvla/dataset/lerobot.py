@@ -30,13 +30,13 @@ from typing import Callable, Iterator
 import av
 import numpy as np
 
+from fvla.dataset.config import DOMAIN_IDS
 from fvla.dataset.manifest import check_shards, read_manifest
 from fvla.dataset.shards import IMAGE_KEYS, decode_sample, iter_tar_samples
 from fvla.errors import FvlaError
 
 CHUNKS_SIZE = 1000  # episodes per chunk folder (v2.1) and per data/video file (v3.0)
 VIDEO_KEYS = tuple(f"observation.images.{k}" for k in IMAGE_KEYS)
-DOMAIN_IDS = {"human": 0, "robot": 1}
 V21_DATA = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V21_VIDEO = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
 V30_DATA = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -94,32 +94,36 @@ def frame_row(sample: dict) -> dict[str, np.ndarray | int]:
     }
 
 
-def segments(folder: Path, manifest: dict) -> Iterator[tuple[str, str, str, list[dict]]]:
-    """(source episode, task, domain, samples) per run of consecutive frames, train split first."""
+def runs(folder: Path, manifest: dict, read: Callable[[str, dict, str], dict]) -> Iterator[list[dict]]:
+    """The samples (each as ``read(key, files, shard)`` makes it, with its ``meta``) in runs of
+    consecutive frames of one episode, train split first: the export's order."""
     stride = manifest["dataset_config"]["frame_stride"]
     for split in ("train", "val"):
         run: list[dict] = []
         for shard in manifest["splits"][split]["shards"]:
             for key, files in iter_tar_samples(folder / shard):
-                sample = decode_sample(key, files, shard)
-                meta = sample["meta"]
+                item = read(key, files, shard)
+                meta = item["meta"]
                 if run and (run[-1]["meta"]["episode"] != meta["episode"]
                             or meta["frame"] - run[-1]["meta"]["frame"] != stride):
-                    yield _segment(run)
+                    yield run
                     run = []
-                run.append(sample)
+                run.append(item)
         if run:
-            yield _segment(run)
+            yield run
 
 
-def _segment(run: list[dict]) -> tuple[str, str, str, list[dict]]:
-    meta = run[0]["meta"]
-    return meta["episode"], meta["instruction"], meta["domain"], run
+def segments(folder: Path, manifest: dict) -> Iterator[tuple[str, str, str, list[dict]]]:
+    """(source episode, task, domain, decoded samples) per LeRobot episode."""
+    for run in runs(folder, manifest, decode_sample):
+        meta = run[0]["meta"]
+        yield meta["episode"], meta["instruction"], meta["domain"], run
 
 
 def dataset_fps(folder: Path, manifest: dict) -> float:
-    """The frames' rate, from the first episode's time stamps (LeRobot stores one fps)."""
-    for _, _, _, run in segments(folder, manifest):
+    """The frames' rate, from the first run's time stamps (LeRobot stores one fps); only the
+    samples' metadata is read, no image decoded."""
+    for run in runs(folder, manifest, lambda key, files, shard: {"meta": json.loads(files["json"])}):
         if len(run) > 1:
             t = np.array([s["meta"]["t_ns"] for s in run], dtype=np.float64)
             fps = float(1e9 / np.median(np.diff(t)))

@@ -32,13 +32,11 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from fvla.calibrate.camera import FisheyeCamera
-from fvla.dataset.config import LoaderConfig
+from fvla.dataset.config import DOMAIN_IDS, LoaderConfig
 from fvla.dataset.manifest import check_calibration, check_shards, read_manifest
 from fvla.dataset.shards import decode_sample, iter_tar_samples
 from fvla.dataset.stats import Normaliser
 from fvla.errors import FvlaError
-
-DOMAIN_IDS = {"human": 0, "robot": 1}
 
 
 def _rank_and_world(rank: int | None, world_size: int | None) -> tuple[int, int]:

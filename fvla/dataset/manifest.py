@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fvla.calibrate.arms import ArmMount
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.collect.ingest import episode_dir, sha256_file
 from fvla.dataset.actions import ACTION_NAMES, STATE_NAMES
@@ -29,6 +30,22 @@ from fvla.render.config import RenderConfig
 SCHEMA = "fvla-dataset/1"
 MANIFEST = "manifest.json"
 SPLITS = ("train", "val")
+
+
+def json_digest(obj) -> str:
+    """The sha256 of an object's JSON with sorted keys: the fingerprints and hashes of the stage."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
+
+
+def arms_record(mounts: dict[str, ArmMount]) -> dict:
+    return {a: [m.T_cam_base.round(9).tolist(), m.T_ee_gripper.round(9).tolist()] for a, m in sorted(mounts.items())}
+
+
+def calibration_hashes(camera: FisheyeCamera, grippers: list | None, mounts: dict[str, ArmMount] | None) -> dict:
+    """What the manifest records of the calibrations the samples were made with."""
+    return {"camera": json_digest(camera.to_dict()),
+            "grippers": {g.name: json_digest(g.to_dict()) for g in grippers or []},
+            "arms": None if mounts is None else json_digest(arms_record(mounts))}
 
 
 def split_of(episode: str, config: DatasetConfig) -> str:
@@ -82,7 +99,7 @@ def assemble_shards(work: Path, out: Path, summaries: dict[str, dict], config: D
     manifest = {
         "schema": SCHEMA,
         "dataset_config": settings, "render_config": asdict(render_config),
-        "config_sha256": hashlib.sha256(json.dumps([settings, asdict(render_config)], sort_keys=True).encode()).hexdigest(),
+        "config_sha256": json_digest([settings, asdict(render_config)]),
         "calibration": calibration, "camera": camera.to_dict(),
         "layout": {"images": list(IMAGE_KEYS), "image_format": config.image_format,
                    "view_size_px": render_config.view_size_px, "tokens_per_view": (render_config.view_size_px // render_config.patch_px) ** 2,
@@ -120,7 +137,7 @@ def check_calibration(manifest: dict, camera: FisheyeCamera | None = None, sourc
     was built with."""
     if camera is None:
         return
-    digest = hashlib.sha256(json.dumps(camera.to_dict(), sort_keys=True).encode()).hexdigest()
+    digest = json_digest(camera.to_dict())
     if digest != manifest["calibration"]["camera"]:
         raise FvlaError(f"{source} was built with another camera.json (hash {manifest['calibration']['camera'][:12]}, "
                         f"given {digest[:12]}); use the camera it was built with or rebuild it")

@@ -16,6 +16,7 @@ from fvla.calibrate.camera import load_camera
 from fvla.collect.ingest import ingest
 from fvla.dataset.build import build
 from fvla.dataset.config import DatasetConfig
+from fvla.dataset.manifest import read_manifest
 from fvla.render.config import RenderConfig
 from fvla.tracking.config import DetectConfig, StateConfig
 from fvla.tracking.detect import detect, load_grippers
@@ -64,17 +65,15 @@ def run_pipeline(inputs: PipelineInputs, configs: tuple = tuple(c() for c in CON
         stage("state", lambda: state(inputs.out, camera, grippers, inputs.state_models, state_config, inputs.episodes, log=log))
     built = stage("build", lambda: build(inputs.out, camera, inputs.dataset, render_config, dataset_config,
                                          inputs.arms, grippers, inputs.episodes, log=log))
+    manifest = read_manifest(built["out"])
     if inputs.view:
-        stage("view", lambda: {"rrd": _view_one(inputs.out, camera, grippers, built, log)})
+        stage("view", lambda: {"rrd": _view_one(inputs.out, camera, grippers, manifest, log)})
     out["seconds"] = times
-    out["table"] = summary_table(inputs.out, built, times)
+    out["table"] = summary_table(manifest, built["failures"], times)
     return out
 
 
-def _view_one(work: Path, camera, grippers, built: dict, log) -> str:
-    from fvla.dataset.manifest import read_manifest
-
-    manifest = read_manifest(built["out"])
+def _view_one(work: Path, camera, grippers, manifest: dict, log) -> str:
     tracked = [e for e, v in manifest["episodes"].items() if v["source"] == "track.csv" and v["samples"]]
     if not tracked:
         return ""
@@ -83,12 +82,9 @@ def _view_one(work: Path, camera, grippers, built: dict, log) -> str:
     return str(path)
 
 
-def summary_table(work: Path, built: dict, times: dict[str, float]) -> str:
+def summary_table(manifest: dict, failures: dict[str, str], times: dict[str, float]) -> str:
     """The closing table: per episode domain, frames, samples, coverage (samples / frames) and the
-    reasons frames were left out; then the time per stage."""
-    from fvla.dataset.manifest import read_manifest
-
-    manifest = read_manifest(built["out"])
+    reasons frames were left out; the episodes that failed; then the time per stage."""
     lines = [f"{'episode':<24} {'domain':<6} {'split':<5} {'frames':>6} {'samples':>7} {'coverage':>8}  left out"]
     total_f = total_s = 0
     for episode, e in manifest["episodes"].items():
@@ -98,7 +94,7 @@ def summary_table(work: Path, built: dict, times: dict[str, float]) -> str:
         total_f += e["frames"]
         total_s += e["samples"]
     lines.append(f"{'all':<24} {'':<6} {'':<5} {total_f:>6} {total_s:>7} {total_s / max(total_f, 1):>8.0%}")
-    for name, e in built["failures"].items():
+    for name, e in failures.items():
         lines.append(f"{name:<24} failed: {e}")
     lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))
     return "\n".join(lines)

@@ -15,15 +15,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fvla.collect.raw import DOMAINS
 from fvla.dataset.actions import ACTION_PER_SLOT
 from fvla.dataset.config import LoaderConfig
 from fvla.dataset.loader import ShardDataset, make_loader
 from fvla.dataset.stats import Normaliser
 from fvla.errors import FvlaError
 from fvla.train.trainer import load_policy
-
-DOMAINS = ("human", "robot")
-
 
 def endpoint_errors_mm(predicted: np.ndarray, true: np.ndarray, mask: np.ndarray, mode: str) -> list[float]:
     """Per present slot of one sample ((H, 14) raw actions each), the endpoint error in mm."""
