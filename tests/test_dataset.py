@@ -310,6 +310,81 @@ def test_bad_episodes_are_reported_and_skipped(built, tmp_path):
     assert not list((tmp_path / "ds").glob(".*.tmp"))
 
 
+def test_the_random_rule_holds_a_direction_per_chunk_inside_the_field_and_redraws_it_the_same(built):
+    from fvla.calibrate.se3 import angle_from_axis
+    from fvla.dataset.placement import ViewPlacer
+
+    n = 100
+    tracks = EpisodeTracks(np.arange(n) * 33_333_333, (moving_slot(n), None), "track.csv")
+    render = RenderConfig(edge_margin_deg=20.0)
+    runs = [[ViewPlacer("random", built["camera"], render, tracks, "ep", H).views_at(t) for t in range(n)] for _ in range(2)]
+    runs.append([ViewPlacer("random", built["camera"], render, tracks, "ep2", H).views_at(t) for t in range(n)])
+    d = np.array([[v[0].direction_cam for v in run] for run in runs])
+    assert all(v[1] is None for v in runs[0])  # an empty slot gets no view
+    np.testing.assert_array_equal(d[0], d[1])  # the same episode draws the same views
+    assert not np.allclose(d[0], d[2])  # another episode draws others
+    for w in range(0, n, H):
+        assert np.allclose(d[0, w:w + H], d[0, w])  # held for a chunk
+    assert len({tuple(np.round(d[0, w], 6)) for w in range(0, n, H)}) == len(range(0, n, H))
+    assert angle_from_axis(d[0]).max() <= built["camera"].theta_max_rad - np.radians(20.0) + 1e-9
+
+
+def test_view_rules_render_random_object_and_front_views_and_named_ablations_check_them(built, tmp_path, capsys):
+    from fvla.collect.ingest import open_episode
+    from fvla.collect.raw import objects_csv, read_objects_csv
+    from fvla.dataset.placement import slot_object
+    from fvla.render.renderer import Renderer
+    from fvla.render.views import front_camera_view
+    from fvla.train.cli import main as train_main
+    from fvla.train.config import NAMED
+
+    work = tmp_path / "work"
+    shutil.copytree(built["work"], work, ignore=shutil.ignore_patterns("dataset", "samples.*"))
+    camera, base = built["camera"], replace(built["configs"][4], workers=1)
+    grippers = [load_gripper(p) for p in built["inputs"].grippers]
+    episode = "two/handheld/ep000"
+    got = {}
+    for rule in ("random", "front"):
+        build(work, camera, tmp_path / rule, RenderConfig(), replace(base, view_rule=rule), episodes=episode)
+        got[rule] = samples_of(tmp_path / rule)
+    # object: the robot episode's objects.csv is gone, so it is reported and skipped
+    robot_objects = objects_csv(built["raw"] / "two" / "robot" / "ep000.mp4")
+    hidden = robot_objects.with_name("hidden.csv")
+    robot_objects.rename(hidden)
+    try:
+        summary = build(work, camera, tmp_path / "object", RenderConfig(), replace(base, view_rule="object"),
+                        built["inputs"].arms, grippers, episodes="two/*")
+    finally:
+        hidden.rename(robot_objects)
+    assert summary["failed"] == 1 and "ep000.objects.csv" in summary["failures"]["two/robot/ep000"]
+    got["object"] = samples_of(tmp_path / "object")
+    objects = read_objects_csv(objects_csv(built["raw"] / "two" / "handheld" / "ep000.mp4"))
+    assert {o.slot for o in objects} == {"left", "right"}
+    for s in got["object"]:
+        for k, name in enumerate(s["meta"]["slots"]):
+            want = slot_object(objects, name).p_cam
+            np.testing.assert_allclose(s["views"][k][:3], want / np.linalg.norm(want), atol=1e-6)
+    windows = {(s["meta"]["frame"] // H, tuple(np.round(s["views"][0][:3], 5))) for s in got["random"]}
+    assert len(windows) == len({w for w, _ in windows}) > 1  # one direction per chunk window
+    renderer = Renderer(camera)
+    front = front_camera_view(90.0)
+    reader = open_episode(work, episode, "rgb")
+    for s in got["front"][::20]:
+        assert s["meta"]["slots_present"] == [True, True] and s["meta"]["local_views"] == [False, False]
+        assert s["action_mask"][:, [0, 7]].any(axis=0).all()  # both arms' actions stay
+        assert not s["token_valid"][1:].any() and max(im.max() for im in s["images"][1:]) == 0
+        np.testing.assert_allclose(s["rays"][0], renderer.local_token_rays(front)[0], atol=1e-6)
+        want = renderer.local_view(reader.read(s["meta"]["frame"]).image, front)
+        assert np.abs(s["images"][0].astype(float) - want).mean() < 3.0  # the same view, through JPEG
+    reader.close()
+    assert NAMED["random-crops"].unmet(read_manifest(tmp_path / "random")) == []
+    assert NAMED["front-camera"].unmet(read_manifest(tmp_path / "front")) == []
+    assert "view_rule=random" in NAMED["random-crops"].unmet(read_manifest(built["dataset"]))[0]
+    assert [u.split("=")[0] for u in NAMED["no-motion-lead"].unmet(read_manifest(built["dataset"]))] == ["tau_s", "beta"]
+    assert train_main(["pretrain", str(tmp_path / "random"), "--out", str(tmp_path / "run")]) == 2
+    assert "needs shards built with view_rule=focal (built with random)" in capsys.readouterr().err
+
+
 def test_the_contact_sheet_and_the_command_line(built, tmp_path, capsys):
     from fvla.dataset.cli import main
 

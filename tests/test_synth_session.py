@@ -46,7 +46,7 @@ def full_session(tmp_path_factory):
 
 def test_session_is_a_raw_folder_with_truth(full_session):
     names = sorted(p.name for p in full_session.iterdir())
-    assert names == ["camera.json", "ep000.frames.csv", "ep000.mp4", "episodes.csv",
+    assert names == ["camera.json", "ep000.frames.csv", "ep000.mp4", "ep000.objects.csv", "episodes.csv",
                      "left.gripper.json", "right.gripper.json", "truth"]
     stamps = [int(r["t_ns"]) for r in read_csv(full_session / "ep000.frames.csv")]
     frames = list(read_frames(full_session / "ep000.mp4"))
@@ -148,9 +148,18 @@ def test_same_seed_same_files_and_gaps_of_known_length(tmp_path):
     synth(a, config, log=lambda m: None)
     synth(b, config, log=lambda m: None)
     for name in ("handheld/ep000.mp4", "handheld/ep000.frames.csv", "handheld/truth/ep000.truth.csv",
-                 "handheld/episodes.csv", "robot/ep000.mp4", "robot/ep000.mcap", "robot/truth/arms.json"):
+                 "handheld/episodes.csv", "handheld/ep000.objects.csv", "robot/ep000.mp4", "robot/ep000.mcap",
+                 "robot/truth/arms.json"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
     truth = read_csv(a / "handheld" / "truth" / "ep000.truth.csv")
+    # objects.csv: the hand's fruit where the TCP grasps it, and the box it is put on
+    from fvla.collect.raw import read_objects_csv
+
+    fruit, box = read_objects_csv(a / "handheld" / "ep000.objects.csv")
+    path = np.array([[float(r[c]) for c in "xyz"] for r in truth if r["gripper"] == fruit.slot])
+    assert fruit.slot == box.slot == truth[0]["gripper"] and box.name.endswith("box")
+    assert np.linalg.norm(path - fruit.p_cam, axis=1).min() < 0.005
+    assert np.linalg.norm(path - box.p_cam, axis=1).min() < 0.04
     camera = load_camera(a / "handheld" / "camera.json")
     tcp = np.array([[float(r[c]) for c in "xyz"] for r in truth])
     _, in_field = camera.project(tcp)

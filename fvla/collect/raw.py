@@ -25,7 +25,9 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 DOMAINS = ("human", "robot")
 # Files that belong in a raw folder without being episodes.
 SIDECAR_NAMES = ("episodes.csv", "camera.json", "arms.json", "target.json", "synth.json")
-SIDECAR_SUFFIXES = (".frames.csv", ".mcap", ".gripper.json")
+SIDECAR_SUFFIXES = (".frames.csv", ".mcap", ".gripper.json", ".objects.csv")
+OBJECTS_SUFFIX = ".objects.csv"  # <stem>.objects.csv: the episode's instruction-referenced objects
+OBJECTS_COLUMNS = ("name", "slot", "x", "y", "z")
 SKIPPED_FOLDERS = {"truth": "ground truth", "calibration": "calibration recordings"}
 
 
@@ -150,6 +152,48 @@ def read_frames_csv(path: Path) -> np.ndarray:
                             "(rows must list frames 0, 1, 2, ... in order)")
         stamps[k] = t_ns
     return stamps
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """An instruction-referenced object of an episode: where it rests when the episode starts."""
+
+    name: str
+    slot: str  # the arm slot (gripper or arm name) whose task it is; "" = any slot
+    p_cam: np.ndarray  # (3,) metres, camera frame
+
+
+def objects_csv(video: Path) -> Path:
+    """``<stem>.objects.csv`` beside an episode's video."""
+    return video.with_name(video.stem + OBJECTS_SUFFIX)
+
+
+def read_objects_csv(path: Path) -> list[SceneObject]:
+    """``<stem>.objects.csv``: ``name,slot,x,y,z``, one row per object the instruction names
+    (camera frame, metres; ``slot`` may be empty)."""
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if not reader.fieldnames or not set(OBJECTS_COLUMNS) - {"slot"} <= set(reader.fieldnames):
+                raise FvlaError(f"{path}: needs the columns name,slot,x,y,z")
+            rows = list(reader)
+    except FileNotFoundError:
+        raise FvlaError(f"{path}: no such file; the object-centred views need the episode's objects "
+                        "(name,slot,x,y,z in the camera frame)") from None
+    except UnicodeDecodeError:
+        raise FvlaError(f"{path}: not a text CSV file") from None
+    out = []
+    for k, row in enumerate(rows):
+        try:
+            p = np.array([float(row["x"]), float(row["y"]), float(row["z"])])
+        except (TypeError, ValueError):
+            raise FvlaError(f"{path}, row {k + 2}: x, y and z must be numbers (metres)") from None
+        if not np.all(np.isfinite(p)) or np.linalg.norm(p) < 1e-6:
+            raise FvlaError(f"{path}, row {k + 2}: the position must be finite and away from the camera")
+        out.append(SceneObject((row.get("name") or "").strip(), (row.get("slot") or "").strip(), p))
+    if not out:
+        raise FvlaError(f"{path}: lists no object")
+    return out
 
 
 def image_files(folder: Path) -> list[Path]:

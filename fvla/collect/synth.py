@@ -3,8 +3,8 @@ them (DESIGN.md's raw folder), with the ground truth beside them.
 
 Layout of ``--out DIR``::
 
-    DIR/handheld/              a raw folder: ep000.mp4, ep000.frames.csv, episodes.csv,
-                               camera.json, left.gripper.json, right.gripper.json,
+    DIR/handheld/              a raw folder: ep000.mp4, ep000.frames.csv, ep000.objects.csv,
+                               episodes.csv, camera.json, left.gripper.json, right.gripper.json,
                                truth/ep000.truth.csv
     DIR/robot/                 ep000.mp4, ep000.frames.csv, ep000.mcap (end-effector poses and
                                gripper commands, 30 Hz), episodes.csv, camera.json, gripper files,
@@ -36,6 +36,7 @@ from fvla.collect.actors import Arm, HandheldGripper, Occluder
 from fvla.collect.furniture import REGIONS_M, Tabletop, printed_box, room
 from fvla.collect.motion import HandPlan, Waypoint, grasp_rotation, min_jerk
 from fvla.collect.primitives import Box, Ellipsoid, Quad, Shape
+from fvla.collect.raw import OBJECTS_COLUMNS, objects_csv
 from fvla.collect.recording import RobotRecordingWriter
 from fvla.collect.sensor import Sensor, SensorConfig
 from fvla.collect.textures import aprilgrid_image, checkerboard_image, clutter_image
@@ -132,6 +133,8 @@ class Hand:
     grasp_s: float = 0.0
     release_s: float = 0.0
     T_gripper_object: np.ndarray = field(default_factory=lambda: np.eye(4))
+    # what the instruction names: the object to pick and where it goes (objects.csv)
+    referenced: list[tuple[str, np.ndarray]] = field(default_factory=list)
 
     def object_pose(self, t_s: float) -> np.ndarray:
         if t_s < self.grasp_s:
@@ -241,8 +244,10 @@ def plan_episode(name: str, rng: np.random.Generator, config: SynthConfig, top: 
         hand.grasp_s = t_close + plan.jaw_time_s / 2
         hand.release_s = t_open + plan.jaw_time_s / 2
         hand.T_gripper_object = se3.invert(plan.pose(hand.grasp_s)) @ obj.T_cam_object
+        box = f"{'left' if side < 0 else 'right'} box"
+        hand.referenced = [(fruit, obj.T_cam_object[:3, 3]), (box, top.on_table(qx, qy, 2 * box_half[2]))]
         hands.append(hand)
-        verbs.append(f"put the {fruit} on the {'left' if side < 0 else 'right'} box")
+        verbs.append(f"put the {fruit} on the {box}")
     duration = config.seconds or max(h.plan.end_s for h in hands)
     occluders = []
     if rng.random() < config.occluder_prob:
@@ -517,9 +522,14 @@ def write_rig(folder: Path, camera: FisheyeCamera, grippers: Sequence[Gripper]) 
 
 def write_episode(world: World, episode: Episode, config: SynthConfig, folder: Path, t0_ns: int,
                   rng: np.random.Generator) -> int:
-    """An episode's video, frames.csv and truth; returns its frame count."""
+    """An episode's video, frames.csv, objects.csv (what its instruction names, where it rests
+    at the start) and truth; returns its frame count."""
     rows = render_episode(world, episode, config, folder / f"{episode.name}.mp4", t0_ns, rng)
     write_csv_atomic(folder / "truth" / f"{episode.name}.truth.csv", TRUTH_COLUMNS, rows)
+    objects = [(name, hand.actor.gripper.name, *(f"{v:.6f}" for v in p))
+               for hand in episode.hands for name, p in hand.referenced]
+    if objects:
+        write_csv_atomic(objects_csv(folder / f"{episode.name}.mp4"), OBJECTS_COLUMNS, objects)
     return len({r[0] for r in rows})
 
 

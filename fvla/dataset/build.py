@@ -22,7 +22,7 @@ from typing import Callable
 from fvla.calibrate.arms import ArmMount, load_arms
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.collect.ingest import EpisodeRecord, episode_dir, raw_folder, read_index, sha256_file
-from fvla.collect.raw import read_frames_csv
+from fvla.collect.raw import objects_csv, read_frames_csv, read_objects_csv
 from fvla.collect.recording import read_robot_recording
 from fvla.dataset.config import DatasetConfig
 from fvla.dataset.manifest import arms_record, assemble_shards, calibration_hashes, json_digest
@@ -35,7 +35,7 @@ from fvla.tracking import stage_state
 VERSION = 1
 # Settings that change what a sample holds (the others only change how shards are cut).
 SAMPLE_SETTINGS = ("horizon", "action_mode", "arm_slots", "frame_stride", "image_format", "jpeg_quality",
-                   "robot_max_gap_s")
+                   "robot_max_gap_s", "view_rule", "front_fov_deg")
 
 
 def episode_source(work: Path, record: EpisodeRecord, mounts: dict[str, ArmMount] | None) -> tuple[str, Path]:
@@ -72,6 +72,12 @@ def fingerprint(work: Path, record: EpisodeRecord, camera: FisheyeCamera, render
             "stamps": sha256_file(episode_dir(work, record.episode) / "frames.csv")}
     if kind == "robot":
         data["arms"] = arms_record(mounts)
+    if config.view_rule == "object":
+        objects = objects_csv(raw_folder(work) / record.source)
+        if not objects.exists():
+            raise FvlaError(f"view_rule=object needs {objects.name} (name,slot,x,y,z: the objects its "
+                            "instruction names, camera frame) beside the video")
+        data["objects"] = sha256_file(objects)
     return json_digest(data)
 
 
@@ -87,6 +93,7 @@ def _render_job(work: str, episode: str, camera_dict: dict, render_config: Rende
     meta = {"episode": record.episode, "domain": record.domain, "instruction": record.instruction,
             "slots": [s.name if s else None for s in tracks.slots]}
     video = raw_folder(work_path) / record.source
+    objects = read_objects_csv(objects_csv(video)) if config.view_rule == "object" else None
     started = time.perf_counter()
     # The decoder's threads already fill the cores: OpenCV's and BLAS's own threads only contend
     # with them (a single thread each renders 10-15% faster here).
@@ -95,7 +102,7 @@ def _render_job(work: str, episode: str, camera_dict: dict, render_config: Rende
     try:
         with threadpool_limits(1):
             summary = render_episode(video, tracks, FisheyeCamera.from_dict(camera_dict), render_config, config,
-                                     meta, episode_dir(work_path, episode) / SAMPLES_FILE)
+                                     meta, episode_dir(work_path, episode) / SAMPLES_FILE, objects)
     finally:
         cv2.setNumThreads(threads)
     return {**summary, "domain": record.domain, "instruction": record.instruction, "source": tracks.source,

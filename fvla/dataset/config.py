@@ -11,6 +11,7 @@ DOMAIN_IDS = {domain: k for k, domain in enumerate(DOMAINS)}  # a sample's domai
 ACTION_MODES = ("relative", "per_step")
 IMAGE_FORMATS = ("jpg", "png")
 NORMALISATIONS = ("quantile", "mean_std", "none")
+VIEW_RULES = ("focal", "random", "object", "front")  # see placement.py
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,8 @@ class DatasetConfig:
     val_fraction: float = 0.1  # of the episodes, by a hash of their id: deterministic, order-free
     split_salt: str = "fvla"  # change it to draw another split
     robot_max_gap_s: float = 0.1  # robot samples further apart are not interpolated across
+    view_rule: str = "focal"  # where local views look: "focal" (the method), "random", "object", "front" (placement.py)
+    front_fov_deg: float = 90.0  # the front-camera baseline's field of view (view_rule=front)
     workers: int = 0  # episodes rendered in parallel processes; 0: one per two cores (a decoder keeps two busy)
 
     def __post_init__(self) -> None:
@@ -42,6 +45,10 @@ class DatasetConfig:
             raise ValueError(f"shard_target_mb must be positive, got {self.shard_target_mb}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
+        if self.view_rule not in VIEW_RULES:
+            raise ValueError(f"view_rule must be one of {VIEW_RULES}, got {self.view_rule!r}")
+        if not 0.0 < self.front_fov_deg < 180.0:
+            raise ValueError(f"front_fov_deg must lie in (0, 180), got {self.front_fov_deg}")
         if len(self.slots) != 2 or len(set(self.slots)) != 2:
             raise ValueError(f"arm_slots must name two different slots (left,right), got {self.arm_slots!r}")
 

@@ -65,7 +65,7 @@ class Rerenderer:
         meta = sample["meta"]
         image = self.frame(meta["episode"], meta["frame"])
         images, rays, valid, views = list(sample["images"]), sample["rays"].copy(), sample["token_valid"].copy(), sample["views"].copy()
-        for s, present in enumerate(meta["slots_present"]):
+        for s, present in enumerate(meta["local_views"]):
             if not present:
                 continue
             g = sample["views"][s]

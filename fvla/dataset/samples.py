@@ -1,6 +1,8 @@
 """One episode's samples: every usable frame rendered by the shared renderer (the global view and
-one focal-tracked local view per arm slot, with their token rays) beside its state and action
-chunk, written in frame order to ``WORK/<episode>/samples.tar``.
+one local view per arm slot, placed by the view rule of :mod:`fvla.dataset.placement`, focal
+tracking by default, with their token rays) beside its state and action chunk, written in frame
+order to ``WORK/<episode>/samples.tar``. A sample's ``slots_present`` says which slots have an
+arm (their actions are real), ``local_views`` which have a local view.
 
 Focal tracking is fed every frame in order and sees only the past (as in deployment). Frames that
 are not samples are counted by reason: ``lost`` (a slot's pose is missing), ``chunk_crosses_lost``
@@ -17,14 +19,15 @@ from pathlib import Path
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
+from fvla.collect.raw import SceneObject
 from fvla.collect.reader import FrameReader
 from fvla.dataset.actions import frame_numbers, sample_reason
 from fvla.dataset.config import DatasetConfig
+from fvla.dataset.placement import ViewPlacer
 from fvla.dataset.shards import TarWriter, encode_image, npy_bytes
 from fvla.dataset.trajectories import EpisodeTracks
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
-from fvla.render.focal import FocalTracker
 from fvla.render.renderer import Renderer
 from fvla.render.views import OPTICAL_AXIS, VirtualView, focal_from_fov
 
@@ -60,29 +63,29 @@ class EpisodeRenderer:
     """Turns an episode's frames and tracks into sample members; one per episode."""
 
     def __init__(self, camera: FisheyeCamera, render_config: RenderConfig, config: DatasetConfig,
-                 tracks: EpisodeTracks, meta: dict) -> None:
+                 tracks: EpisodeTracks, meta: dict, objects: list[SceneObject] | None = None) -> None:
         self.renderer = Renderer(camera, render_config)
         self.config = config
         self.tracks = tracks
         self.meta = meta
-        self.trackers = [FocalTracker(camera, render_config) for _ in tracks.slots]
+        self.placer = ViewPlacer(config.view_rule, camera, render_config, tracks, meta["episode"], config.horizon,
+                                 objects, config.front_fov_deg)
         size = render_config.view_size_px
-        # An absent slot still has a view's worth of rays (straight ahead), all marked invalid.
+        # An absent view still has a view's worth of rays (straight ahead), all marked invalid.
         self._absent_view = VirtualView(OPTICAL_AXIS, focal_from_fov(size, render_config.nominal_fov_deg), size, size)
         self._absent_image = np.zeros((size, size, 3), dtype=np.uint8)
 
     def views_at(self, t: int) -> list[VirtualView | None]:
-        views = []
-        for slot, tracker in zip(self.tracks.slots, self.trackers):
-            x = slot.T_cam_tcp[t, :3, 3] if slot is not None and slot.has_pose[t] else None
-            views.append(tracker.update(int(self.tracks.t_ns[t]), x) if slot is not None else None)
-        return views
+        return self.placer.views_at(t)
 
     def sample(self, t: int, image: np.ndarray, views: list[VirtualView | None]) -> dict[str, bytes]:
         present = [v is not None for v in views]
         obs = self.renderer.observe(image, [v for v in views if v is not None])
         local_iter = iter(zip(obs.local_images, obs.token_rays_cam[1:], obs.token_valid[1:]))
         images, rays, valid, geometry = [obs.global_image], [obs.token_rays_cam[0]], [obs.token_valid[0]], []
+        if self.placer.front is not None:  # the front-camera baseline: its view takes the global's place
+            images[0] = self.renderer.local_view(image, self.placer.front)
+            rays[0], valid[0] = self.renderer.local_token_rays(self.placer.front)
         for view, here in zip(views, present):
             if here:
                 img, r, ok = next(local_iter)
@@ -105,17 +108,18 @@ class EpisodeRenderer:
         for name in ("state", "state_mask", "actions", "action_mask"):
             files[f"{name}.npy"] = npy_bytes(numbers[name])
         meta = {**self.meta, "frame": t, "t_ns": int(self.tracks.t_ns[t]), "image_format": fmt,
-                "slots_present": present}
+                "slots_present": [s is not None for s in self.tracks.slots], "local_views": present,
+                "view_rule": self.config.view_rule}
         files["json"] = json.dumps(meta, sort_keys=True).encode()
         return files
 
 
 def render_episode(video: Path, tracks: EpisodeTracks, camera: FisheyeCamera, render_config: RenderConfig,
-                   config: DatasetConfig, meta: dict, out_tar: Path) -> dict:
+                   config: DatasetConfig, meta: dict, out_tar: Path, objects: list[SceneObject] | None = None) -> dict:
     """Write the episode's samples to ``out_tar``; returns its counts (samples and every reason)."""
     n = len(tracks.t_ns)
     reasons: Counter = Counter({r: 0 for r in REASONS})
-    renderer = EpisodeRenderer(camera, render_config, config, tracks, meta)
+    renderer = EpisodeRenderer(camera, render_config, config, tracks, meta, objects)
     frames = 0
     with FrameReader(video, "rgb", stamps_ns=tracks.t_ns) as reader, TarWriter(out_tar) as tar:
         for frame in reader:

@@ -51,7 +51,9 @@ def sample_row(sample: dict, renderer: Renderer, mode: str, patch_px: int) -> np
               for img in sample["images"]]
     camera = renderer.camera
     g = panels[0]
-    for s, present in enumerate(sample["meta"]["slots_present"]):
+    # The overlays map rays into the global view as a resized fisheye; the front rule's is not one.
+    overlays = sample["meta"]["local_views"] if sample["meta"]["view_rule"] != "front" else []
+    for s, present in enumerate(overlays):
         if not present:
             continue
         rays = sample["rays"][1 + s][sample["token_valid"][1 + s]]

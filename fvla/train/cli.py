@@ -5,8 +5,9 @@
     fvla-train eval RUN SHARDS [--split val]
     fvla-train bench [--seeds 3] [--pretrain-steps N] [--robot-steps N]
 
-``pretrain`` trains the built-in policy (``--model``: fisheye-vla, no-ray-encoding, global-only)
-on the shards' train split, or resumes the run in RUN exactly where its checkpoint left it;
+``pretrain`` trains the built-in policy (``--model``: fisheye-vla or one of the paper's ablations,
+see ``fvla.train.config.NAMED``; an ablation of the views checks that the shards were rendered
+for it) on the shards' train split, or resumes the run in RUN exactly where its checkpoint left it;
 ``finetune`` starts from another run's EMA weights; ``eval`` prints the action-chunk endpoint
 error on a split with an episode-clustered bootstrap 95% interval. Settings: ``ModelConfig`` and
 ``TrainConfig`` (``--set steps=... batch_size=... lr=...``).
@@ -67,13 +68,18 @@ def run(args: argparse.Namespace) -> None:
 
         print(f"{PROG}: {json.dumps(evaluate(args.run, args.shards, args.split))}")
         return
+    from fvla.dataset.manifest import read_manifest
     from fvla.train.config import NAMED, ModelConfig, TrainConfig
     from fvla.train.trainer import train
 
     model_defaults, train_config = load_configs((ModelConfig, TrainConfig), args.config, args.set)
     named = NAMED[args.model]
+    unmet = named.unmet(read_manifest(args.shards))
+    if unmet:
+        raise FvlaError(f"{args.shards}: --model {args.model} needs shards built with {', '.join(unmet)}; "
+                        "rebuild them with fvla-dataset run|build --set NAME=VALUE")
     changed = {k: v for k, v in model_defaults.__dict__.items() if v != getattr(ModelConfig(), k)}
-    model_config = replace(named, **changed)
+    model_config = replace(named.model, **changed)
     init = getattr(args, "init", None)
     if init is not None and not init.exists():
         raise FvlaError(f"{init}: no such run to fine-tune from")

@@ -69,10 +69,29 @@ class TrainConfig:
             raise ValueError(f"ema_decay must lie in [0, 1), got {self.ema_decay}")
 
 
-# The paper's input ablations that are the policy's choice (those of the views themselves, no motion
-# lead, random or object-centred crops, a front camera, are choices of the dataset's rendering).
+@dataclass(frozen=True)
+class Named:
+    """A named configuration: the policy's settings and what the shards must have been built
+    with (settings of ``dataset_config`` or ``render_config`` in the manifest)."""
+
+    model: ModelConfig
+    shards: tuple[tuple[str, object], ...] = (("view_rule", "focal"),)
+
+    def unmet(self, manifest: dict) -> list[str]:
+        """The shard settings this configuration needs that the manifest's shards lack."""
+        built = {**manifest.get("render_config", {}), **manifest.get("dataset_config", {})}
+        return [f"{k}={v} (built with {built.get(k, 'its default')})" for k, v in self.shards if built.get(k) != v]
+
+
+# The paper's ablations. The policy's own (no ray encoding, global view only) change the model;
+# those of the views (no motion lead, random or object-centred crops, a front camera) change how
+# the shards were rendered: build them with `fvla-dataset run|build --set NAME=VALUE` as listed.
 NAMED = {
-    "fisheye-vla": ModelConfig(),
-    "no-ray-encoding": replace(ModelConfig(), ray_encoding=False),
-    "global-only": replace(ModelConfig(), views="global"),
+    "fisheye-vla": Named(ModelConfig()),
+    "no-ray-encoding": Named(replace(ModelConfig(), ray_encoding=False)),
+    "global-only": Named(replace(ModelConfig(), views="global")),
+    "no-motion-lead": Named(ModelConfig(), (("view_rule", "focal"), ("tau_s", 0.0), ("beta", 0.0))),
+    "random-crops": Named(ModelConfig(), (("view_rule", "random"),)),
+    "object-crops": Named(ModelConfig(), (("view_rule", "object"),)),
+    "front-camera": Named(replace(ModelConfig(), views="global"), (("view_rule", "front"),)),
 }
