@@ -466,6 +466,7 @@ def test_the_lerobot_export_follows_both_layouts_and_loads_in_lerobot(built, tmp
     import subprocess
 
     from fvla.dataset.lerobot import export_lerobot
+    from fvla.train.openpi import OPENPI_IMAGES
 
     out = tmp_path / "lerobot"
     summary = export_lerobot(built["dataset"], out, "both")
@@ -477,7 +478,15 @@ def test_the_lerobot_export_follows_both_layouts_and_loads_in_lerobot(built, tmp
     for version in ("v2.1", "v3.0"):
         check_layout(out / version, version, samples)
     picks = (0, len(samples) // 2, len(samples) - 1)
+    from fvla.train.rays import fourier_features
+
+    def feature_sums(sample):
+        features = fourier_features(torch.from_numpy(sample["rays"]).double(), 4)
+        return dict(zip(OPENPI_IMAGES, features.sum(dim=(1, 2)).tolist()))
+
     expected = {"horizon": H, "items": {str(i): {
+        "ray_feature_sums": feature_sums(samples[i]),
+        "views_present": dict(zip(OPENPI_IMAGES, samples[i]["token_valid"].any(axis=1).tolist())),
         "global_mean_rgb": samples[i]["images"][0].reshape(-1, 3).mean(0).tolist(),
         "action": samples[i]["actions"][0].tolist(), "rays_head": samples[i]["rays"].reshape(-1)[:6].tolist(),
         "task": samples[i]["meta"]["instruction"]} for i in picks}}
@@ -498,6 +507,14 @@ def test_the_lerobot_export_follows_both_layouts_and_loads_in_lerobot(built, tmp
         for check in report["checks"]:
             assert check["action_ok"] and check["rays_ok"] and check["task_ok"], check
             assert check["image_shape"] == [3, 224, 224] and check["image_mean_error"] < 3.0, check
+            # the openpi route: pi0.5's image slots, masks, and γ(r) equal to the policy's own
+            want = expected["items"][str(check["index"])]
+            assert check["openpi_images"] == {k: [[224, 224, 3], "uint8"] for k in OPENPI_IMAGES}, check
+            assert check["openpi_image_mask"] == want["views_present"] and check["openpi_prompt_ok"], check
+            assert check["openpi_global_mean_error"] < 3.0 and check["openpi_ray_features_shape"] == [[256, 27]] * 3
+            for slot in OPENPI_IMAGES:
+                assert abs(check["openpi_ray_features_sum"][slot] - want["ray_feature_sums"][slot]) < 1e-2, (slot, check)
+        assert report["openpi_chunk_ok"]
         ran.append(report["lerobot"])
     if not ran:
         pytest.skip("layouts checked against the specification; run tests/lerobot/setup.sh to load them in lerobot")

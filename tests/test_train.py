@@ -80,6 +80,28 @@ def fake_batch(b: int, seed: int = 0) -> dict:
             "instruction": [f"put the cube {k} in the bowl" for k in range(b)]}
 
 
+def test_the_openpi_inputs_carry_the_policys_ray_features_and_pi05s_image_slots():
+    from fvla.train.openpi import OPENPI_IMAGES, FisheyeInputs, FisheyeOutputs, ray_features
+
+    rng = np.random.default_rng(0)
+    rays = rng.normal(size=(3, 256, 3))
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    np.testing.assert_allclose(ray_features(rays), fourier_features(torch.from_numpy(rays).float(), 4).numpy(), atol=1e-5)
+    valid = np.ones((3, 256), np.float32)
+    valid[2] = 0.0  # an empty right slot
+    chw = rng.uniform(size=(3, 3, 224, 224)).astype(np.float32)  # LeRobot's (3, H, W) in [0, 1]
+    out = FisheyeInputs()({"images": dict(zip(("global", "local0", "local1"), chw)), "token_rays": rays.reshape(-1),
+                           "token_valid": valid.reshape(-1), "state": np.zeros(20), "actions": np.ones((30, 14)),
+                           "prompt": b"put the lime on the left box"})
+    assert list(out["image"]) == list(OPENPI_IMAGES)
+    assert out["image"]["base_0_rgb"].shape == (224, 224, 3) and out["image"]["base_0_rgb"].dtype == np.uint8
+    assert abs(int(out["image"]["left_wrist_0_rgb"][5, 7, 1]) - 255 * chw[1, 1, 5, 7]) <= 1
+    assert [bool(v) for v in out["image_mask"].values()] == [True, True, False]
+    np.testing.assert_allclose(out["ray_features"]["left_wrist_0_rgb"], ray_features(rays[1]))
+    assert out["prompt"] == "put the lime on the left box" and out["actions"].shape == (30, 14)
+    assert FisheyeOutputs()({"actions": np.zeros((30, 32))})["actions"].shape == (30, 14)
+
+
 def test_shapes_and_masks_end_to_end():
     torch.manual_seed(0)
     policy = FisheyeVLA(TINY)
