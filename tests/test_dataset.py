@@ -385,6 +385,51 @@ def test_view_rules_render_random_object_and_front_views_and_named_ablations_che
     assert "needs shards built with view_rule=focal (built with random)" in capsys.readouterr().err
 
 
+def test_the_placement_diagnostic_runs_end_to_end_on_re_rendered_candidate_views(built, tmp_path):
+    from fvla.dataset.manifest import split_of
+    from fvla.render.renderer import Renderer
+    from fvla.render.views import VirtualView
+    from fvla.train.config import ModelConfig, TrainConfig
+    from fvla.train.placement.anchors import anchor_bank, snap
+    from fvla.train.placement.config import DiagnoseConfig
+    from fvla.train.placement.diagnose import diagnose
+    from fvla.train.placement.report import ROWS
+    from fvla.train.placement.windows import read_windows
+
+    camera, config = built["camera"], built["configs"][4]
+    episodes = sorted(read_manifest(built["dataset"])["episodes"])
+    salt = next(f"s{k}" for k in range(100) if [split_of(e, replace(config, val_fraction=0.5, split_salt=f"s{k}"))
+                                                for e in episodes].count("val") == 1)
+    grippers = [load_gripper(p) for p in built["inputs"].grippers]
+    dataset = tmp_path / "ds"
+    build(built["work"], camera, dataset, RenderConfig(), replace(config, val_fraction=0.5, split_salt=salt),
+          built["inputs"].arms, grippers)
+    study = DiagnoseConfig(window_stride=25, draws=1, bootstrap=200)
+    tiny = ModelConfig(width=32, vit_depth=1, vit_heads=2, expert_depth=1, ray_hidden=16, denoise_steps=2)
+    result = diagnose(dataset, built["work"], camera, tmp_path / "diag", study, tiny,
+                      TrainConfig(steps=2, batch_size=2, workers=0, warmup_steps=1, checkpoint_every=10))
+    assert result["windows"] >= 1 and set(result["contrasts"]) == {k for k, _ in ROWS}
+    table = (tmp_path / "diag" / "placement.md").read_text()
+    assert all(label in table for _, label in ROWS) and (tmp_path / "diag" / "placement.png").stat().st_size > 0
+    assert json.loads((tmp_path / "diag" / "placement.json").read_text())["windows"] == result["windows"]
+    # the candidate views are the anchors' views, and each current EE sits on its nearest anchor
+    anchors = anchor_bank(camera, study.anchors, study.anchor_margin_deg)
+    renderer = Renderer(camera)
+    window = next(read_windows(tmp_path / "diag" / "windows-val.tar"))
+    labels = window["meta"]["labels"]
+    assert labels[0]["kind"] == "global" and len([lab for lab in labels if lab["kind"] == "candidate"]) == 16
+    for j, lab in enumerate(labels):
+        if lab["kind"] != "candidate":
+            continue
+        view = VirtualView.from_fov(anchors[lab["anchor"]], study.crop_fov_deg, 224, 224)
+        np.testing.assert_allclose(window["rays"][j], renderer.local_token_rays(view)[0], atol=1e-6)
+        for src in lab["sources"]:
+            if src.startswith("ee_current:"):
+                assert snap(np.array(window["meta"]["ee_dirs"][src.split(":")[1]]), anchors)[0] == lab["anchor"]
+    with pytest.raises(FvlaError, match="no validation windows"):
+        diagnose(built["dataset"], built["work"], camera, tmp_path / "none", study, tiny, TrainConfig(steps=1))
+
+
 def test_the_contact_sheet_and_the_command_line(built, tmp_path, capsys):
     from fvla.dataset.cli import main
 

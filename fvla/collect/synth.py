@@ -83,6 +83,11 @@ class SynthConfig:
     jaw_open_width_m: float = 0.084  # the default grippers' jaw (gripper.json's "jaw")
     jaw_closed_width_m: float = 0.012
     finger_length_m: float = 0.085
+    # > 0: each hand carries a small light (a sphere this big, a little in front of its tool point)
+    # whose colour tells which way the tool point will have moved cue_lead_s later: a world where
+    # only the hand's neighbourhood carries the detail a policy needs (the placement diagnostic's)
+    cue_radius_m: float = 0.0
+    cue_lead_s: float = 1.0
 
     def sensor(self) -> SensorConfig:
         return SensorConfig(noise_sigma=self.noise_sigma, gain_step=self.gain_step)
@@ -94,6 +99,8 @@ class SynthConfig:
             raise FvlaError(f"synth: region must be one of {', '.join(REGIONS_M)}, not {self.region!r}")
         if self.hands not in (0, 1, 2):
             raise FvlaError(f"synth: hands must be 1, 2 or 0 (drawn per episode), not {self.hands}")
+        if self.cue_radius_m < 0 or self.cue_lead_s <= 0:
+            raise FvlaError("synth: cue_radius_m must be >= 0 and cue_lead_s > 0")
         if not 0.05 <= self.scale <= 4:
             raise FvlaError(f"synth: scale must lie in [0.05, 4], not {self.scale}")
         unknown = {k.strip() for k in self.calibration_targets.split(",")} - {"aprilgrid", "checkerboard", ""}
@@ -159,6 +166,8 @@ class Episode:
     static: list[Shape]
     occluders: list[Occluder]
     arms: list[Arm] = field(default_factory=list)  # robot episodes: one arm per hand
+    cue_radius_m: float = 0.0  # SynthConfig's cue light (0: none)
+    cue_lead_s: float = 1.0
 
     def tool_points(self, t_s: float) -> np.ndarray:
         """(hands, 3) TCP positions at time t: what motion blur follows."""
@@ -174,6 +183,8 @@ class Episode:
             shapes += s
             plates.append(p)
             shapes.append(hand.obj.shape_at(hand.object_pose(t_s)))
+            if self.cue_radius_m > 0:
+                shapes.append(self.cue(hand, t_s))
             if self.arms:
                 centre, half = hand.actor.body_box_gripper()
                 flange = T[:3, :3] @ (centre - [0.0, 0.0, half[2] + 0.01]) + T[:3, 3]
@@ -181,6 +192,21 @@ class Episode:
         shapes += [o.shape(t_s) for o in self.occluders]
         return shapes, plates
 
+
+    def cue(self, hand: Hand, t_s: float) -> Shape:
+        """The hand's cue light: 5 cm in front of the tool point (toward the lens), coloured by the
+        direction, in the camera's x-y plane, of the tool point's displacement over the next
+        ``cue_lead_s``: white while it moves less than 2 cm."""
+        p = hand.plan.pose(t_s)[:3, 3]
+        d = hand.plan.pose(min(t_s + self.cue_lead_s, hand.plan.end_s))[:3, 3] - p
+        colour = CUE_STILL if np.hypot(d[0], d[1]) < 0.02 else CUE_COLOURS[
+            int(np.round(np.arctan2(d[1], d[0]) / (np.pi / 2))) % 4]
+        centre = p - 0.05 * p / np.linalg.norm(p)
+        return Ellipsoid(se3.transform(np.eye(3), centre), (self.cue_radius_m,) * 3, colour)
+
+
+CUE_COLOURS = ((0.95, 0.1, 0.1), (0.1, 0.85, 0.1), (0.1, 0.2, 0.95), (0.95, 0.85, 0.1))  # +x, +y, -x, -y
+CUE_STILL = (0.95, 0.95, 0.95)
 
 FRUITS = {"orange": (0.93, 0.52, 0.12), "apple": (0.75, 0.12, 0.12), "lime": (0.45, 0.72, 0.20),
           "plum": (0.38, 0.14, 0.40)}
@@ -260,7 +286,8 @@ def plan_episode(name: str, rng: np.random.Generator, config: SynthConfig, top: 
         occluders.append(Occluder(t_mid - half_t, t_mid + half_t,
                                   tuple(centre - across * 0.35), tuple(centre + across * 0.35),
                                   tuple(se3.normalize(np.cross(across, target)))))
-    return Episode(name, " and ".join(verbs), float(duration), hands, static, occluders)
+    return Episode(name, " and ".join(verbs), float(duration), hands, static, occluders,
+                   cue_radius_m=config.cue_radius_m, cue_lead_s=config.cue_lead_s)
 
 def plan_arm_calibration(rng: np.random.Generator, config: SynthConfig, top: Tabletop,
                          actors: Sequence[HandheldGripper]) -> Episode:

@@ -91,6 +91,15 @@ def frame_numbers(tracks: EpisodeTracks, t: int, horizon: int, mode: str) -> dic
             "action_mask": action_mask.reshape(horizon, -1)}
 
 
+def state_pose(state: np.ndarray, slot: int) -> np.ndarray:
+    """T_cam_tcp of a slot from a (raw) state vector: its position and the first two columns of R."""
+    s = state[slot * STATE_PER_SLOT:(slot + 1) * STATE_PER_SLOT].astype(np.float64)
+    x, y = s[3:6], s[6:9]
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, np.cross(x, y), s[:3]
+    return T
+
+
 def chunk_poses(T_cam_tcp_t: np.ndarray, slot_actions: np.ndarray, mode: str) -> np.ndarray:
     """(H, 4, 4) the future TCP poses a slot's (H, 7) chunk stands for (for checks and plots)."""
     out, previous = [], T_cam_tcp_t

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
-from fvla.dataset.actions import ACTION_PER_SLOT, STATE_PER_SLOT, chunk_poses
+from fvla.dataset.actions import ACTION_PER_SLOT, chunk_poses, state_pose
 from fvla.dataset.manifest import check_shards, read_manifest
 from fvla.dataset.shards import decode_sample, iter_tar_samples
 from fvla.errors import FvlaError
@@ -27,19 +27,11 @@ from fvla.render.sheet import colour
 SCALE = 2
 
 
-def tcp_pose(state: np.ndarray, slot: int) -> np.ndarray:
-    s = state[slot * STATE_PER_SLOT:(slot + 1) * STATE_PER_SLOT].astype(np.float64)
-    x, y = s[3:6], s[6:9]
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, np.cross(x, y), s[:3]
-    return T
-
-
 def future_points(sample: dict, slot: int, mode: str) -> np.ndarray:
     """(k, 3) the TCP at t and its future positions, over the chunk's real steps."""
     a = sample["actions"][:, slot * ACTION_PER_SLOT:(slot + 1) * ACTION_PER_SLOT]
     real = sample["action_mask"][:, slot * ACTION_PER_SLOT]
-    T0 = tcp_pose(sample["state"], slot)
+    T0 = state_pose(sample["state"], slot)
     steps = int(real.sum())
     poses = chunk_poses(T0, a[:steps], mode) if steps else np.zeros((0, 4, 4))
     return np.vstack([T0[:3, 3], poses[:, :3, 3]]) if steps else T0[None, :3, 3]

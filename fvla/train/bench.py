@@ -10,13 +10,18 @@ runs here; each through ``fvla-dataset run`` (the robot's arms from the world's 
 - ``robot-only, no ray encoding``: the same without the ray residual.
 
 Each is evaluated on the robot shards' held-out episodes (endpoint error in mm with an
-episode-clustered bootstrap 95% interval); across seeds the mean and the spread of the seeds'
-means are reported, as JSON lines and a bar chart (``bench-train.png``).
+episode-clustered bootstrap 95% interval), both for one drawn chunk (what a deployed policy
+executes) and for the mean of ``draws`` chunks (the policy's expected chunk: a single draw's
+scatter alone can exceed predicting no motion). The two effects are paired differences on the
+same samples and noise, with their episode-clustered intervals: ``pretraining`` = robot-only
+minus pretrain+finetune, ``ray_encoding`` = no rays minus rays. Across seeds: the mean and every
+seed's value, as JSON lines and a bar chart of the expected chunks' errors (``bench-train.png``).
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -31,11 +36,13 @@ from fvla.dataset.pipeline import CONFIGS, PipelineInputs, run_pipeline
 from fvla.files import write_bytes_atomic, write_text_atomic
 from fvla.render.config import RenderConfig
 from fvla.train.config import ModelConfig, TrainConfig
-from fvla.train.evaluate import evaluate
+from fvla.train.evaluate import episode_errors, paired_difference, summarise
 from fvla.train.trainer import train
 
 BENCH_MODEL = ModelConfig(width=64, vit_depth=2, vit_heads=4, expert_depth=2, ray_hidden=64)
 CONDITIONS = ("pretrain+finetune", "robot-only", "robot-only-no-rays")
+# paired gains: the error of the first condition minus the second's, on the same samples and noise
+GAINS = {"pretraining": ("robot-only", "pretrain+finetune"), "ray_encoding": ("robot-only-no-rays", "robot-only")}
 
 
 def emit(line: dict) -> None:
@@ -46,7 +53,7 @@ def bench_datasets(cache: Path, human: int, robot: int, seconds: float) -> tuple
     """The human and robot shards (made once, kept in ``cache``)."""
     config = SynthConfig(episodes=human, robot_episodes=robot, seconds=seconds, scale=1 / 3, region="R3",
                          calibration_frames=0, seed=21, tag_size_m=0.04)
-    wanted = json.loads(json.dumps(config.__dict__))
+    wanted = {**json.loads(json.dumps(config.__dict__)), "split": "a third held out"}
     try:
         if json.loads((cache / "bench.json").read_text()) == wanted:
             return cache / "human" / "dataset", cache / "robot" / "dataset"
@@ -69,14 +76,14 @@ def bench_datasets(cache: Path, human: int, robot: int, seconds: float) -> tuple
 
 
 def _split_ok(raw: Path, val_fraction: float, salt: str) -> bool:
-    """A salt that leaves at least one held-out and two training robot episodes."""
+    """A salt that holds out a third of the robot episodes (at least one) and trains on the rest."""
     from fvla.dataset.manifest import split_of
 
     if val_fraction == 0.0:
         return True
     config = DatasetConfig(val_fraction=val_fraction, split_salt=salt)
     splits = [split_of(p.stem, config) for p in sorted(raw.glob("*.mp4"))]
-    return splits.count("val") >= 1 and splits.count("train") >= 2
+    return splits.count("val") == max(1, round(len(splits) / 3)) and splits.count("train") >= 2
 
 
 def bar_chart(results: dict[str, dict], path: Path, reference_mm: float) -> None:
@@ -107,14 +114,16 @@ def bar_chart(results: dict[str, dict], path: Path, reference_mm: float) -> None
 
 
 def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, robot: int, seconds: float,
-               cache: Path, plot: Path) -> dict:
+               cache: Path, plot: Path, draws: int = 8) -> dict:
     started = time.perf_counter()
     human_shards, robot_shards = bench_datasets(cache, human, robot, seconds)
     sizes = {n: read_manifest(d)["splits"] for n, d in (("human", human_shards), ("robot", robot_shards))}
     emit({"bench": "train-data", "human_train_samples": sizes["human"]["train"]["samples"],
           "robot_train_samples": sizes["robot"]["train"]["samples"], "robot_val_samples": sizes["robot"]["val"]["samples"],
           "robot_val_episodes": sizes["robot"]["val"]["episodes"], "seconds": round(time.perf_counter() - started, 1)})
-    per: dict[str, list[dict]] = {c: [] for c in CONDITIONS}
+    shutil.rmtree(cache / "runs", ignore_errors=True)  # every run trains from the start
+    per: dict[str, dict[str, list[dict]]] = {c: {"draw": [], "expected": []} for c in CONDITIONS}
+    gains: dict[str, dict[str, list[dict]]] = {g: {"draw": [], "expected": []} for g in GAINS}
     for seed in range(seeds):
         config = TrainConfig(batch_size=8, lr=1e-3, warmup_steps=20, workers=0, seed=seed, log_every=50,
                              checkpoint_every=10**6, shuffle_buffer=256, ema_decay=0.99)
@@ -127,27 +136,33 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
         no_rays = train(robot_shards, runs / "no-rays", plain, replace(config, steps=robot_steps))
         train_s = time.perf_counter() - t0
         samples = 8 * (pretrain_steps + 3 * robot_steps)
-        for condition, run in zip(CONDITIONS, ("finetune", "scratch", "no-rays")):
-            result = evaluate(runs / run, robot_shards, "val", seed=seed)
-            per[condition].append(result)
-            emit({"bench": "train-run", "seed": seed, "condition": condition, **{k: result[k] for k in (
-                "endpoint_error_mm", "ci95_mm", "no_motion_mm", "samples", "episodes")}})
         emit({"bench": "train-throughput", "seed": seed, "samples_per_s": round(samples / train_s, 1),
               "final_losses": {"pretrain": pre["final_loss"], "finetune": fine["final_loss"],
                                "robot-only": scratch["final_loss"], "no-rays": no_rays["final_loss"]}})
-    summary = {}
-    for condition, results in per.items():
-        means = [r["endpoint_error_mm"] for r in results]
-        summary[condition] = {"endpoint_error_mm": round(float(np.mean(means)), 3), "seed_means_mm": means,
-                              "seed_ci95_mm": [r["ci95_mm"] for r in results]}
-    a, b, c = (summary[k]["endpoint_error_mm"] for k in CONDITIONS)
-    line = {"bench": "train", "seeds": seeds, "no_motion_mm": per[CONDITIONS[0]][0]["no_motion_mm"], "pretrain_steps": pretrain_steps, "robot_steps": robot_steps,
-            "model": "width 64, 2+2 layers", "conditions": summary,
-            "pretraining_helps": a < b and all(x < y for x, y in zip(summary[CONDITIONS[0]]["seed_means_mm"],
-                                                                   summary[CONDITIONS[1]]["seed_means_mm"])),
-            "rays_help": b < c and all(x < y for x, y in zip(summary[CONDITIONS[1]]["seed_means_mm"],
-                                                            summary[CONDITIONS[2]]["seed_means_mm"])),
+        for kind, n in (("draw", 1), ("expected", draws)):
+            errors = {}
+            for condition, run in zip(CONDITIONS, ("finetune", "scratch", "no-rays")):
+                errors[condition], still, count = episode_errors(runs / run, robot_shards, "val", seed=seed, chunk_samples=n)
+                result = {**summarise(errors[condition], seed), "no_motion_mm": summarise(still, seed)["endpoint_error_mm"]}
+                per[condition][kind].append(result)
+                emit({"bench": "train-run", "seed": seed, "chunk": kind, "chunk_samples": n, "condition": condition,
+                      **result, "samples": count, "episodes": len(still)})
+            for gain, (worse, better) in GAINS.items():
+                g = paired_difference(errors[worse], errors[better], seed)
+                gains[gain][kind].append(g)
+                emit({"bench": "train-gain", "seed": seed, "chunk": kind, "gain": gain, **g})
+    summary = {c: {kind: {"endpoint_error_mm": round(float(np.mean([r["endpoint_error_mm"] for r in rs])), 3),
+                          "seed_means_mm": [r["endpoint_error_mm"] for r in rs]} for kind, rs in v.items()}
+               for c, v in per.items()}
+    gain_summary = {g: {kind: {"mean_mm": round(float(np.mean([x["mean_mm"] for x in xs])), 3),
+                               "seed_means_mm": [x["mean_mm"] for x in xs], "seed_ci95_mm": [x["ci95_mm"] for x in xs],
+                               "every_seed_positive": all(x["mean_mm"] > 0 for x in xs),
+                               "every_seed_interval_above_zero": all(x["ci95_mm"][0] > 0 for x in xs)}
+                        for kind, xs in v.items()} for g, v in gains.items()}
+    line = {"bench": "train", "seeds": seeds, "no_motion_mm": per[CONDITIONS[0]]["draw"][0]["no_motion_mm"],
+            "pretrain_steps": pretrain_steps, "robot_steps": robot_steps, "expected_chunk_draws": draws,
+            "model": "width 64, 2+2 layers", "conditions": summary, "gains": gain_summary,
             "seconds": round(time.perf_counter() - started, 1)}
     emit(line)
-    bar_chart(summary, plot, line["no_motion_mm"])
+    bar_chart({c: v["expected"] for c, v in summary.items()}, plot, line["no_motion_mm"])
     return line

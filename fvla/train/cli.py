@@ -2,8 +2,10 @@
 
     fvla-train pretrain SHARDS --out RUN [--model NAME] [--config F] [--set name=value ...]
     fvla-train finetune SHARDS --init RUN --out RUN2 [--model NAME] [...]
-    fvla-train eval RUN SHARDS [--split val]
+    fvla-train eval RUN SHARDS [--split val] [--chunk-samples N]
+    fvla-train diagnose SHARDS --work WORK --camera camera.json --out DIAG [--set name=value ...]
     fvla-train bench [--seeds 3] [--pretrain-steps N] [--robot-steps N]
+    fvla-train diagnose-bench [--episodes 12] [--steps 800]
 
 ``pretrain`` trains the built-in policy (``--model``: fisheye-vla or one of the paper's ablations,
 see ``fvla.train.config.NAMED``; an ablation of the views checks that the shards were rendered
@@ -45,14 +47,29 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--pretrain-steps", type=int, default=400)
     b.add_argument("--robot-steps", type=int, default=200)
     b.add_argument("--human-episodes", type=int, default=8)
-    b.add_argument("--robot-episodes", type=int, default=6)
+    b.add_argument("--robot-episodes", type=int, default=9)
+    b.add_argument("--draws", type=int, default=8, help="chunks averaged for the expected chunk's error")
     b.add_argument("--seconds", type=float, default=6.0)
     b.add_argument("--cache", type=Path, default=Path("out/bench-train"))
     b.add_argument("--plot", type=Path, default=Path("docs/bench-train.png"))
+    d = sub.add_parser("diagnose", help="the placement diagnostic: where local crops help, measured by re-rendering")
+    d.add_argument("shards", type=Path, help="a dataset folder (fvla-dataset build) with a validation split")
+    d.add_argument("--work", type=Path, required=True, help="the work folder the dataset was built from (its frames)")
+    d.add_argument("--camera", type=Path, required=True, help="the dataset's camera.json")
+    d.add_argument("--out", type=Path, required=True, help="the study's folder: windows, policy, placement.*")
+    add_config_arguments(d, "DiagnoseConfig, ModelConfig and TrainConfig")
+    db = sub.add_parser("diagnose-bench", help="the placement diagnostic on a synthetic world made for it; JSON")
+    db.add_argument("--episodes", type=int, default=12)
+    db.add_argument("--seconds", type=float, default=6.0)
+    db.add_argument("--steps", type=int, default=800, help="the diagnostic policy's training steps")
+    db.add_argument("--cache", type=Path, default=Path("out/bench-placement"))
+    db.add_argument("--report", type=Path, default=Path("docs"), help="where placement.{md,png,json} are copied")
     e = sub.add_parser("eval", help="endpoint error on a split, with a bootstrap interval")
     e.add_argument("run", type=Path)
     e.add_argument("shards", type=Path)
     e.add_argument("--split", default="val")
+    e.add_argument("--chunk-samples", type=int, default=1,
+                   help="average this many drawn chunks (the expected chunk); 1: one draw, as deployed")
     return parser
 
 
@@ -61,12 +78,28 @@ def run(args: argparse.Namespace) -> None:
         from fvla.train.bench import main_bench
 
         main_bench(args.seeds, args.pretrain_steps, args.robot_steps, args.human_episodes, args.robot_episodes,
-                   args.seconds, args.cache, args.plot)
+                   args.seconds, args.cache, args.plot, args.draws)
+        return
+    if args.command == "diagnose-bench":
+        from fvla.train.placement.bench import main_bench as placement_bench
+
+        placement_bench(args.cache, args.report, args.episodes, args.seconds, args.steps)
+        return
+    if args.command == "diagnose":
+        from fvla.calibrate.camera import load_camera
+        from fvla.train.config import ModelConfig, TrainConfig
+        from fvla.train.placement.config import DiagnoseConfig
+        from fvla.train.placement.diagnose import diagnose
+
+        study, model_config, train_config = load_configs((DiagnoseConfig, ModelConfig, TrainConfig), args.config, args.set)
+        result = diagnose(args.shards, args.work, load_camera(args.camera), args.out, study, model_config, train_config,
+                          log=lambda m: print(f"{PROG}: {m}", flush=True))
+        print(f"{PROG}: {json.dumps({'bench': 'placement', 'contrasts': result['contrasts']})}")
         return
     if args.command == "eval":
         from fvla.train.evaluate import evaluate
 
-        print(f"{PROG}: {json.dumps(evaluate(args.run, args.shards, args.split))}")
+        print(f"{PROG}: {json.dumps(evaluate(args.run, args.shards, args.split, chunk_samples=args.chunk_samples))}")
         return
     from fvla.dataset.manifest import read_manifest
     from fvla.train.config import NAMED, ModelConfig, TrainConfig

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-VIEW_NAMES = ("global", "local0", "local1")
+LOADER_VIEWS = ("global", "local0", "local1")  # the loader's views, in its order
+VIEW_NAMES = LOADER_VIEWS + ("candidate",)  # the view types; "candidate": the placement diagnostic's crops
 
 
 @dataclass(frozen=True)
@@ -32,9 +33,9 @@ class ModelConfig:
             raise ValueError(f"image_px ({self.image_px}) must be a multiple of patch_px ({self.patch_px})")
         if self.width % self.vit_heads:
             raise ValueError(f"width ({self.width}) must be a multiple of vit_heads ({self.vit_heads})")
-        unknown = set(self.view_list) - set(VIEW_NAMES)
+        unknown = set(self.view_list) - set(LOADER_VIEWS)
         if unknown or not self.view_list:
-            raise ValueError(f"views must name some of {', '.join(VIEW_NAMES)}, got {self.views!r}")
+            raise ValueError(f"views must name some of {', '.join(LOADER_VIEWS)}, got {self.views!r}")
         if self.denoise_steps < 1:
             raise ValueError("denoise_steps must be at least 1")
 

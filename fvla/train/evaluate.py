@@ -6,6 +6,13 @@ the predicted and the true tool-point displacement at the chunk's last real step
 mode the steps' sum). The mean comes with an episode-clustered bootstrap 95% interval: episodes,
 not frames, are resampled, since frames of one episode are far from independent. For scale, the
 error of predicting no motion at all (``no_motion_mm``).
+
+A flow-matching policy draws its chunk from a distribution: one draw (``chunk_samples=1``, what a
+deployed policy executes) scatters around the policy's expected chunk, and that scatter alone
+can put a policy's error above predicting no motion even when its expected chunk is far better.
+``chunk_samples`` > 1 averages that many draws to measure the expected chunk. Two runs evaluated
+with the same seed see the same samples in the same order with the same noise, so their errors
+pair: :func:`paired_difference` gives the mean difference with its episode-clustered interval.
 """
 
 from __future__ import annotations
@@ -44,36 +51,60 @@ def bootstrap_interval(per_episode: dict[str, list[float]], resamples: int = 100
     """95% interval of the mean error, resampling episodes with replacement."""
     episodes = list(per_episode)
     rng = np.random.default_rng(seed)
-    means = []
-    for _ in range(resamples):
-        pick = rng.integers(0, len(episodes), len(episodes))
-        values = [v for k in pick for v in per_episode[episodes[k]]]
-        means.append(np.mean(values))
+    sums = np.array([np.sum(per_episode[e]) for e in episodes])
+    counts = np.array([len(per_episode[e]) for e in episodes])
+    pick = rng.integers(0, len(episodes), (resamples, len(episodes)))
+    means = sums[pick].sum(1) / np.maximum(counts[pick].sum(1), 1)
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def evaluate(run: str | Path, shards: str | Path, split: str = "val", batch_size: int = 32, workers: int = 0,
-             seed: int = 0) -> dict:
+def paired_difference(a: dict[str, list[float]], b: dict[str, list[float]], seed: int = 0) -> dict:
+    """Mean of a − b over paired errors (the same samples, the same noise, in the same order)
+    with its episode-clustered bootstrap 95% interval."""
+    if a.keys() != b.keys() or any(len(a[e]) != len(b[e]) for e in a):
+        raise FvlaError("paired errors must come from the same samples of the same episodes")
+    diff = {e: list(np.subtract(a[e], b[e])) for e in a}
+    low, high = bootstrap_interval(diff, seed=seed)
+    mean = float(np.mean([v for vs in diff.values() for v in vs]))
+    return {"mean_mm": round(mean, 3), "ci95_mm": [round(low, 3), round(high, 3)]}
+
+
+def episode_errors(run: str | Path, shards: str | Path, split: str = "val", batch_size: int = 32,
+                   workers: int = 0, seed: int = 0, chunk_samples: int = 1) -> tuple[dict, dict, int]:
+    """Per episode, the endpoint errors (mm) of the policy's chunks and of predicting no motion,
+    in the split's fixed order; and the number of samples. With ``chunk_samples`` > 1 the chunk is
+    the mean of that many draws (the policy's expected chunk rather than one draw of it)."""
     policy = load_policy(run)
     data = ShardDataset(shards, split, LoaderConfig(shuffle_buffer=0))
     if not len(data):
         raise FvlaError(f"{shards}: the {split} split holds no samples; build with val_fraction > 0 or pass --split")
+    if chunk_samples < 1:
+        raise FvlaError(f"chunk_samples must be at least 1, got {chunk_samples}")
     normaliser = Normaliser(data.manifest["stats"], data.config.normalisation)
     mode = data.manifest["layout"]["action_mode"]
     generator = torch.Generator().manual_seed(seed)
-    per_episode: dict[str, list[float]] = {}
-    still: list[float] = []  # the reference a policy must beat: predicting no motion at all
+    errors: dict[str, list[float]] = {}
+    still: dict[str, list[float]] = {}  # the reference a policy must beat: predicting no motion at all
     for batch in make_loader(data, batch_size, workers):
-        predicted = policy.sample_actions(batch, generator).numpy()
+        predicted = policy.sample_action_draws(batch, chunk_samples, generator).mean(0).numpy()
         for k in range(len(batch["frame"])):
             domain = DOMAINS[int(batch["domain"][k])]
             p = normaliser.unnormalise(domain, "actions", predicted[k])
             t = normaliser.unnormalise(domain, "actions", batch["actions"][k].numpy())
             m = batch["action_mask"][k].numpy()
-            per_episode.setdefault(batch["episode"][k], []).extend(endpoint_errors_mm(p, t, m, mode))
-            still.extend(endpoint_errors_mm(np.zeros_like(t), t, m, mode))
-    values = [v for vs in per_episode.values() for v in vs]
-    low, high = bootstrap_interval(per_episode, seed=seed)
-    return {"run": str(run), "split": split, "samples": len(data), "episodes": len(per_episode),
-            "endpoint_error_mm": round(float(np.mean(values)), 3), "ci95_mm": [round(low, 3), round(high, 3)],
-            "no_motion_mm": round(float(np.mean(still)), 3)}
+            errors.setdefault(batch["episode"][k], []).extend(endpoint_errors_mm(p, t, m, mode))
+            still.setdefault(batch["episode"][k], []).extend(endpoint_errors_mm(np.zeros_like(t), t, m, mode))
+    return errors, still, len(data)
+
+
+def summarise(errors: dict[str, list[float]], seed: int = 0) -> dict:
+    values = [v for vs in errors.values() for v in vs]
+    low, high = bootstrap_interval(errors, seed=seed)
+    return {"endpoint_error_mm": round(float(np.mean(values)), 3), "ci95_mm": [round(low, 3), round(high, 3)]}
+
+
+def evaluate(run: str | Path, shards: str | Path, split: str = "val", batch_size: int = 32, workers: int = 0,
+             seed: int = 0, chunk_samples: int = 1) -> dict:
+    errors, still, n = episode_errors(run, shards, split, batch_size, workers, seed, chunk_samples)
+    return {"run": str(run), "split": split, "samples": n, "episodes": len(errors), "chunk_samples": chunk_samples,
+            **summarise(errors, seed), "no_motion_mm": summarise(still, seed)["endpoint_error_mm"]}

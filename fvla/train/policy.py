@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from fvla.errors import FvlaError
-from fvla.train.config import VIEW_NAMES, ModelConfig
+from fvla.train.config import LOADER_VIEWS, VIEW_NAMES, ModelConfig
 from fvla.train.rays import RayEncoding
 from fvla.train.tokenizer import VOCAB, tokenize
 
@@ -42,6 +42,10 @@ class Policy(nn.Module, abc.ABC):
     @abc.abstractmethod
     def sample_actions(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
         """(B, H, 14) normalised actions for the batch's observations."""
+
+    def sample_action_draws(self, batch: dict, draws: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(draws, B, H, 14): several chunks for the same observations (evaluation's expected chunk)."""
+        return torch.stack([self.sample_actions(batch, generator) for _ in range(draws)])
 
 
 def timestep_embedding(tau: torch.Tensor, width: int) -> torch.Tensor:
@@ -69,10 +73,7 @@ class VisionEncoder(nn.Module):
     def forward(self, images: torch.Tensor, padding: torch.Tensor) -> torch.Tensor:
         """(N, 3, S, S) float images in [-1, 1], (N, T) True where a token is masked -> (N, T, D)."""
         x = self.patch(images).flatten(2).transpose(1, 2) + self.position
-        # A view with every token masked (an empty slot) would make attention NaN: let its
-        # tokens see themselves; the context mask drops them afterwards anyway.
-        everything = padding.all(dim=1, keepdim=True)
-        return self.norm(self.blocks(x, src_key_padding_mask=padding & ~everything))
+        return self.norm(self.blocks(x, src_key_padding_mask=padding))
 
 
 class FisheyeVLA(Policy):
@@ -80,7 +81,7 @@ class FisheyeVLA(Policy):
         super().__init__()
         self.config = config
         d = config.width
-        self.view_index = [VIEW_NAMES.index(v) for v in config.view_list]
+        self.view_index = [LOADER_VIEWS.index(v) for v in config.view_list]
         self.vision = VisionEncoder(config)
         if config.vit_checkpoint:
             load_vision_weights(self.vision, Path(config.vit_checkpoint))
@@ -100,16 +101,30 @@ class FisheyeVLA(Policy):
     # -- the context ---------------------------------------------------------------------
 
     def context(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, C, D) tokens of the views, the instruction and the state; (B, C) True = masked."""
+        """(B, C, D) tokens of the views, the instruction and the state; (B, C) True = masked.
+
+        The views are the configured ones (``views``) of the loader's three, or, when the batch
+        carries ``view_types`` (B, V) (indices into ``VIEW_NAMES``, as the placement diagnostic's
+        candidate views do), all of the batch's views with those types. A view without a valid
+        token (an empty slot, a dropped candidate) is not encoded at all."""
         device = self.text_position.device
-        images = batch["images"][:, self.view_index].to(device)  # (B, V, S, S, 3) uint8
+        if "view_types" in batch:
+            pick = slice(None)
+            types = batch["view_types"].to(device)
+        else:
+            pick = self.view_index
+            types = torch.tensor(self.view_index, device=device).expand(len(batch["images"]), -1)
+        images = batch["images"][:, pick].to(device)  # (B, V, S, S, 3) uint8
         b, v = images.shape[:2]
-        pixels = images.permute(0, 1, 4, 2, 3).flatten(0, 1).float().div(127.5).sub(1.0)
-        valid = batch["token_valid"][:, self.view_index].to(device)  # (B, V, T)
-        tokens = self.vision(pixels, ~valid.flatten(0, 1)).unflatten(0, (b, v))
-        tokens = tokens + self.view_type(torch.tensor(self.view_index, device=device))[None, :, None]
+        valid = batch["token_valid"][:, pick].to(device)  # (B, V, T)
+        present = valid.flatten(0, 1).any(dim=1)  # (B V,)
+        pixels = images.flatten(0, 1)[present].permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+        tokens = torch.zeros(b * v, valid.shape[-1], self.config.width, device=device)
+        if len(pixels):
+            tokens[present] = self.vision(pixels, ~valid.flatten(0, 1)[present]).to(tokens.dtype)
+        tokens = tokens.unflatten(0, (b, v)) + self.view_type(types)[:, :, None]
         if self.rays is not None:
-            tokens = tokens + self.rays(batch["token_rays"][:, self.view_index].to(device).float())
+            tokens = tokens + self.rays(batch["token_rays"][:, pick].to(device).float())
         ids, real = tokenize(list(batch["instruction"]), self.config.text_tokens)
         text = self.text(ids.to(device)) + self.text_position
         state = torch.cat((batch["state"].to(device).float(), batch["state_mask"].to(device).float()), dim=-1)
@@ -137,9 +152,22 @@ class FisheyeVLA(Policy):
 
     @torch.no_grad()
     def sample_actions(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
-        context, masked = self.context(batch)
+        return self.sample_action_draws(batch, 1, generator)[0]
+
+    @torch.no_grad()
+    def sample_action_draws(self, batch: dict, draws: int, generator: torch.Generator | None = None,
+                            noise: torch.Tensor | None = None) -> torch.Tensor:
+        """``noise`` (draws, B, H, 14), when given, replaces the draws from ``generator`` (the
+        placement diagnostic gives every condition of a frame the same noise)."""
+        context, masked = self.context(batch)  # once: only the noise differs between draws
         b = context.shape[0]
-        x = torch.randn((b, self.config.horizon, self.config.action_dim), generator=generator).to(context.device)
+        if noise is None:
+            noise = torch.randn((draws, b, self.config.horizon, self.config.action_dim), generator=generator)
+        return torch.stack([self.denoise(context, masked, n.to(context.device)) for n in noise])
+
+    def denoise(self, context: torch.Tensor, masked: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Euler steps of the flow from noise ``x`` (B, H, 14) at τ = 1 to a chunk at τ = 0."""
+        b = context.shape[0]
         steps = self.config.denoise_steps
         for k in range(steps):
             tau = torch.full((b,), 1.0 - k / steps, device=context.device)

@@ -23,6 +23,7 @@ from typing import Callable
 
 import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torch.utils.data import IterableDataset
 
 from fvla.dataset.config import LoaderConfig
 from fvla.dataset.loader import ShardDataset, make_loader
@@ -93,8 +94,11 @@ def load_policy(run: str | Path) -> FisheyeVLA:
 
 def train(shards: str | Path, out: str | Path, model_config: ModelConfig = ModelConfig(),
           config: TrainConfig = TrainConfig(), init: str | Path | None = None,
-          log: Callable[[str], None] = lambda m: None) -> dict:
-    """Train (or resume) the run in ``out`` on the shards' train split; returns a summary."""
+          log: Callable[[str], None] = lambda m: None, data: IterableDataset | None = None) -> dict:
+    """Train (or resume) the run in ``out`` on the shards' train split; returns a summary.
+
+    ``data`` replaces the shards' loader with another dataset of the same batches drawn from
+    those shards (it needs ``__len__`` and ``set_epoch``: the placement diagnostic's windows)."""
     shards, out = Path(shards), Path(out)
     manifest = read_manifest(shards)
     check_layout(manifest, model_config, shards)
@@ -141,7 +145,8 @@ def train(shards: str | Path, out: str | Path, model_config: ModelConfig = Model
                                  "step": step, "epoch": epoch, "consumed": consumed,
                                  "model_config": asdict(model_config), "manifest_sha256": digest})
 
-    data = ShardDataset(shards, "train", LoaderConfig(shuffle_buffer=config.shuffle_buffer, seed=config.seed))
+    if data is None:
+        data = ShardDataset(shards, "train", LoaderConfig(shuffle_buffer=config.shuffle_buffer, seed=config.seed))
     if len(data) < config.batch_size:
         raise FvlaError(f"{shards}: {len(data)} training samples, fewer than one batch of {config.batch_size}")
     losses: list[float] = []
