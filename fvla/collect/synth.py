@@ -157,6 +157,17 @@ class Hand:
         return max(gap, 2 * self.obj.radius_m) if near else gap
 
 
+def gripper_shapes(actor: HandheldGripper, arm: Arm | None, T_cam_gripper: np.ndarray,
+                   gap_m: float) -> tuple[list[Shape], list[Quad]]:
+    """A gripper at a pose (held by a hand, or on a robot arm's flange) and its tag plates."""
+    shapes, plates = actor.shapes(T_cam_gripper, gap_m)
+    if arm is not None:
+        centre, half = actor.body_box_gripper()
+        flange = T_cam_gripper[:3, :3] @ (centre - [0.0, 0.0, half[2] + 0.01]) + T_cam_gripper[:3, 3]
+        shapes += arm.shapes(flange)
+    return shapes, plates
+
+
 @dataclass
 class Episode:
     name: str
@@ -178,17 +189,12 @@ class Episode:
         shapes: list[Shape] = []
         plates = []
         for k, hand in enumerate(self.hands):
-            T = hand.plan.pose(t_s)
-            s, p = hand.actor.shapes(T, hand.gap_m(t_s))
+            s, p = gripper_shapes(hand.actor, self.arms[k] if self.arms else None, hand.plan.pose(t_s), hand.gap_m(t_s))
             shapes += s
             plates.append(p)
             shapes.append(hand.obj.shape_at(hand.object_pose(t_s)))
             if self.cue_radius_m > 0:
                 shapes.append(self.cue(hand, t_s))
-            if self.arms:
-                centre, half = hand.actor.body_box_gripper()
-                flange = T[:3, :3] @ (centre - [0.0, 0.0, half[2] + 0.01]) + T[:3, 3]
-                shapes += self.arms[k].shapes(flange)
         shapes += [o.shape(t_s) for o in self.occluders]
         return shapes, plates
 

@@ -6,6 +6,7 @@
     fvla-train diagnose SHARDS --work WORK --camera camera.json --out DIAG [--set name=value ...]
     fvla-train bench [--seeds 3] [--pretrain-steps N] [--robot-steps N]
     fvla-train diagnose-bench [--episodes 12] [--steps 800]
+    fvla-train deploy --policy RUN|reach --robot sim|flexiv:left=SERIAL,right=SERIAL --out ROLLOUT [...]
 
 ``pretrain`` trains the built-in policy (``--model``: fisheye-vla or one of the paper's ablations,
 see ``fvla.train.config.NAMED``; an ablation of the views checks that the shards were rendered
@@ -64,6 +65,16 @@ def build_parser() -> argparse.ArgumentParser:
     db.add_argument("--steps", type=int, default=800, help="the diagnostic policy's training steps")
     db.add_argument("--cache", type=Path, default=Path("out/bench-placement"))
     db.add_argument("--report", type=Path, default=Path("docs"), help="where placement.{md,png,json} are copied")
+    dp = sub.add_parser("deploy", help="run a policy on arms (or the simulated rig) at 30 Hz, recorded as a robot episode")
+    dp.add_argument("--policy", required=True, help="a fine-tuned run folder, or 'reach' (scripted, simulation only)")
+    dp.add_argument("--robot", default="sim", help="sim, or flexiv:ARM=SERIAL,ARM=SERIAL")
+    dp.add_argument("--source", default="0", help="real robot: the camera (device index, /dev/videoN) or a recorded video")
+    dp.add_argument("--arms", type=Path, help="real robot: arms.json (fvla-calibrate arms)")
+    dp.add_argument("--camera", type=Path, help="real robot: camera.json")
+    dp.add_argument("--workspace", type=Path, help="real robot: each arm's box in its base frame (workspace.json)")
+    dp.add_argument("--out", type=Path, required=True, help="the rollout's folder (rollout.mp4, .mcap, episodes.csv)")
+    dp.add_argument("--stall-after", type=float, help="simulation: the camera stops delivering after this many seconds")
+    add_config_arguments(dp, "DeployConfig")
     e = sub.add_parser("eval", help="endpoint error on a split, with a bootstrap interval")
     e.add_argument("run", type=Path)
     e.add_argument("shards", type=Path)
@@ -79,6 +90,24 @@ def run(args: argparse.Namespace) -> None:
 
         main_bench(args.seeds, args.pretrain_steps, args.robot_steps, args.human_episodes, args.robot_episodes,
                    args.seconds, args.cache, args.plot, args.draws)
+        return
+    if args.command == "deploy":
+        from fvla.config import load_config
+        from fvla.train.deploy.config import DeployConfig
+        from fvla.train.deploy.session import deploy_robot, deploy_sim
+
+        config = load_config(DeployConfig, args.config, args.set)
+        log = lambda m: print(f"{PROG}: {m}", flush=True)  # noqa: E731
+        if args.robot == "sim":
+            summary = deploy_sim(args.policy, config, args.out, stall_after_s=args.stall_after, log=log)
+        else:
+            if not args.robot.startswith("flexiv:"):
+                raise FvlaError(f"--robot {args.robot!r}: use sim or flexiv:ARM=SERIAL,ARM=SERIAL")
+            if not (args.arms and args.camera and args.workspace):
+                raise FvlaError("a real robot needs --arms arms.json, --camera camera.json and --workspace workspace.json")
+            summary = deploy_robot(args.policy, args.robot, args.source, args.arms, args.camera, args.workspace,
+                                   config, args.out, log)
+        print(f"{PROG}: {json.dumps(summary)}")
         return
     if args.command == "diagnose-bench":
         from fvla.train.placement.bench import main_bench as placement_bench
