@@ -14,7 +14,7 @@ from fvla.calibrate.gripper import box_tag_layout, load_gripper
 from fvla.calibrate.target import AprilGrid, Checkerboard, load_target
 from fvla.collect.motion import MIN_JERK_PEAK, HandPlan, Waypoint, min_jerk
 from fvla.collect.primitives import Capsule, Plane, Quad
-from fvla.collect.textures import tag_cells
+from fvla.calibrate.tags import tag_cells
 from fvla.collect.world import World
 from fvla.errors import FvlaError
 from fvla.tracking.apriltag import TagDetector

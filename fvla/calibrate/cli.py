@@ -6,6 +6,9 @@
     fvla-calibrate arms ROBOT_EPISODES --out arms.json [--camera camera.json] [--gripper G.json ...]
     fvla-calibrate state CLIP --camera camera.json --gripper G.json --labels labels.csv --out G.state
                          [--work DIR] [--config F] [--set name=value ...]
+    fvla-calibrate print target target.json --out target.pdf [--paper a4] [--landscape]
+    fvla-calibrate print tags gripper.json --out tags.pdf [--paper a4]
+    fvla-calibrate layout --body X,Y,Z --tag-size S --name NAME --out gripper.json [--faces -z:2,+y:2,+x:1,-x:1]
     fvla-calibrate bench [--synthetic-frames N] [--gripper-frames N] [--arm-poses N]
 
 ``camera`` fits the fisheye's intrinsics to a video (a well-spread subset of frames is chosen)
@@ -31,7 +34,7 @@ from fvla.calibrate.calibrate_camera import CameraCalibrationConfig, calibrate_c
 from fvla.calibrate.calibrate_gripper import calibrate_gripper
 from fvla.calibrate.layout import LayoutConfig
 from fvla.config import add_config_arguments, load_config
-from fvla.errors import run_command
+from fvla.errors import FvlaError, run_command
 
 PROG = "fvla-calibrate"
 
@@ -68,6 +71,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, required=True, help="the state model to write (G.state)")
     s.add_argument("--work", type=Path, help="keep the clip's tracking here (default: a temporary folder)")
     add_config_arguments(s, "StateConfig")
+    pr = sub.add_parser("print", help="a target or a gripper's tags as a PDF at exact scale")
+    pr.add_argument("what", choices=("target", "tags"))
+    pr.add_argument("spec", type=Path, help="target.json (print target) or gripper.json (print tags)")
+    pr.add_argument("--out", type=Path, required=True, help="the PDF")
+    pr.add_argument("--paper", default="a4", help="a4, letter, a3, a2, a1, tabloid")
+    pr.add_argument("--landscape", action="store_true")
+    lay = sub.add_parser("layout", help="a nominal gripper.json for a box-shaped body")
+    lay.add_argument("--body", required=True, help="the body's size in metres: X,Y,Z (jaw-opening, up, depth)")
+    lay.add_argument("--faces", default="-z:2,+y:2,+x:1,-x:1", help="tags per face, as FACE:COUNT items")
+    lay.add_argument("--tag-size", type=float, required=True, help="the tags' black square, metres")
+    lay.add_argument("--first-id", type=int, default=0)
+    lay.add_argument("--name", required=True, help="the gripper's name (the arm slot it fills)")
+    lay.add_argument("--jaw", default="0.084,0.012,0.085",
+                     help="open width, closed width, finger length (metres)")
+    lay.add_argument("--out", type=Path, required=True)
     b = sub.add_parser("bench", help="compare with cv2.fisheye.calibrate; prints JSON")
     b.add_argument("--synthetic-frames", type=int, default=240,
                    help="frames of the synthetic AprilGrid recording (0: skip it)")
@@ -84,6 +102,25 @@ def run(args: argparse.Namespace) -> None:
         from fvla.calibrate.bench import main_bench
 
         main_bench(args.synthetic_frames, args.scale, args.gripper_frames, args.arm_poses)
+        return
+    if args.command == "print":
+        from fvla.calibrate.gripper import load_gripper
+        from fvla.calibrate.printing import tags_pdf, target_pdf
+        from fvla.calibrate.target import load_target
+
+        printed = (target_pdf(load_target(args.spec), args.out, args.paper, args.landscape) if args.what == "target"
+                   else tags_pdf(load_gripper(args.spec), args.out, args.paper))
+        for warning in printed.warnings:
+            print(f"{PROG}: warning: {warning}", file=sys.stderr)
+        print(f"{PROG}: wrote {printed.path} ({printed.page_mm[0]:.0f} x {printed.page_mm[1]:.0f} mm page)")
+        return
+    if args.command == "layout":
+        from fvla.calibrate.gripper import BoxBody, Jaw, box_tag_layout
+
+        body, jaw = (_numbers(v, 3, option) for v, option in ((args.body, "--body"), (args.jaw, "--jaw")))
+        gripper = box_tag_layout(args.name, args.first_id, args.tag_size, BoxBody(*body), Jaw(*jaw), faces=args.faces)
+        gripper.save(args.out)
+        print(f"{PROG}: wrote {args.out}: {len(gripper.tag_ids)} tags, ids {gripper.tag_ids[0]}..{gripper.tag_ids[-1]}")
         return
     log = lambda m: print(f"{PROG} {m}", flush=True)  # noqa: E731
     overrides = list(args.set or [])
@@ -106,6 +143,16 @@ def run(args: argparse.Namespace) -> None:
         config = load_config(CameraCalibrationConfig, args.config, overrides)
         summary = calibrate_camera(args.input, args.target, args.out, config, log=log)
     print(f"{PROG}: {json.dumps(summary)}")
+
+
+def _numbers(text: str, n: int, option: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != n or min(values) <= 0:
+        raise FvlaError(f"{option} {text!r}: give {n} positive numbers in metres, comma-separated")
+    return values
 
 
 def main(argv: list[str] | None = None) -> int:

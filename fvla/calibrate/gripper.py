@@ -120,26 +120,55 @@ def _face_tag_rotation(normal_gripper: np.ndarray) -> np.ndarray:
     return np.column_stack((np.cross(y_t, z_t), y_t, z_t))
 
 
+GN01_FACES = "-z:2,+y:2,+x:1,-x:1"  # two on the back (toward the user), two on top, one on each side
+
+
+def parse_faces(spec: str) -> list[tuple[np.ndarray, int]]:
+    """``"-z:2,+y:2,+x:1,-x:1"``: per face of the box (its outward normal in the gripper frame) the
+    number of tags on it."""
+    faces = []
+    for item in spec.split(","):
+        try:
+            face, count = item.strip().split(":")
+            sign, axis = {"+": 1.0, "-": -1.0}[face[0]], "xyz".index(face[1])
+            n = int(count)
+        except (ValueError, KeyError, IndexError):
+            raise FvlaError(f"faces {spec!r}: give FACE:COUNT items such as -z:2,+y:2,+x:1,-x:1") from None
+        if len(face) != 2 or n < 1:
+            raise FvlaError(f"faces {spec!r}: {item!r} is not a face (+x .. -z) with at least one tag")
+        normal = np.zeros(3)
+        normal[axis] = sign
+        faces.append((normal, n))
+    if any((faces[i][0] == faces[j][0]).all() for i in range(len(faces)) for j in range(i)):
+        raise FvlaError(f"faces {spec!r}: a face is listed twice")
+    return faces
+
+
 def box_tag_layout(name: str, first_id: int, tag_size_m: float = 0.03,
-                   body: BoxBody = BoxBody(), jaw: Jaw = Jaw(), proud_m: float = 0.0005) -> Gripper:
-    """The nominal GN01-like layout: six tags on a box body held by a pistol grip under its -y
-    face: two on the back (-z, toward the user), two on the +y face, one on each of the ±x
-    faces, glued ``proud_m`` off the face. Ids ``first_id`` .. ``first_id + 5``."""
+                   body: BoxBody = BoxBody(), jaw: Jaw = Jaw(), proud_m: float = 0.0005,
+                   faces: str = GN01_FACES) -> Gripper:
+    """A nominal layout of tags on a box body (by default the GN01-like one, six tags: the body is
+    held by a pistol grip under its -y face), glued ``proud_m`` off their faces, ids from
+    ``first_id`` in the order of ``faces``. The tags of one face sit side by side along its
+    longer edge, each centred in an equal share of it; a tag with its white border (10/8 of its
+    size) must fit its share."""
     half = body.half_extents_m()
     centre = body.centre_gripper(jaw)
     quiet = tag_size_m * 10 / 8  # the tag with its one-module white border
-    if quiet > half[0] or quiet > 2 * half[1] or quiet > 2 * half[2]:
-        raise FvlaError(f"a {tag_size_m * 100:.1f} cm tag does not fit twice on the faces of a "
-                        f"{body.size_x_m}x{body.size_y_m}x{body.size_z_m} m body; use smaller tags")
-    spots = []  # (outward normal, offset within the face)
-    for normal in (np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0])):
-        for dx in (-half[0] / 2, half[0] / 2):
-            spots.append((normal, np.array([dx, 0.0, 0.0])))
-    for sign in (1.0, -1.0):
-        spots.append((np.array([sign, 0.0, 0.0]), np.zeros(3)))
     poses = []
-    for normal, along in spots:
-        t = centre + along + normal * (half @ np.abs(normal) + proud_m)
-        poses.append(se3.transform(_face_tag_rotation(normal), t))
+    for normal, count in parse_faces(faces):
+        axis = int(np.argmax(np.abs(normal)))
+        in_plane = [k for k in range(3) if k != axis]
+        along = max(in_plane, key=lambda k: half[k])  # the face's longer edge
+        across = next(k for k in in_plane if k != along)
+        if quiet > 2 * half[along] / count or quiet > 2 * half[across]:
+            raise FvlaError(f"{count} tag(s) of {tag_size_m * 100:.1f} cm (with their white border) do not fit the "
+                            f"{'+' if normal[axis] > 0 else '-'}{'xyz'[axis]} face of a {body.size_x_m}x{body.size_y_m}"
+                            f"x{body.size_z_m} m body; use smaller tags or fewer on that face")
+        for i in range(count):
+            offset = np.zeros(3)
+            offset[along] = ((i + 0.5) / count - 0.5) * 2 * half[along]
+            t = centre + offset + normal * (half[axis] + proud_m)
+            poses.append(se3.transform(_face_tag_rotation(normal), t))
     return Gripper(name=name, tag_family="tag36h11", tag_size_m=tag_size_m,
-                   tag_ids=tuple(range(first_id, first_id + 6)), T_gripper_tag=tuple(poses), jaw=jaw)
+                   tag_ids=tuple(range(first_id, first_id + len(poses))), T_gripper_tag=tuple(poses), jaw=jaw)

@@ -6,6 +6,7 @@
     fvla-train diagnose SHARDS --work WORK --camera camera.json --out DIAG [--set name=value ...]
     fvla-train bench [--seeds 3] [--pretrain-steps N] [--robot-steps N]
     fvla-train diagnose-bench [--episodes 12] [--steps 800]
+    fvla-train deploy-bench [--seconds 10]
     fvla-train deploy --policy RUN|reach --robot sim|flexiv:left=SERIAL,right=SERIAL --out ROLLOUT [...]
 
 ``pretrain`` trains the built-in policy (``--model``: fisheye-vla or one of the paper's ablations,
@@ -75,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--out", type=Path, required=True, help="the rollout's folder (rollout.mp4, .mcap, episodes.csv)")
     dp.add_argument("--stall-after", type=float, help="simulation: the camera stops delivering after this many seconds")
     add_config_arguments(dp, "DeployConfig")
+    dpb = sub.add_parser("deploy-bench", help="the loop's rate and latency breakdown in real time; JSON")
+    dpb.add_argument("--seconds", type=float, default=10.0)
+    dpb.add_argument("--scale", type=float, default=1.0, help="the camera's resolution against 1944²")
     e = sub.add_parser("eval", help="endpoint error on a split, with a bootstrap interval")
     e.add_argument("run", type=Path)
     e.add_argument("shards", type=Path)
@@ -90,6 +94,11 @@ def run(args: argparse.Namespace) -> None:
 
         main_bench(args.seeds, args.pretrain_steps, args.robot_steps, args.human_episodes, args.robot_episodes,
                    args.seconds, args.cache, args.plot, args.draws)
+        return
+    if args.command == "deploy-bench":
+        from fvla.train.deploy.bench import main_bench as deploy_bench
+
+        deploy_bench(args.seconds, args.scale)
         return
     if args.command == "deploy":
         from fvla.config import load_config
