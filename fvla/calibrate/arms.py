@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+import json
 from pathlib import Path
 
 import cv2
@@ -30,7 +31,7 @@ from fvla.calibrate.pnp import pose_from_rays
 from fvla.calibrate.layout import TagSighting
 from fvla.collect.recording import PoseTrack
 from fvla.errors import FvlaError
-from fvla.files import read_json
+from fvla.files import read_json, write_text_atomic
 
 Z_KEY, X_KEY = gtsam.symbol("z", 0), gtsam.symbol("x", 0)
 
@@ -225,6 +226,14 @@ class ArmMount:
     arm: str
     T_cam_base: np.ndarray
     T_ee_gripper: np.ndarray
+
+
+def save_arms(path: str | Path, mounts: dict[str, ArmMount]) -> None:
+    """Write ``arms.json``: per arm ``T_cam_base`` and ``T_ee_gripper`` as ``x y z qx qy qz qw``."""
+    data = {arm: {"T_cam_base": [round(float(v), 9) for v in se3.pose7_from_matrix(m.T_cam_base)],
+                  "T_ee_gripper": [round(float(v), 9) for v in se3.pose7_from_matrix(m.T_ee_gripper)]}
+            for arm, m in mounts.items()}
+    write_text_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 def load_arms(path: str | Path) -> dict[str, ArmMount]:

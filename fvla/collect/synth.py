@@ -29,6 +29,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from fvla.calibrate import se3
+from fvla.calibrate.arms import ArmMount, save_arms
 from fvla.calibrate.camera import FisheyeCamera, paper_camera
 from fvla.calibrate.gripper import BoxBody, Gripper, Jaw, box_tag_layout
 from fvla.calibrate.target import AprilGrid, Checkerboard, Target
@@ -620,10 +621,7 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
     actors = [HandheldGripper(g, body, held_by_hand=False) for g in grippers]
     robot_config = replace(config, hands=config.hands or 2, leave_field_prob=0.0)
     write_rig(folder, cam, grippers)
-    write_text_atomic(folder / "truth" / "arms.json", json.dumps(
-        {name: {"T_cam_base": [round(float(v), 9) for v in se3.pose7_from_matrix(T)],
-                "T_ee_gripper": [round(float(v), 9) for v in se3.pose7_from_matrix(T_EE_GRIPPER)]}
-         for name, T in bases.items()}, indent=1) + "\n")
+    save_arms(folder / "truth" / "arms.json", {name: ArmMount(name, T, T_EE_GRIPPER) for name, T in bases.items()})
     index, frames, t0_ns = [], 0, EPOCH_NS + 10**12
     plans = [(f"ep{e:03d}", np.random.default_rng([config.seed, 4, e])) for e in range(config.robot_episodes)]
     if config.arm_calibration_poses > 0:

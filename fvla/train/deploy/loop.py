@@ -21,6 +21,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from fvla.calibrate import se3
+from fvla.calibrate.arms import save_arms
 from fvla.collect.recording import RobotRecordingWriter
 from fvla.collect.video import VideoWriter
 from fvla.dataset.actions import ACTION_PER_SLOT, chunk_poses
@@ -194,9 +195,11 @@ def run_loop(policy: PolicyFn, robot: Robot, camera: Camera, clock: Clock, build
             if isinstance(inference, ThreadedInference):
                 inference.close()
     elapsed = (clock.now_ns() - t0) * 1e-9
-    if out is not None:
+    if out is not None:  # a raw folder with its rig: fvla-dataset run OUT --camera OUT/camera.json --arms OUT/arms.json
         write_csv_atomic(out / "episodes.csv", ["episode", "instruction", "domain"],
                          [["rollout", builder.instruction, "robot"]])
+        builder.renderer.camera.save(out / "camera.json")
+        save_arms(out / "arms.json", builder.mounts)
     summary = {"reason": reason, "ticks": tick, "sent": sent, "seconds": round(elapsed, 3),
                "achieved_hz": round(tick / elapsed, 2) if elapsed > 0 else 0.0,
                "stale_steps_dropped": scheduler.dropped, "clamps": dict(safety.counts),
