@@ -563,3 +563,62 @@ def test_the_lerobot_export_follows_both_layouts_and_loads_in_lerobot(built, tmp
         ran.append(report["lerobot"])
     if not ran:
         pytest.skip("layouts checked against the specification; run tests/lerobot/setup.sh to load them in lerobot")
+
+
+# -- executors: a local pool and Ray give the same bytes; an interrupted run resumes ------------
+
+def test_ray_gives_the_same_bytes_as_the_local_run(built, tmp_path):
+    """Tracks and samples made by Ray tasks (a local Ray instance) equal the fixture's, which the
+    pipeline made in this process (tracking) and in a local process pool (samples)."""
+    pytest.importorskip("ray")
+    import ray
+
+    from fvla.executor import RayExecutor
+    from fvla.tracking.detect import detect
+    from fvla.tracking.smooth import smooth
+
+    camera, config = built["camera"], replace(built["configs"][4], workers=1)
+    grippers = [load_gripper(p) for p in built["inputs"].grippers]
+    work = tmp_path / "work"
+    shutil.copytree(built["work"], work, ignore=shutil.ignore_patterns("dataset", "samples.*", "smooth.json"))
+    for name in ("detect.json", "track.csv", "tags.csv"):
+        (work / "one/handheld/ep000" / name).unlink()
+    try:
+        executor = RayExecutor("local", num_cpus=2)
+        run = detect(work, camera, grippers, built["configs"][0], "*/handheld/*", executor=executor)
+        assert run["done"] == 1 and run["unchanged"] == 1 and run["executor"] == "ray"
+        assert smooth(work, camera, grippers, built["configs"][1], "*/handheld/*", executor=executor)["done"] == 2
+        summary = build(work, camera, work / "dataset", RenderConfig(), config, None, grippers, "*/handheld/*",
+                        executor=executor)
+        assert summary["failed"] == 0 and summary["rendered"] == 2
+    finally:
+        ray.shutdown()
+    for name in ("one/handheld/ep000/tags.csv", "one/handheld/ep000/track.csv", "two/handheld/ep000/track.csv",
+                 "one/handheld/ep000/samples.tar", "two/handheld/ep000/samples.tar"):
+        assert (work / name).read_bytes() == (built["work"] / name).read_bytes(), name
+
+
+def test_an_interrupted_stage_leaves_no_partial_output_and_resumes_where_it_stopped(built, tmp_path, monkeypatch):
+    from fvla.tracking import smooth as smooth_module
+    from fvla.tracking.smooth import smooth
+
+    work = tmp_path / "work"
+    shutil.copytree(built["work"], work, ignore=shutil.ignore_patterns("dataset", "samples.*", "smooth.json", "track.csv"))
+    camera, grippers = built["camera"], [load_gripper(p) for p in built["inputs"].grippers]
+    real_job = smooth_module.smooth_job
+
+    def interrupted(work, record, *args):  # the run is killed when it reaches the second episode
+        if record.episode == "two/handheld/ep000":
+            raise KeyboardInterrupt
+        return real_job(work, record, *args)
+
+    monkeypatch.setattr(smooth_module, "smooth_job", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        smooth(work, camera, grippers, built["configs"][1], "*/handheld/*")
+    assert (work / "one/handheld/ep000/smooth.json").exists() and (work / "one/handheld/ep000/track.csv").exists()
+    assert not (work / "two/handheld/ep000/smooth.json").exists()
+    assert not list(work.rglob("*.tmp")) and not list(work.rglob(".*.part"))
+    monkeypatch.undo()
+    again = smooth(work, camera, grippers, built["configs"][1], "*/handheld/*")
+    assert again["unchanged"] == 1 and again["done"] == 1  # the finished episode is not redone
+    assert (work / "two/handheld/ep000/track.csv").read_bytes() == (built["work"] / "two/handheld/ep000/track.csv").read_bytes()

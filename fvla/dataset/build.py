@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import fnmatch
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
@@ -29,6 +27,7 @@ from fvla.dataset.manifest import arms_record, assemble_shards, calibration_hash
 from fvla.dataset.samples import SAMPLES_FILE, render_episode
 from fvla.dataset.trajectories import EpisodeTracks, human_tracks, robot_tracks
 from fvla.errors import FvlaError
+from fvla.executor import Executor, ExecutorConfig, make_executor
 from fvla.render.config import RenderConfig
 from fvla.tracking import stage_state
 
@@ -111,7 +110,8 @@ def _render_job(work: str, episode: str, camera_dict: dict, render_config: Rende
 
 def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig, config: DatasetConfig,
                   mounts: dict[str, ArmMount] | None, episodes: str = "*",
-                  log: Callable[[str], None] = lambda m: None) -> tuple[dict, dict[str, dict]]:
+                  log: Callable[[str], None] = lambda m: None,
+                  executor: Executor | None = None) -> tuple[dict, dict[str, dict]]:
     """Render every episode whose samples are not up to date; returns the run's summary and,
     per usable episode, its sample summary (from this run or the last)."""
     started = time.perf_counter()
@@ -143,24 +143,14 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
         log(f"[samples {done}/{len(jobs)}] {episode}: {summary['samples']} samples of {summary['frames']} frames "
             f"in {summary['render_s']} s")
 
-    args = lambda ep: (str(work), ep, camera.to_dict(), render_config, config, mounts)  # noqa: E731
-    if config.processes == 1 or len(jobs) <= 1:
-        for episode in jobs:
-            try:
-                finish(episode, _render_job(*args(episode)))
-            except FvlaError as exc:
-                failed[episode] = str(exc)
-                log(f"  {episode}: failed: {exc}")
-    else:
-        context = multiprocessing.get_context("spawn")  # the parent may hold decoder threads
-        with ProcessPoolExecutor(min(config.processes, len(jobs)), mp_context=context) as pool:
-            futures = {ep: pool.submit(_render_job, *args(ep)) for ep in jobs}
-            for episode, future in futures.items():
-                try:
-                    finish(episode, future.result())
-                except FvlaError as exc:
-                    failed[episode] = str(exc)
-                    log(f"  {episode}: failed: {exc}")
+    executor = executor or make_executor(ExecutorConfig(workers=config.processes))
+    jobs_args = {ep: (str(work), ep, camera.to_dict(), render_config, config, mounts) for ep in jobs}
+    for episode, outcome in executor.map(_render_job, jobs_args):
+        if isinstance(outcome, FvlaError):
+            failed[episode] = str(outcome)
+            log(f"  {episode}: failed: {outcome}")
+        else:
+            finish(episode, outcome)
     summaries = {}
     for rec in records:
         if rec.episode in failed:
@@ -179,13 +169,13 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
 def build(work: str | Path, camera: FisheyeCamera, out: str | Path | None = None,
           render_config: RenderConfig = RenderConfig(), config: DatasetConfig = DatasetConfig(),
           arms: str | Path | None = None, grippers: list | None = None, episodes: str = "*",
-          log: Callable[[str], None] = lambda m: None) -> dict:
-    """Samples for every episode of ``work``, then shards and manifest in ``out``
-    (default ``WORK/dataset``). Returns the summary."""
+          log: Callable[[str], None] = lambda m: None, executor: Executor | None = None) -> dict:
+    """Samples for every episode of ``work`` (on ``executor``: a local pool by default), then
+    shards and manifest in ``out`` (default ``WORK/dataset``). Returns the summary."""
     work = Path(work)
     out = Path(out) if out is not None else work / "dataset"
     mounts = load_arms(arms) if arms is not None else None
-    run, summaries = build_samples(work, camera, render_config, config, mounts, episodes, log)
+    run, summaries = build_samples(work, camera, render_config, config, mounts, episodes, log, executor)
     if not summaries:
         raise FvlaError(f"{work}: no episode gave samples ({'; '.join(f'{e}: {m}' for e, m in run['failures'].items())})")
     started = time.perf_counter()

@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 
 from fvla.config import add_config_arguments, load_configs
+from fvla.executor import add_executor_arguments, executor_from_args
 from fvla.errors import run_command
 
 PROG = "fvla-dataset"
@@ -43,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dataset", type=Path, help="where the shards go (default WORK/dataset)")
     r.add_argument("--episodes", default="*", help="only episodes whose id matches this pattern")
     r.add_argument("--no-view", action="store_true", help="skip the Rerun recording of one episode")
+    add_executor_arguments(r)
     add_config_arguments(r, "DetectConfig, SmoothConfig, StateConfig, RenderConfig and DatasetConfig")
     b = sub.add_parser("build", help="samples and shards from a tracked work folder")
     b.add_argument("work", type=Path, help="the work folder (fvla-track run's --out)")
@@ -51,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--arms", type=Path, help="arms.json, for robot episodes")
     b.add_argument("--out", type=Path, help="the dataset folder (default WORK/dataset)")
     b.add_argument("--episodes", default="*", help="only episodes whose id matches this pattern")
+    add_executor_arguments(b)
     add_config_arguments(b, "RenderConfig and DatasetConfig")
     v = sub.add_parser("view", help="samples as a contact sheet: views, rays, the chunk's future tool points")
     v.add_argument("dataset", type=Path, help="the dataset folder")
@@ -69,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--loader-samples", type=int, default=3000, help="samples the loader benchmark reads")
     bench.add_argument("--cache", type=Path, default=Path("out/bench-dataset"),
                        help="where the synthetic session is kept between runs")
+    scale = sub.add_parser("bench-scale", help="episodes per minute on 1, 2 and N workers and on Ray; prints JSON")
+    scale.add_argument("--episodes", type=int, default=4)
+    scale.add_argument("--seconds", type=float, default=3.0, help="length of each synthetic episode")
+    scale.add_argument("--cache", type=Path, default=Path("out/bench-scale"))
     return parser
 
 
@@ -79,7 +86,8 @@ def run(args: argparse.Namespace) -> None:
 
         configs = load_configs(CONFIGS, args.config, args.set)
         result = run_pipeline(PipelineInputs(args.raw, args.camera, args.gripper, args.out, args.state_model,
-                                             args.arms, args.dataset, args.episodes, not args.no_view),
+                                             args.arms, args.dataset, args.episodes, not args.no_view,
+                                             executor_from_args(args)),
                               configs, log=log)
         print(result["table"])
         print(f"{PROG}: {json.dumps({k: v for k, v in result.items() if k != 'table'})}")
@@ -92,7 +100,8 @@ def run(args: argparse.Namespace) -> None:
 
         render_config, dataset_config = load_configs((RenderConfig, DatasetConfig), args.config, args.set)
         summary = build(args.work, load_camera(args.camera), args.out, render_config, dataset_config, args.arms,
-                        [load_gripper(g) for g in args.gripper], args.episodes, log=log)
+                        [load_gripper(g) for g in args.gripper], args.episodes, log=log,
+                        executor=executor_from_args(args))
         print(f"{PROG}: {json.dumps(summary)}")
     elif args.command == "view":
         from fvla.dataset.sheet import write_sheet
@@ -106,6 +115,10 @@ def run(args: argparse.Namespace) -> None:
         from fvla.dataset.bench import main_bench
 
         main_bench(args.episodes, args.seconds, args.loader_samples, args.cache)
+    elif args.command == "bench-scale":
+        from fvla.dataset.bench_scale import main_bench as scale_bench
+
+        scale_bench(args.cache, args.episodes, args.seconds)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Callable
 
 from fvla.calibrate.camera import load_camera
+from fvla.executor import Executor
 from fvla.collect.ingest import ingest
 from fvla.dataset.build import build
 from fvla.dataset.config import DatasetConfig
@@ -39,6 +40,7 @@ class PipelineInputs:
     dataset: Path | None = None  # default WORK/dataset
     episodes: str = "*"
     view: bool = True  # write a Rerun recording of one episode
+    executor: Executor | None = None  # where episodes run (None: in this process; build keeps its own pool)
 
 
 def run_pipeline(inputs: PipelineInputs, configs: tuple = tuple(c() for c in CONFIGS),
@@ -59,12 +61,14 @@ def run_pipeline(inputs: PipelineInputs, configs: tuple = tuple(c() for c in CON
         return out[name]
 
     stage("ingest", lambda: ingest(inputs.raw, inputs.out, camera, camera_path=inputs.camera, log=log))
-    stage("detect", lambda: detect(inputs.out, camera, grippers, detect_config, inputs.episodes, log=log))
-    stage("smooth", lambda: smooth(inputs.out, camera, grippers, smooth_config, inputs.episodes, log=log))
+    run_on = inputs.executor
+    stage("detect", lambda: detect(inputs.out, camera, grippers, detect_config, inputs.episodes, log=log, executor=run_on))
+    stage("smooth", lambda: smooth(inputs.out, camera, grippers, smooth_config, inputs.episodes, log=log, executor=run_on))
     if inputs.state_models:
-        stage("state", lambda: state(inputs.out, camera, grippers, inputs.state_models, state_config, inputs.episodes, log=log))
+        stage("state", lambda: state(inputs.out, camera, grippers, inputs.state_models, state_config, inputs.episodes,
+                                     log=log, executor=run_on))
     built = stage("build", lambda: build(inputs.out, camera, inputs.dataset, render_config, dataset_config,
-                                         inputs.arms, grippers, inputs.episodes, log=log))
+                                         inputs.arms, grippers, inputs.episodes, log=log, executor=run_on))
     manifest = read_manifest(built["out"])
     if inputs.view:
         stage("view", lambda: {"rrd": _view_one(inputs.out, camera, grippers, manifest, log)})

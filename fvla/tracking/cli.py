@@ -28,6 +28,7 @@ import sys
 from pathlib import Path
 
 from fvla.config import add_config_arguments, load_configs
+from fvla.executor import add_executor_arguments, executor_from_args
 from fvla.errors import FvlaError, run_command
 
 PROG = "fvla-track"
@@ -51,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
         d.add_argument("--state-model", type=Path, action="append", default=[], required=name == "state",
                        help="a gripper's state model (fvla-calibrate state), once per gripper")
         add_config_arguments(d, settings)
+        add_executor_arguments(d)
     b = sub.add_parser("bench", help="accuracy and speed against the naive baseline; prints JSON")
     b.add_argument("--episodes", type=int, default=2, help="synthetic handheld episodes")
     b.add_argument("--seconds", type=float, default=8.0, help="length of each")
@@ -101,14 +103,16 @@ def run_stages(args: argparse.Namespace) -> None:
         raise FvlaError("--state-model is for fvla-track state or run; detect does not classify")
     load_models(args.state_model, grippers)  # a wrong model fails before hours of detection
     summary = {}
+    executor = executor_from_args(args)
     if args.command in ("detect", "run"):
         ingested = ingest(args.raw, args.out, camera, camera_path=args.camera, log=log)
         log(f"ingest: {json.dumps(ingested)}")
-        summary["detect"] = detect(args.out, camera, grippers, detect_config, args.episodes, log=log)
+        summary["detect"] = detect(args.out, camera, grippers, detect_config, args.episodes, log=log, executor=executor)
     if args.command in ("smooth", "run"):
-        summary["smooth"] = smooth(args.out, camera, grippers, smooth_config, args.episodes, log=log)
+        summary["smooth"] = smooth(args.out, camera, grippers, smooth_config, args.episodes, log=log, executor=executor)
     if args.command == "state" or (args.command == "run" and args.state_model):
-        summary["state"] = state(args.out, camera, grippers, args.state_model, state_config, args.episodes, log=log)
+        summary["state"] = state(args.out, camera, grippers, args.state_model, state_config, args.episodes, log=log,
+                                 executor=executor)
     print(f"{PROG}: {json.dumps(summary[args.command] if args.command != 'run' else summary)}")
 
 

@@ -23,6 +23,7 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode
 from fvla.collect.raw import read_frames_csv
+from fvla.executor import Executor
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, track_row
@@ -141,9 +142,15 @@ def detect_episode(work: Path, record: EpisodeRecord, camera: FisheyeCamera, gri
     return summary
 
 
+def detect_job(work: str, record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gripper],
+               config: DetectConfig) -> dict:
+    """One episode, as an executor runs it."""
+    return detect_episode(Path(work), record, camera, grippers, config)
+
+
 def detect(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
            config: DetectConfig = DetectConfig(), episodes: str = "*",
-           log: Callable[[str], None] = lambda m: None) -> dict:
+           log: Callable[[str], None] = lambda m: None, executor: Executor | None = None) -> dict:
     """Detect in every ingested episode of ``work`` (those matching the ``episodes`` pattern);
     an episode that fails is reported and skipped. Returns the run's summary."""
     check_disjoint(grippers)
@@ -151,8 +158,7 @@ def detect(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
     run, done = stage_state.run_episodes(
         work, "detect", episodes, FILES,
         key_of=lambda record, folder: fingerprint(record, camera, grippers, config),
-        process=lambda record, folder: detect_episode(work, record, camera, grippers, config, log),
-        describe=_episode_line, log=log)
+        job=detect_job, args=(camera, grippers, config), describe=_episode_line, log=log, executor=executor)
     return {**run, "frames": sum(s["frames"] for s in done),
             "gripper_frames_measured": sum(g["measured"] for s in done for g in s["grippers"].values())}
 

@@ -22,6 +22,8 @@ import numpy as np
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.collect.raw import read_frames_csv
+from fvla.collect.ingest import EpisodeRecord, episode_dir
+from fvla.executor import Executor
 from fvla.errors import FvlaError
 from fvla.files import read_csv_rows, write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose, track_row
@@ -100,9 +102,15 @@ def read_sigmas(path: Path) -> dict[tuple[int, str], tuple[float, float]]:
             for r in rows if r["pos_sigma_mm"]}
 
 
+def smooth_job(work: str, record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gripper],
+               config: SmoothConfig) -> dict:
+    """One episode, as an executor runs it."""
+    return smooth_episode(episode_dir(Path(work), record.episode), camera, grippers, config)
+
+
 def smooth(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
            config: SmoothConfig = SmoothConfig(), episodes: str = "*",
-           log: Callable[[str], None] = lambda m: None) -> dict:
+           log: Callable[[str], None] = lambda m: None, executor: Executor | None = None) -> dict:
     """Smooth every detected episode of ``work`` (matching ``episodes``); an episode that fails
     (or was never detected) is reported and skipped. Returns the run's summary."""
 
@@ -118,8 +126,7 @@ def smooth(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
                          f"interpolated, {s['untrusted']} untrusted, {s['lost']} lost" for name, s in summary.items())
 
     return stage_state.run_episodes(Path(work), "smooth", episodes, ("track.csv", "track_sigma.csv"), key_of,
-                                    lambda record, folder: smooth_episode(folder, camera, grippers, config),
-                                    describe, log)[0]
+                                    smooth_job, (camera, grippers, config), describe, log, executor)[0]
 
 
 def _median(values: list[float]) -> float | None:

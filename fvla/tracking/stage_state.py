@@ -13,6 +13,7 @@ from typing import Callable, Iterable
 
 from fvla.collect.ingest import EpisodeRecord, episode_dir, read_index
 from fvla.errors import FvlaError
+from fvla.executor import Executor
 from fvla.files import write_text_atomic
 
 
@@ -36,34 +37,44 @@ def record(folder: Path, stage: str, key: str, summary: dict) -> None:
 
 
 def run_episodes(work: Path, stage: str, episodes: str, files: Iterable[str],
-                 key_of: Callable[[EpisodeRecord, Path], str], process: Callable[[EpisodeRecord, Path], dict],
-                 describe: Callable[[dict], str], log: Callable[[str], None]) -> tuple[dict, list[dict]]:
-    """Run ``process`` on every ingested episode of ``work`` matching ``episodes`` whose
-    outputs (``files``) are not up to date with ``key_of``'s fingerprint; an episode whose
-    fingerprint or processing raises FvlaError is reported and skipped. Returns the run's
-    summary and the summaries of the episodes done."""
+                 key_of: Callable[[EpisodeRecord, Path], str], job: Callable[..., dict], args: tuple,
+                 describe: Callable[[dict], str], log: Callable[[str], None],
+                 executor: Executor | None = None) -> tuple[dict, list[dict]]:
+    """Run ``job(work, record, *args)`` (a module-level function, so that a process pool or Ray
+    can run it) on every ingested episode of ``work`` matching ``episodes`` whose outputs
+    (``files``) are not up to date with ``key_of``'s fingerprint; an episode whose fingerprint or
+    processing raises FvlaError is reported and skipped. An episode is recorded as done once its
+    job has returned, here, so an interrupted run redoes exactly what it did not finish. Returns
+    the run's summary and the summaries of the episodes done."""
     started = time.perf_counter()
     records = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
     if not records:
         raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
     files = tuple(files)
     done: list[dict] = []
-    unchanged, failed = 0, {}
-    for n, rec in enumerate(records, 1):
+    unchanged, failed, keys, jobs = 0, {}, {}, {}
+    for rec in records:
         folder = episode_dir(work, rec.episode)
         try:
             key = key_of(rec, folder)
-            if up_to_date(folder, stage, key, files):
-                unchanged += 1
-                continue
-            forget(folder, stage)
-            summary = process(rec, folder)
         except FvlaError as exc:
             failed[rec.episode] = str(exc)
             log(f"  {rec.episode}: failed: {exc}")
             continue
-        record(folder, stage, key, summary)
-        done.append(summary)
-        log(f"[{n}/{len(records)}] {rec.episode}: {describe(summary)}")
+        if up_to_date(folder, stage, key, files):
+            unchanged += 1
+            continue
+        forget(folder, stage)
+        keys[rec.episode] = key
+        jobs[rec.episode] = (str(work), rec, *args)
+    executor = executor or Executor()
+    for n, (episode, outcome) in enumerate(executor.map(job, jobs), 1):
+        if isinstance(outcome, FvlaError):
+            failed[episode] = str(outcome)
+            log(f"  {episode}: failed: {outcome}")
+            continue
+        record(episode_dir(work, episode), stage, keys[episode], outcome)
+        done.append(outcome)
+        log(f"[{n}/{len(jobs)}] {episode}: {describe(outcome)}")
     return ({"episodes": len(records), "done": len(done), "unchanged": unchanged, "failed": len(failed),
-             "failures": failed, "seconds": round(time.perf_counter() - started, 2)}, done)
+             "failures": failed, "executor": executor.name, "seconds": round(time.perf_counter() - started, 2)}, done)

@@ -23,7 +23,8 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
-from fvla.collect.ingest import episode_dir, open_episode
+from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode
+from fvla.executor import Executor
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose
@@ -194,7 +195,7 @@ def load_models(paths: Iterable[str | Path], grippers: list[Gripper]) -> tuple[d
 
 def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], model_paths: Iterable[str | Path],
           config: StateConfig = StateConfig(), episodes: str = "*",
-          log: Callable[[str], None] = lambda m: None) -> dict:
+          log: Callable[[str], None] = lambda m: None, executor: Executor | None = None) -> dict:
     """Classify and decode every tracked episode of ``work`` (matching ``episodes``); an episode
     that fails (or was never tracked) is reported and skipped. Returns the run's summary."""
     work = Path(work)
@@ -211,15 +212,25 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
         return hashlib.sha256(json.dumps({"tracked": tracked, "models": digests, "decoding": decoding},
                                          sort_keys=True).encode()).hexdigest()
 
-    def process(record, folder: Path) -> dict:
-        rows, states = classify_episode(work, record.episode, camera, grippers, models, config, timer)
-        write_state(folder, rows, states)
-        return summarise(states)
-
     def describe(summary: dict) -> str:
         return "; ".join(f"{name} {s['classified']}/{s['frames']} classified, transitions at {s['transitions'] or 'none'}"
-                         if s["classified"] else f"{name} never measured: no state" for name, s in summary.items())
+                         if s["classified"] else f"{name} never measured: no state"
+                         for name, s in summary.items() if name != "timing")
 
-    run, _ = stage_state.run_episodes(work, "state", episodes, ("state.csv", "track.csv"), key_of, process,
-                                      describe, log)
+    run, done = stage_state.run_episodes(work, "state", episodes, ("state.csv", "track.csv"), key_of, state_job,
+                                         (camera, grippers, models, config), describe, log, executor)
+    for summary in done:  # each job timed its own views
+        t = summary.pop("timing")
+        timer.render_s, timer.classify_s, timer.views = (timer.render_s + t["render_s"],
+                                                         timer.classify_s + t["classify_s"], timer.views + t["views"])
     return {**run, **timer.ms_per_view()}
+
+
+def state_job(work: str, record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gripper],
+              models: dict[str, StateModel], config: StateConfig) -> dict:
+    """One episode, as an executor runs it: its summary carries its views' timing."""
+    timer = ViewTimer()
+    rows, states = classify_episode(Path(work), record.episode, camera, grippers, models, config, timer)
+    write_state(episode_dir(Path(work), record.episode), rows, states)
+    return {**summarise(states), "timing": {"render_s": timer.render_s, "classify_s": timer.classify_s,
+                                            "views": timer.views}}

@@ -1,0 +1,84 @@
+"""``fvla-dataset bench-scale``: episodes per minute through the per-episode stages (detect,
+smooth, build) with 1 worker (this process), a local pool of 2 and of every core, and Ray on
+this machine (``ray.init`` with every core), on one synthetic session; each run starts from the
+same ingested work folder with no stage done, and its outputs are checked to be the same bytes
+as the first run's. JSON lines.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+from fvla.calibrate.camera import load_camera
+from fvla.calibrate.gripper import load_gripper
+from fvla.collect.ingest import ingest
+from fvla.collect.synth import SynthConfig, synth
+from fvla.dataset.build import build
+from fvla.dataset.config import DatasetConfig
+from fvla.executor import Executor, PoolExecutor, RayExecutor
+from fvla.render.config import RenderConfig
+from fvla.tracking.config import DetectConfig
+from fvla.tracking.detect import detect
+from fvla.tracking.smooth import smooth
+from fvla.tracking.smoother import SmoothConfig
+
+OUTPUTS = ("track.csv", "tags.csv", "samples.tar")
+
+
+def emit(line: dict) -> None:
+    print(json.dumps(line), flush=True)
+
+
+def digest(work: Path) -> str:
+    h = hashlib.sha256()
+    for path in sorted(p for p in work.rglob("*") if p.name in OUTPUTS):
+        h.update(path.relative_to(work).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def main_bench(cache: Path, episodes: int = 4, seconds: float = 3.0) -> list[dict]:
+    session = cache / "session"
+    config = SynthConfig(episodes=episodes, robot_episodes=0, hands=2, seconds=seconds, scale=0.5,
+                         calibration_frames=0, seed=41, tag_size_m=0.04)
+    if not (session / "synth.json").exists() or json.loads((session / "synth.json").read_text())["config"] != \
+            json.loads(json.dumps(config.__dict__)):
+        shutil.rmtree(cache, ignore_errors=True)
+        synth(session, config, log=lambda m: None)
+    raw = session / "handheld"
+    camera = load_camera(raw / "camera.json")
+    grippers = [load_gripper(raw / f"{n}.gripper.json") for n in ("left", "right")]
+    base = cache / "ingested"
+    shutil.rmtree(base, ignore_errors=True)
+    ingest(raw, base, camera, log=lambda m: None)
+    cores = os.cpu_count() or 1
+    runs = [("1 worker", lambda: Executor()), ("2 workers", lambda: PoolExecutor(2)),
+            (f"{cores} workers", lambda: PoolExecutor(cores)), (f"ray, {cores} CPUs", lambda: RayExecutor("local", num_cpus=cores))]
+    lines, first = [], None
+    for name, make in runs:
+        work = cache / "work"
+        shutil.rmtree(work, ignore_errors=True)
+        shutil.copytree(base, work)
+        executor = make()
+        started = time.perf_counter()
+        try:
+            detect(work, camera, grippers, DetectConfig(), executor=executor)
+            smooth(work, camera, grippers, SmoothConfig(max_sigma_mm=15.0), executor=executor)
+            build(work, camera, None, RenderConfig(), DatasetConfig(val_fraction=0.0), None, grippers, executor=executor)
+        finally:
+            if isinstance(executor, RayExecutor):
+                executor.ray.shutdown()
+        seconds_taken = time.perf_counter() - started
+        outputs = digest(work)
+        first = first or outputs
+        line = {"bench": "scale", "executor": name, "episodes": episodes, "frames_per_episode": int(seconds * 30),
+                "camera": f"{camera.width}x{camera.height}", "seconds": round(seconds_taken, 1),
+                "episodes_per_min": round(60 * episodes / seconds_taken, 2), "same_bytes_as_first": outputs == first}
+        emit(line)
+        lines.append(line)
+    return lines
