@@ -161,16 +161,19 @@ def test_contrasts_recover_a_known_effect_and_the_oracle_counts_near_ee_hits():
                          "two_handed": True, "with_objects": True, "with_three_objects": True, "still": f < 3,
                          "exact_pairs": [(g - 2.1, g - 2.0)],
                          "oracle": {"20": (f % 3 != 0, 0.25)}})
+    rows[0]["two_handed"] = False  # an episode with no two-handed window...
+    rows = [r for r in rows if r["episode"] != "ep0" or r is rows[0]]  # ...and with one window only
     out = contrasts(rows, DiagnoseConfig(bootstrap=300, oracle_deg="20"))
     c = out["contrasts"]
     assert c["ee_vs_random_one"]["estimate"] == pytest.approx(1.5)
-    assert c["ee_vs_random_one"]["ci95"][0] == pytest.approx(1.5) and c["ee_vs_random_one"]["windows"] == 150
+    assert c["ee_vs_random_one"]["ci95"][0] == pytest.approx(1.5) and c["ee_vs_random_one"]["windows"] == 136
     assert c["two_ee_vs_one_ee"]["estimate"] == pytest.approx(0.5)
     assert c["object_vs_random_one"]["estimate"] == pytest.approx(0.0)
     assert c["exact_vs_snapped_0_30"]["estimate"] == pytest.approx(0.1)
-    assert c["ee_vs_random_one_still"]["windows"] == 30
+    assert c["ee_vs_random_one_still"]["windows"] == 28
+    assert out["retention_two_ee"]["windows"] == 135 and out["retention_two_ee"]["episodes"] == 9
     assert out["gains"]["ee1"]["estimate"] == pytest.approx(2.0)
     assert out["retention_two_ee"]["estimate"] == pytest.approx(2.5 / 3.0, abs=1e-4)  # reported to 4 places
     oracle = out["oracle"]["20"]
-    assert oracle["hit_rate"]["estimate"] == pytest.approx(2 / 3, abs=1e-4) and oracle["chance_rate"]["estimate"] == pytest.approx(0.25)
+    assert oracle["hit_rate"]["estimate"] == pytest.approx(90 / 136, abs=1e-4) and oracle["chance_rate"]["estimate"] == pytest.approx(0.25)
     assert oracle["hit_minus_chance"]["ci95"][0] > 0

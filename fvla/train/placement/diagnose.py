@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Callable
 
 from fvla.calibrate.camera import FisheyeCamera
+from fvla.files import write_text_atomic
 from fvla.dataset.manifest import check_calibration, read_manifest
 from fvla.train.config import ModelConfig, TrainConfig
 from fvla.train.placement.config import DiagnoseConfig
@@ -63,6 +64,7 @@ def diagnose(dataset: str | Path, work: str | Path, camera: FisheyeCamera, out: 
     policy = load_policy(out / "policy")
     val = WindowDataset(out, dataset, "val", config)
     rows = measure(policy, val, config, manifest["layout"]["action_mode"], log)
+    write_text_atomic(out / "placement-windows.json", json.dumps(rows) + "\n")  # the measurements behind every figure
     result = {"dataset": str(dataset), "config": asdict(config), "model_config": asdict(model_config),
               "train_steps": train_config.steps, **contrasts(rows, config)}
     paths = write_report(result, out)

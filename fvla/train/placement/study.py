@@ -152,7 +152,7 @@ def _groups(rows: list[dict], values: Callable[[dict], list]) -> dict[str, np.nd
     groups: dict[str, list] = {}
     for r in rows:
         groups.setdefault(r["episode"], []).extend(values(r))
-    arrays = {e: np.array(v, dtype=np.float64) for e, v in groups.items()}
+    arrays = {e: np.array(v, dtype=np.float64) for e, v in groups.items() if v}  # episodes without a row drop out
     return {e: a[:, None] if a.ndim == 1 else a for e, a in arrays.items()}
 
 
