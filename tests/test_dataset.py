@@ -568,31 +568,29 @@ def test_the_lerobot_export_follows_both_layouts_and_loads_in_lerobot(built, tmp
 # -- executors: a local pool and Ray give the same bytes; an interrupted run resumes ------------
 
 def test_ray_gives_the_same_bytes_as_the_local_run(built, tmp_path):
-    """Tracks and samples made by Ray tasks (a local Ray instance) equal the fixture's, which the
-    pipeline made in this process (tracking) and in a local process pool (samples)."""
+    """Tracks and samples made by Ray tasks (a local Ray instance, in a fresh Python: see
+    ray_stages.py) equal the fixture's, which the pipeline made in this process (tracking) and in
+    a local process pool (samples)."""
     pytest.importorskip("ray")
-    import ray
+    import subprocess
+    import sys
+    from dataclasses import asdict
 
-    from fvla.executor import RayExecutor
-    from fvla.tracking.detect import detect
-    from fvla.tracking.smooth import smooth
-
-    camera, config = built["camera"], replace(built["configs"][4], workers=1)
-    grippers = [load_gripper(p) for p in built["inputs"].grippers]
     work = tmp_path / "work"
     shutil.copytree(built["work"], work, ignore=shutil.ignore_patterns("dataset", "samples.*", "smooth.json"))
     for name in ("detect.json", "track.csv", "tags.csv"):
         (work / "one/handheld/ep000" / name).unlink()
-    try:
-        executor = RayExecutor("local", num_cpus=2)
-        run = detect(work, camera, grippers, built["configs"][0], "*/handheld/*", executor=executor)
-        assert run["done"] == 1 and run["unchanged"] == 1 and run["executor"] == "ray"
-        assert smooth(work, camera, grippers, built["configs"][1], "*/handheld/*", executor=executor)["done"] == 2
-        summary = build(work, camera, work / "dataset", RenderConfig(), config, None, grippers, "*/handheld/*",
-                        executor=executor)
-        assert summary["failed"] == 0 and summary["rendered"] == 2
-    finally:
-        ray.shutdown()
+    configs = built["configs"]
+    spec = {"camera": str(built["inputs"].camera), "grippers": [str(p) for p in built["inputs"].grippers],
+            "detect": asdict(configs[0]), "smooth": asdict(configs[1]), "render": asdict(configs[3]),
+            "dataset": {**asdict(configs[4]), "workers": 1}}
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    done = subprocess.run([sys.executable, str(Path(__file__).parent / "ray_stages.py"), str(work), str(tmp_path / "spec.json")],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    runs = json.loads(done.stdout.strip().splitlines()[-1])
+    assert runs["detect"] == {"done": 1, "unchanged": 1, "failed": 0, "rendered": None, "executor": "ray"}
+    assert runs["smooth"]["done"] == 2 and runs["build"]["rendered"] == 2 and runs["build"]["failed"] == 0
     for name in ("one/handheld/ep000/tags.csv", "one/handheld/ep000/track.csv", "two/handheld/ep000/track.csv",
                  "one/handheld/ep000/samples.tar", "two/handheld/ep000/samples.tar"):
         assert (work / name).read_bytes() == (built["work"] / name).read_bytes(), name
