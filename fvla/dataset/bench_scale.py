@@ -18,6 +18,7 @@ from fvla.calibrate.camera import load_camera
 from fvla.calibrate.gripper import load_gripper
 from fvla.collect.ingest import ingest
 from fvla.collect.synth import SynthConfig, synth
+from fvla.dataset.bench import emit
 from fvla.dataset.build import build
 from fvla.dataset.config import DatasetConfig
 from fvla.executor import Executor, PoolExecutor, RayExecutor
@@ -28,10 +29,6 @@ from fvla.tracking.smooth import smooth
 from fvla.tracking.smoother import SmoothConfig
 
 OUTPUTS = ("track.csv", "tags.csv", "samples.tar")
-
-
-def emit(line: dict) -> None:
-    print(json.dumps(line), flush=True)
 
 
 def digest(work: Path) -> str:

@@ -7,7 +7,6 @@ sustains 30 Hz and rendering stays under 5 % of the control period.
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
@@ -15,14 +14,13 @@ import torch
 
 from fvla.dataset.stats import Normaliser
 from fvla.render.config import RenderConfig
-from fvla.train.config import ModelConfig
+from fvla.train.bench import BENCH_MODEL, emit
 from fvla.train.deploy.config import DeployConfig
 from fvla.train.deploy.robot import Camera, WallClock
 from fvla.train.deploy.session import PolicySetup, run_session
 from fvla.train.deploy.sim import SimConfig, SimRig, SimRobot
 from fvla.train.policy import FisheyeVLA
 
-BENCH_MODEL = ModelConfig(width=64, vit_depth=2, vit_heads=4, expert_depth=2, ray_hidden=64, denoise_steps=10)
 
 
 class ReplayCamera(Camera):
@@ -45,10 +43,6 @@ class RealTimeSimRobot(SimRobot):
         if now > self.rig.t_ns:
             self.rig.advance((now - self.rig.t_ns) * 1e-9)
         return super().read()
-
-
-def emit(line: dict) -> None:
-    print(json.dumps(line), flush=True)
 
 
 def main_bench(seconds: float = 10.0, scale: float = 1.0) -> list[dict]:

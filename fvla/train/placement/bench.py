@@ -24,15 +24,11 @@ from fvla.dataset.manifest import read_manifest, split_of
 from fvla.dataset.pipeline import CONFIGS, PipelineInputs, run_pipeline
 from fvla.files import write_text_atomic
 from fvla.render.config import RenderConfig
-from fvla.train.config import ModelConfig, TrainConfig
+from fvla.train.config import TrainConfig
+from fvla.train.bench import BENCH_MODEL, emit
 from fvla.train.placement.config import DiagnoseConfig
 from fvla.train.placement.diagnose import diagnose
 
-BENCH_MODEL = ModelConfig(width=64, vit_depth=2, vit_heads=4, expert_depth=2, ray_hidden=64)
-
-
-def emit(line: dict) -> None:
-    print(json.dumps(line), flush=True)
 
 
 def cue_dataset(cache: Path, episodes: int, seconds: float) -> tuple[Path, Path, Path]:

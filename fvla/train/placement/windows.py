@@ -30,8 +30,7 @@ from fvla.collect.ingest import load_record, open_episode, raw_folder
 from fvla.collect.raw import objects_csv, read_objects_csv
 from fvla.dataset.actions import ACTION_PER_SLOT, chunk_poses, state_pose
 from fvla.dataset.manifest import read_manifest
-from fvla.dataset.shards import (TarWriter, decode_image, decode_sample, encode_image, iter_tar_samples, load_npy,
-                                 npy_bytes)
+from fvla.dataset.shards import TarWriter, decode_image, encode_image, iter_tar_samples, load_npy, npy_bytes
 from fvla.errors import FvlaError
 from fvla.files import write_text_atomic
 from fvla.render.config import RenderConfig
@@ -153,11 +152,17 @@ def build_windows(dataset: str | Path, work: str | Path, camera: FisheyeCamera, 
 
 
 def _episodes(dataset: Path, manifest: dict, split: str):
-    """(episode, its samples in frame order) of a split, one episode at a time."""
+    """(episode, its samples in frame order) of a split, one episode at a time: each sample's
+    metadata and numbers only, since the windows render their views again from the raw frames."""
     current, samples = None, []
     for shard in manifest["splits"][split]["shards"]:
         for key, files in iter_tar_samples(dataset / shard):
-            sample = decode_sample(key, files, shard)
+            try:
+                sample = {"meta": json.loads(files["json"]),
+                          **{name: load_npy(files[f"{name}.npy"]) for name in ("state", "state_mask", "actions", "action_mask")}}
+            except (KeyError, ValueError) as exc:
+                raise FvlaError(f"{dataset / shard}: sample {key} is incomplete or unreadable ({exc}); rebuild the "
+                                "dataset with fvla-dataset build") from None
             episode = sample["meta"]["episode"]
             if episode != current and samples:
                 yield current, samples
