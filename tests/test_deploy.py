@@ -35,7 +35,7 @@ class LoggingRobot(SimRobot):
 def session(policy_setup, rig, config, robot=None, **camera):
     robot = robot or SimRobot(rig)
     return run_session(policy_setup, robot, SimCamera(rig, **camera), SimClock(rig), rig.camera, rig.mounts,
-                       rig.workspaces(), config, None, threaded=False, log=lambda m: None)
+                       rig.workspaces(), config, None, realtime=False, log=lambda m: None)
 
 
 def test_a_scripted_reach_gets_there_and_the_rollout_is_a_robot_episode(tmp_path):
@@ -156,3 +156,113 @@ def test_the_deploy_command_runs_the_simulation_and_refuses_bad_arguments(tmp_pa
     assert "use sim or flexiv" in capsys.readouterr().err
     assert main(["deploy", "--robot", "sim", "--policy", str(tmp_path), "--out", str(tmp_path / "y")]) == 2
     assert "not a training run" in capsys.readouterr().err
+
+
+class Broken:
+    """Fails on its second chunk, in whichever process runs it."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, batch, tcps):
+        self.calls += 1
+        if self.calls > 1:
+            raise RuntimeError("CUDA error: device-side assert")
+        return np.zeros((30, 14), np.float32)
+
+
+class Unloadable:
+    def load(self):
+        raise FileNotFoundError("ema.pt")
+
+    def __call__(self, batch, tcps):
+        return np.zeros((30, 14), np.float32)
+
+
+def observation(rig):
+    from fvla.train.deploy.observe import ObservationBuilder
+
+    builder = ObservationBuilder(rig.camera, RenderConfig(), rig.mounts, list(rig.mounts), Normaliser({}, "none"),
+                                 "x", DeployConfig())
+    return builder(rig.render(), 1_000_000_000, SimRobot(rig).read())
+
+
+def wait_for(inference, timeout_s=60.0):
+    import time
+
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        result = inference.poll(time.time_ns())
+        if result is not None:
+            return result
+        time.sleep(0.005)
+    raise AssertionError("no chunk from the policy process")
+
+
+def test_the_policy_process_answers_like_the_policy_and_reports_its_failures():
+    import os
+    import signal
+
+    from fvla.errors import FvlaError
+    from fvla.train.deploy.inference import PolicyError, ProcessInference
+
+    rig = SimRig()
+    batch, tcps = observation(rig)
+    reach = reach_policy(rig.mounts, tcps, DeployConfig()).fn
+    inference = ProcessInference(reach, threads=1)
+    try:
+        for t_obs in (1, 2):  # the second batch reuses the shared block
+            inference.submit(batch, tcps, t_obs)
+            assert inference.busy
+            actions, got_tcps, got_t, took = wait_for(inference)
+            assert got_t == t_obs and took >= 0 and not inference.busy
+            np.testing.assert_array_equal(actions, reach(batch, tcps))
+    finally:
+        inference.close()
+
+    inference = ProcessInference(Broken(), threads=1)
+    try:
+        inference.submit(batch, tcps, 1)
+        wait_for(inference)
+        inference.submit(batch, tcps, 2)
+        with pytest.raises(PolicyError, match="RuntimeError: CUDA error"):
+            wait_for(inference)
+        inference.submit(batch, tcps, 3)
+        os.kill(inference.process.pid, signal.SIGKILL)
+        with pytest.raises(PolicyError, match="died"):
+            wait_for(inference)
+    finally:
+        inference.close()
+
+    with pytest.raises(FvlaError, match="failed to load: FileNotFoundError: ema.pt"):
+        ProcessInference(Unloadable(), threads=1)
+
+
+def test_a_real_time_rollout_runs_the_policy_in_its_own_process():
+    from fvla.train.deploy.robot import WallClock
+
+    from fvla.train.deploy.bench import RealTimeSimRobot, ReplayCamera
+
+    import time
+
+    config = DeployConfig(duration_s=1.5, inference_threads=1)
+    rig = SimRig()
+    tcps = {a: rig.tcp_in_camera(a, rig.pose[a]) for a in rig.mounts}
+    start = {a: T[:3, 3].copy() for a, T in tcps.items()}
+    setup = reach_policy(rig.mounts, tcps, config)
+    rig.t_ns = time.time_ns()
+    summary = run_session(setup, RealTimeSimRobot(rig), ReplayCamera(rig.render(), 30.0), WallClock(), rig.camera,
+                          rig.mounts, rig.workspaces(), config, None, realtime=True, log=lambda m: None)
+    assert summary["reason"] == "duration"
+    assert summary["latency"]["inference"]["count"] >= 10 and summary["sent"] >= 30
+    assert summary["achieved_hz"] >= 25.0  # two busy test workers may share these cores
+    moved = [np.linalg.norm(rig.tcp_in_camera(a, rig.pose[a])[:3, 3] - start[a]) for a in rig.mounts]
+    assert min(moved) > 0.05  # on the way to the goals 10 cm off
+
+    rig = SimRig()
+    slots = list(rig.mounts)
+    rig.t_ns = time.time_ns()
+    summary = run_session(PolicySetup(Broken(), slots, "relative", RenderConfig(), Normaliser({}, "none"), "x"),
+                          RealTimeSimRobot(rig), ReplayCamera(rig.render(), 30.0), WallClock(), rig.camera,
+                          rig.mounts, rig.workspaces(), config, None, realtime=True, log=lambda m: None)
+    assert summary["reason"] == "policy failed: RuntimeError: CUDA error: device-side assert"

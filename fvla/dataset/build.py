@@ -29,6 +29,7 @@ from fvla.dataset.trajectories import EpisodeTracks, human_tracks, robot_tracks
 from fvla.errors import FvlaError
 from fvla.executor import Executor, ExecutorConfig, make_executor
 from fvla.render.config import RenderConfig
+from fvla.threads import one_thread
 from fvla.tracking import stage_state
 
 VERSION = 1
@@ -83,9 +84,6 @@ def fingerprint(work: Path, record: EpisodeRecord, camera: FisheyeCamera, render
 def _render_job(work: str, episode: str, camera_dict: dict, render_config: RenderConfig,
                 config: DatasetConfig, mounts: dict[str, ArmMount] | None) -> dict:
     """One episode's samples (run in a worker process; everything it needs comes as arguments)."""
-    import cv2
-    from threadpoolctl import threadpool_limits
-
     work_path = Path(work)
     record = next(r for r in read_index(work_path) if r.episode == episode)
     tracks = load_tracks(work_path, record, config, mounts)
@@ -94,16 +92,10 @@ def _render_job(work: str, episode: str, camera_dict: dict, render_config: Rende
     video = raw_folder(work_path) / record.source
     objects = read_objects_csv(objects_csv(video)) if config.view_rule == "object" else None
     started = time.perf_counter()
-    # The decoder's threads already fill the cores: OpenCV's and BLAS's own threads only contend
-    # with them (a single thread each renders 10-15% faster here).
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        with threadpool_limits(1):
-            summary = render_episode(video, tracks, FisheyeCamera.from_dict(camera_dict), render_config, config,
-                                     meta, episode_dir(work_path, episode) / SAMPLES_FILE, objects)
-    finally:
-        cv2.setNumThreads(threads)
+    # The decoder's threads already fill the cores (a single thread each renders 10-15% faster here).
+    with one_thread():
+        summary = render_episode(video, tracks, FisheyeCamera.from_dict(camera_dict), render_config, config,
+                                 meta, episode_dir(work_path, episode) / SAMPLES_FILE, objects)
     return {**summary, "domain": record.domain, "instruction": record.instruction, "source": tracks.source,
             "slots": meta["slots"], "render_s": round(time.perf_counter() - started, 2)}
 

@@ -1,8 +1,9 @@
 """``fvla-train deploy-bench``: the loop's achieved rate and latency breakdown on this machine, in
-real time (wall clock, inference on its own thread), at the paper camera's 1944² with the
+real time (wall clock, the policy in its own process), at the paper camera's 1944² with the
 simulated arms: once with the built-in policy at the bench's small size (random weights: speed,
-not skill) and once with the renderer alone (a policy that answers at once). Targets: the loop
-sustains 30 Hz and rendering stays under 5 % of the control period.
+not skill) and once with the renderer alone (a policy that answers at once), each with the loop
+sleeping between ticks and spinning (``DeployConfig.spin_wait``). Targets: the loop sustains
+30 Hz and rendering stays under 5 % of the control period.
 """
 
 from __future__ import annotations
@@ -21,6 +22,25 @@ from fvla.train.deploy.session import PolicySetup, run_session
 from fvla.train.deploy.sim import SimConfig, SimRig, SimRobot
 from fvla.train.policy import FisheyeVLA
 
+
+
+class BenchPolicy:
+    """The built-in policy at the bench's size with seeded random weights (speed, not skill); its
+    chunks are scaled down to small moves."""
+
+    def load(self) -> None:
+        torch.manual_seed(0)
+        self.policy = FisheyeVLA(BENCH_MODEL).eval()
+        self.generator = torch.Generator().manual_seed(0)
+
+    def __call__(self, batch: dict, tcps: dict) -> np.ndarray:
+        with torch.no_grad():
+            return self.policy.sample_actions(batch, self.generator)[0].numpy() * 1e-3
+
+
+def hold_still(batch: dict, tcps: dict) -> np.ndarray:
+    """A policy that answers at once: the loop with the renderer alone."""
+    return np.zeros((30, 14), np.float32)
 
 
 class ReplayCamera(Camera):
@@ -46,35 +66,25 @@ class RealTimeSimRobot(SimRobot):
 
 
 def main_bench(seconds: float = 10.0, scale: float = 1.0) -> list[dict]:
-    torch.set_num_threads(1)  # one core for inference, one for the control thread
     rig = SimRig(SimConfig(scale=scale))
     frame = rig.render()
-    rig.t_ns = time.time_ns()
-    config = DeployConfig(duration_s=seconds)
+    config = DeployConfig(duration_s=seconds, inference_threads=1)  # one core for the policy, one for control
     slots = list(rig.mounts)
-    policy = FisheyeVLA(BENCH_MODEL).eval()
-    generator = torch.Generator().manual_seed(0)
-
-    def built_in(batch, tcps):
-        with torch.no_grad():
-            return policy.sample_actions(batch, generator)[0].numpy() * 1e-3  # small moves: timing, not skill
-
-    def renderer_alone(batch, tcps):
-        return np.zeros((30, 14), np.float32)
-
     lines = []
-    for name, fn in (("built-in policy", built_in), ("renderer alone", renderer_alone)):
-        rig.t_ns = time.time_ns()
-        setup = PolicySetup(fn, slots, "relative", RenderConfig(), Normaliser({}, "none"), "bench")
-        summary = run_session(setup, RealTimeSimRobot(rig), ReplayCamera(frame, 30.0), WallClock(), rig.camera,
-                              rig.mounts, rig.workspaces(), config, None, threaded=True, log=lambda m: None)
-        render = summary["latency"]["render"]
-        line = {"bench": "deploy", "condition": name, "camera": f"{rig.camera.width}x{rig.camera.height}",
-                "model": "width 64, 2+2 layers, 10 denoising steps" if fn is built_in else None,
-                "achieved_hz": summary["achieved_hz"], "reason": summary["reason"],
-                "latency": summary["latency"], "render_share_of_period": round(render["p50_ms"] / (1e3 * config.period_s), 4),
-                "stale_steps_dropped": summary["stale_steps_dropped"],
-                "targets": {"achieved_hz": 30.0, "render_share_of_period": 0.05}}
-        emit(line)
-        lines.append(line)
+    for spin in (False, True):
+        for name, fn in (("built-in policy", BenchPolicy()), ("renderer alone", hold_still)):
+            rig.t_ns = time.time_ns()
+            setup = PolicySetup(fn, slots, "relative", RenderConfig(), Normaliser({}, "none"), "bench")
+            summary = run_session(setup, RealTimeSimRobot(rig), ReplayCamera(frame, 30.0), WallClock(spin), rig.camera,
+                                  rig.mounts, rig.workspaces(), config, None, realtime=True, log=lambda m: None)
+            render = summary["latency"]["render"]
+            line = {"bench": "deploy", "condition": name, "wait": "spin" if spin else "sleep",
+                    "camera": f"{rig.camera.width}x{rig.camera.height}",
+                    "model": "width 64, 2+2 layers, 10 denoising steps" if fn is not hold_still else None,
+                    "achieved_hz": summary["achieved_hz"], "reason": summary["reason"], "latency": summary["latency"],
+                    "render_share_of_period": round(render["p50_ms"] / (1e3 * config.period_s), 4),
+                    "stale_steps_dropped": summary["stale_steps_dropped"],
+                    "targets": {"achieved_hz": 30.0, "render_share_of_period": 0.05}}
+            emit(line)
+            lines.append(line)
     return lines

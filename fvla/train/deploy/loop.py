@@ -1,9 +1,11 @@
 """The control loop: at ``rate_hz``, read the camera and the arms, check the watchdog, hand a new
-observation to the policy whenever it is free (inference runs off the control thread), take the
+observation to the policy whenever it is free (on a robot the policy runs in its own process,
+:mod:`.inference`), take the
 target for this tick from the time-stamped chunks, make it safe, send it, and record it.
 
-Per tick: ``capture`` (the camera read), ``render`` (the observation), ``send`` (the safety filter
-and the robot's send) on the control thread, ``inference`` (one chunk) off it; their latencies
+Per tick: ``capture`` (the camera read), ``observe`` (the observation: tracking, ``render`` (the
+renderer's views and rays), state, batch), ``send`` (the safety filter and the robot's send) on
+the control thread, ``inference`` (one chunk, in the policy's process) off it; their latencies
 end in the summary as percentiles. The rollout is written as a robot episode: ``rollout.mp4`` with
 its ``frames.csv``, ``rollout.mcap`` (the commanded end-effector poses and gripper commands) and
 ``episodes.csv``, a raw folder that ``fvla-dataset run`` accepts, so a deployment is also data.
@@ -13,12 +15,10 @@ from __future__ import annotations
 
 import time
 from contextlib import ExitStack
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from fvla.calibrate import se3
 from fvla.calibrate.arms import save_arms
@@ -26,74 +26,13 @@ from fvla.collect.recording import RobotRecordingWriter
 from fvla.collect.video import VideoWriter
 from fvla.dataset.actions import ACTION_PER_SLOT, chunk_poses
 from fvla.files import write_csv_atomic
+from fvla.threads import one_thread
 from fvla.train.deploy.chunks import Chunk, ChunkScheduler
 from fvla.train.deploy.config import DeployConfig
+from fvla.train.deploy.inference import InlineInference, PolicyError, PolicyFn, ProcessInference
 from fvla.train.deploy.observe import ObservationBuilder
 from fvla.train.deploy.robot import Camera, Clock, Robot
 from fvla.train.deploy.safety import SafetyFilter, Watchdog
-
-PolicyFn = Callable[[dict, dict], np.ndarray]  # (batch, T_cam_tcp per slot) -> (H, 14) raw actions
-
-
-class InlineInference:
-    """Inference in the control thread's place for a virtual clock: the chunk is computed at once
-    and becomes usable at the observation's time plus the wall time it took, as a dedicated
-    inference thread's chunk would."""
-
-    def __init__(self, fn: PolicyFn, clock: Clock) -> None:
-        self.fn, self.clock, self.pending = fn, clock, None
-
-    @property
-    def busy(self) -> bool:
-        return self.pending is not None
-
-    def submit(self, batch: dict, tcps: dict, t_obs_ns: int) -> None:
-        start = time.perf_counter()
-        try:
-            out, error = self.fn(batch, tcps), None
-        except Exception as exc:  # noqa: BLE001 (the watchdog reports it and stops the arms)
-            out, error = None, exc
-        took = time.perf_counter() - start
-        self.pending = (out, error, tcps, t_obs_ns, self.clock.now_ns() + int(took * 1e9), took)
-
-    def poll(self, now_ns: int):
-        if self.pending is None or now_ns < self.pending[4]:
-            return None
-        out, error, tcps, t_obs, _, took = self.pending
-        self.pending = None
-        if error is not None:
-            raise error
-        return out, tcps, t_obs, took
-
-
-class ThreadedInference:
-    """Inference on its own thread (a robot's wall clock)."""
-
-    def __init__(self, fn: PolicyFn) -> None:
-        self.fn, self.pool, self.future = fn, ThreadPoolExecutor(1, thread_name_prefix="fvla-policy"), None
-        self.meta: tuple | None = None
-
-    @property
-    def busy(self) -> bool:
-        return self.future is not None
-
-    def submit(self, batch: dict, tcps: dict, t_obs_ns: int) -> None:
-        def job():
-            start = time.perf_counter()
-            return self.fn(batch, tcps), time.perf_counter() - start
-        self.meta = (tcps, t_obs_ns)
-        self.future: Future | None = self.pool.submit(job)
-
-    def poll(self, now_ns: int):
-        if self.future is None or not self.future.done():
-            return None
-        future, self.future = self.future, None
-        out, took = future.result()  # re-raises the policy's exception
-        return out, self.meta[0], self.meta[1], took
-
-    def close(self) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
-
 
 def chunk_from_actions(actions: np.ndarray, tcps: dict[str, np.ndarray], slots: list[str], t_obs_ns: int,
                        period_ns: int, mode: str) -> Chunk:
@@ -115,19 +54,21 @@ def percentiles(values_s: list[float]) -> dict:
 
 def run_loop(policy: PolicyFn, robot: Robot, camera: Camera, clock: Clock, builder: ObservationBuilder,
              safety: SafetyFilter, config: DeployConfig, mode: str = "relative", out: Path | None = None,
-             threaded: bool = False, stop_requested: Callable[[], bool] = lambda: False,
+             realtime: bool = False, stop_requested: Callable[[], bool] = lambda: False,
              log: Callable[[str], None] = lambda m: None) -> dict:
     period_ns = int(round(config.period_s * 1e9))
     watchdog = Watchdog(config)
     scheduler = ChunkScheduler(config.blend_steps)
-    inference = ThreadedInference(policy) if threaded else InlineInference(policy, clock)
-    latency: dict[str, list[float]] = {"capture": [], "render": [], "inference": [], "send": [], "control": []}
+    latency: dict[str, list[float]] = {"capture": [], "observe": [], "render": [], "inference": [], "send": [],
+                                      "control": []}
     for arm, s in robot.read().items():
         safety.start(arm, s.T_base_ee, s.gripper)
+    inference = ProcessInference(policy, config.inference_threads) if realtime else InlineInference(policy, clock)
     with ExitStack() as writers:  # committed when the rollout ends, discarded if the loop raises
-        # The control thread's small matrix products are fastest on one BLAS thread; more only
-        # fight the inference thread for the cores (a 224² map went from 10 to 0.2 ms here).
-        writers.enter_context(threadpool_limits(1, user_api="blas"))
+        # The control thread's small matrix products and remaps are fastest on one thread; more
+        # only fight the policy for the cores (a 224² map went from 10 to 0.2 ms here).
+        writers.enter_context(one_thread())
+        writers.callback(inference.close)
         recording = None
         if out is not None:
             recording = writers.enter_context(RobotRecordingWriter(
@@ -153,8 +94,8 @@ def run_loop(policy: PolicyFn, robot: Robot, camera: Camera, clock: Clock, build
                 if why is None:
                     try:
                         result = inference.poll(now)
-                    except Exception as exc:  # noqa: BLE001 (any failure of the policy stops the arms)
-                        why = f"policy failed: {type(exc).__name__}: {exc}"
+                    except PolicyError as exc:
+                        why = f"policy failed: {exc}"
                 if why is not None:
                     reason = why
                     break
@@ -165,8 +106,13 @@ def run_loop(policy: PolicyFn, robot: Robot, camera: Camera, clock: Clock, build
                 if not inference.busy and frame_ns != last_frame_ns:
                     w = time.perf_counter()
                     batch, tcps = builder(image, frame_ns, states)
-                    latency["render"].append(time.perf_counter() - w)
-                    inference.submit(batch, tcps, frame_ns)
+                    latency["observe"].append(time.perf_counter() - w)
+                    latency["render"].append(builder.render_s)
+                    try:
+                        inference.submit(batch, tcps, frame_ns)
+                    except PolicyError as exc:
+                        reason = f"policy failed: {exc}"
+                        break
                     last_frame_ns = frame_ns
                 target = scheduler.target(now)
                 if target is not None:
@@ -192,9 +138,8 @@ def run_loop(policy: PolicyFn, robot: Robot, camera: Camera, clock: Clock, build
             if reason != "duration":
                 robot.stop()
                 stopped_at = clock.now_ns()
-            if isinstance(inference, ThreadedInference):
-                inference.close()
-    elapsed = (clock.now_ns() - t0) * 1e-9
+            ended = clock.now_ns()  # before the policy's process is shut down
+    elapsed = (ended - t0) * 1e-9
     if out is not None:  # a raw folder with its rig: fvla-dataset run OUT --camera OUT/camera.json --arms OUT/arms.json
         write_csv_atomic(out / "episodes.csv", ["episode", "instruction", "domain"],
                          [["rollout", builder.instruction, "robot"]])

@@ -8,6 +8,8 @@ dataset, normalised with the fine-tuning statistics.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 
@@ -67,6 +69,7 @@ class ObservationBuilder:
         self.mounts, self.slots, self.normaliser, self.instruction = mounts, slots, normaliser, instruction
         self.trackers = [KalmanLead(camera, render_config, config.kalman_accel_sigma) if config.velocity == "kalman"
                          else FocalTracker(camera, render_config) for _ in slots]
+        self.render_s = 0.0
 
     def tcp(self, arm: str, state: ArmState) -> np.ndarray:
         m = self.mounts[arm]
@@ -76,7 +79,9 @@ class ObservationBuilder:
         """The policy's batch of one, and each slot's T_cam_tcp the actions are relative to."""
         tcps = {arm: self.tcp(arm, states[arm]) for arm in self.slots}
         views = [tracker.update(t_ns, tcps[arm][:3, 3]) for arm, tracker in zip(self.slots, self.trackers)]
+        start = time.perf_counter()
         obs = self.renderer.observe(image, views)
+        self.render_s = time.perf_counter() - start  # the renderer's share, the paper's "rendering"
         state = np.concatenate([slot_state(tcps[a], states[a].gripper) for a in self.slots]).astype(np.float32)
         mask = np.ones(len(self.slots) * STATE_PER_SLOT, bool)
         batch = {

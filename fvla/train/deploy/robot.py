@@ -63,12 +63,25 @@ class Clock(abc.ABC):
 
 
 class WallClock(Clock):
-    """``time.time_ns()``: the clock capture stamps frames with and robot recordings use."""
+    """``time.time_ns()``: the clock capture stamps frames with and robot recordings use.
+
+    ``spin``: wait for the next tick by polling the clock instead of sleeping, the way real-time
+    control loops hold a dedicated core. An idle core comes back slow: on this machine the first
+    render after a 30 ms sleep took 2.7 ms against 1.1 ms back to back (caches and TLBs refilled;
+    worse on a virtual machine), and spinning removes most of it, at the price of one busy core.
+    """
+
+    def __init__(self, spin: bool = False) -> None:
+        self.spin = spin
 
     def now_ns(self) -> int:
         return time.time_ns()
 
     def sleep_until(self, t_ns: int) -> None:
+        if self.spin:
+            while time.time_ns() < t_ns:
+                pass
+            return
         delay = (t_ns - time.time_ns()) * 1e-9
         if delay > 0:
             time.sleep(delay)

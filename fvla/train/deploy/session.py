@@ -26,7 +26,8 @@ from fvla.errors import FvlaError
 from fvla.files import read_json
 from fvla.render.config import RenderConfig
 from fvla.train.deploy.config import DeployConfig
-from fvla.train.deploy.loop import PolicyFn, run_loop
+from fvla.train.deploy.inference import PolicyFn
+from fvla.train.deploy.loop import run_loop
 from fvla.train.deploy.observe import ObservationBuilder
 from fvla.train.deploy.robot import Camera, Clock, LatestFrameCamera, Robot, WallClock
 from fvla.train.deploy.safety import SafetyFilter, Workspace, load_workspaces
@@ -36,7 +37,7 @@ from fvla.train.deploy.sim import SimCamera, SimClock, SimConfig, SimRig, SimRob
 
 @dataclass(frozen=True)
 class PolicySetup:
-    fn: PolicyFn
+    fn: PolicyFn  # picklable: on a robot it runs in its own process
     slots: list[str]  # the arms, in the actions' slot order
     mode: str  # the actions' anchoring (relative or per_step)
     render_config: RenderConfig
@@ -44,8 +45,33 @@ class PolicySetup:
     instruction: str
 
 
+class TrainedPolicy:
+    """A trained run's EMA policy as a picklable callable: the weights load in whichever process
+    runs it (:mod:`.inference`), and chunks come out in the robot's units."""
+
+    def __init__(self, run: Path, normaliser: Normaliser, seed: int = 0) -> None:
+        self.run, self.normaliser, self.seed = run, normaliser, seed
+        self.policy, self.generator = None, None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "policy": None, "generator": None}
+
+    def load(self) -> None:
+        from fvla.train.trainer import load_policy
+
+        if self.policy is None:
+            self.policy = load_policy(self.run)
+            self.generator = torch.Generator().manual_seed(self.seed)
+
+    def __call__(self, batch: dict, tcps: dict) -> np.ndarray:
+        self.load()
+        with torch.no_grad():
+            actions = self.policy.sample_actions(batch, self.generator)[0].numpy()
+        return self.normaliser.unnormalise("robot", "actions", actions)
+
+
 def trained_policy(run: str | Path, camera: FisheyeCamera, instruction: str = "", seed: int = 0) -> PolicySetup:
-    from fvla.train.trainer import RUN, load_policy
+    from fvla.train.trainer import RUN
 
     run = Path(run)
     shards = Path(read_json(run / RUN, f"{run}: not a training run (no {RUN}); train one with fvla-train")["shards"])
@@ -55,18 +81,10 @@ def trained_policy(run: str | Path, camera: FisheyeCamera, instruction: str = ""
         raise FvlaError(f"{shards}: no robot samples, so no robot statistics to act with; fine-tune on robot "
                         "shards (fvla-train finetune) and deploy that run")
     normaliser = Normaliser(manifest["stats"], LoaderConfig().normalisation)
-    policy = load_policy(run)
-    generator = torch.Generator().manual_seed(seed)
-
-    def fn(batch: dict, tcps: dict) -> np.ndarray:
-        with torch.no_grad():
-            actions = policy.sample_actions(batch, generator)[0].numpy()
-        return normaliser.unnormalise("robot", "actions", actions)
-
     robot_episodes = [e for e in manifest["episodes"].values() if e["domain"] == "robot"]
     prompt = instruction or (robot_episodes[0]["instruction"] if robot_episodes else "")
-    return PolicySetup(fn, list(manifest["layout"]["slots"]), manifest["layout"]["action_mode"],
-                       RenderConfig(**manifest["render_config"]), normaliser, prompt)
+    return PolicySetup(TrainedPolicy(run, normaliser, seed), list(manifest["layout"]["slots"]),
+                       manifest["layout"]["action_mode"], RenderConfig(**manifest["render_config"]), normaliser, prompt)
 
 
 def reach_policy(mounts: dict[str, ArmMount], tcps: dict[str, np.ndarray], config: DeployConfig) -> PolicySetup:
@@ -98,16 +116,16 @@ def operator_stop() -> tuple[Callable[[], bool], Callable[[], None]]:
 
 def run_session(setup: PolicySetup, robot: Robot, camera: Camera, clock: Clock, fisheye: FisheyeCamera,
                 mounts: dict[str, ArmMount], workspaces: dict[str, Workspace], config: DeployConfig,
-                out: Path | None, threaded: bool, log: Callable[[str], None]) -> dict:
+                out: Path | None, realtime: bool, log: Callable[[str], None]) -> dict:
     missing = [a for a in setup.slots if a not in workspaces]
     if missing:
         raise FvlaError(f"no workspace box for arm(s) {', '.join(missing)}; every arm needs one")
     builder = ObservationBuilder(fisheye, setup.render_config, mounts, setup.slots, setup.normaliser,
                                  setup.instruction, config)
     safety = SafetyFilter(config, workspaces, mounts)
-    stop, release = operator_stop() if threaded else ((lambda: False), (lambda: None))
+    stop, release = operator_stop() if realtime else ((lambda: False), (lambda: None))
     try:
-        return run_loop(setup.fn, robot, camera, clock, builder, safety, config, setup.mode, out, threaded, stop, log)
+        return run_loop(setup.fn, robot, camera, clock, builder, safety, config, setup.mode, out, realtime, stop, log)
     finally:
         release()
         camera.close()
@@ -124,7 +142,7 @@ def deploy_sim(policy: str, config: DeployConfig = DeployConfig(), out: Path | N
     setup = (reach_policy(rig.mounts, tcps, config) if policy == "reach"
              else trained_policy(policy, rig.camera, config.instruction))
     return run_session(setup, robot, SimCamera(rig, stall_after_s), SimClock(rig), rig.camera, rig.mounts,
-                       rig.workspaces(), config, out, threaded=False, log=log)
+                       rig.workspaces(), config, out, realtime=False, log=log)
 
 
 def parse_flexiv(spec: str) -> dict[str, str]:
@@ -153,4 +171,4 @@ def deploy_robot(policy: str, robot_spec: str, source: str, arms: Path, camera_j
     serials = parse_flexiv(robot_spec)
     robot = FlexivArms(serials)
     camera = LatestFrameCamera(open_source(source, CaptureConfig()))
-    return run_session(setup, robot, camera, WallClock(), fisheye, mounts, workspaces, config, out, True, log)
+    return run_session(setup, robot, camera, WallClock(config.spin_wait), fisheye, mounts, workspaces, config, out, True, log)
