@@ -4,10 +4,11 @@ default: every core), or as Ray tasks on a cluster (``--ray auto`` or an address
 Every stage hands the executor a module-level function and one argument tuple per episode; the
 function reads the episode's inputs from the work folder and writes its outputs there,
 atomically, and returns a summary. So outputs are the same bytes whichever executor ran them, and
-a killed worker or run leaves no half-written file: the driver records an episode as done only
-once its job has returned, and the next run redoes exactly the episodes without that record.
-On Ray the work folder must be a path every node sees (a shared filesystem); each task declares
-the CPUs it needs (``ray_cpus_per_task``) and is retried ``retries`` times if its worker dies.
+a killed worker or run leaves no half-written file: the driver records an episode as done as soon
+as its job has returned, and the next run redoes exactly the episodes without that record. A job
+whose worker dies is retried ``retries`` times (a fresh local pool, or Ray's own retry), then
+reported as that episode's failure. On Ray the work folder must be a path every node sees (a
+shared filesystem), and each task declares the CPUs it needs (``ray_cpus_per_task``).
 An :class:`~fvla.errors.FvlaError` from a job (bad input) comes back as that episode's failure;
 anything else is a bug and is raised.
 """
@@ -16,11 +17,13 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Callable, Iterator
 
 from fvla.errors import FvlaError
+from fvla.threads import limit_process_threads
 
 Outcome = object  # a job's summary, or the FvlaError it raised
 
@@ -30,18 +33,25 @@ class ExecutorConfig:
     workers: int = 0  # local processes; 0: one per core, 1: in this process
     ray: str = ""  # "" local; "auto" (the running cluster) or a Ray address ("ray://head:10001")
     ray_cpus_per_task: float = 1.0  # what each episode's task asks Ray for
-    retries: int = 2  # Ray: times a task is rerun after its worker died
+    retries: int = 2  # times an episode is rerun after its worker process died
 
     def __post_init__(self) -> None:
         if self.workers < 0 or self.ray_cpus_per_task <= 0 or self.retries < 0:
             raise ValueError("workers and retries must be non-negative, ray_cpus_per_task positive")
 
 
+class WorkerDied(FvlaError):
+    """The process running an episode died (killed, out of memory) more often than retried."""
+
+
 class Executor:
+    """Runs jobs in this process."""
+
     name = "inline"
 
     def map(self, fn: Callable, jobs: dict[str, tuple]) -> Iterator[tuple[str, Outcome]]:
-        """(key, outcome) of ``fn(*args)`` for every job, in the jobs' order."""
+        """(key, outcome) of ``fn(*args)`` for every job, each as soon as it is done, so that the
+        caller records every finished episode before a later one can bring the run down."""
         for key, args in jobs.items():
             try:
                 yield key, fn(*args)
@@ -50,26 +60,51 @@ class Executor:
 
 
 class PoolExecutor(Executor):
+    """A local process pool (spawned: the parent may hold decoder threads), each worker held to
+    its share of the cores' threads (:func:`~fvla.threads.limit_process_threads`). A worker that dies
+    breaks the whole pool, and every episode still in it fails with it; those episodes run again
+    in a fresh pool, up to ``retries`` times, and then come back as :class:`WorkerDied`."""
+
     name = "local"
 
-    def __init__(self, processes: int) -> None:
-        self.processes = processes
+    def __init__(self, processes: int, retries: int = 2) -> None:
+        self.processes, self.retries = processes, retries
 
     def map(self, fn: Callable, jobs: dict[str, tuple]) -> Iterator[tuple[str, Outcome]]:
         if len(jobs) <= 1 or self.processes == 1:
             yield from Executor.map(self, fn, jobs)
             return
-        context = multiprocessing.get_context("spawn")  # the parent may hold decoder threads
-        with ProcessPoolExecutor(min(self.processes, len(jobs)), mp_context=context) as pool:
-            futures = {key: pool.submit(fn, *args) for key, args in jobs.items()}
-            for key, future in futures.items():
-                try:
-                    yield key, future.result()
-                except FvlaError as exc:
-                    yield key, exc
+        context = multiprocessing.get_context("spawn")
+        remaining, deaths = dict(jobs), 0
+        while remaining:
+            broken: dict[str, tuple] = {}
+            processes = min(self.processes, len(remaining))
+            share = max(1, (os.cpu_count() or 1) // processes)
+            with ProcessPoolExecutor(processes, mp_context=context, initializer=limit_process_threads,
+                                     initargs=(share,)) as pool:
+                futures = {pool.submit(fn, *args): key for key, args in remaining.items()}
+                for future in as_completed(futures):
+                    key = futures[future]
+                    try:
+                        yield key, future.result()
+                    except FvlaError as exc:
+                        yield key, exc
+                    except BrokenProcessPool:
+                        broken[key] = remaining[key]
+            remaining = broken
+            if remaining:
+                deaths += 1
+                if deaths > self.retries:
+                    for key in remaining:
+                        yield key, WorkerDied(f"its worker process died {deaths} times (killed, or out of memory?); "
+                                              "run again with fewer --workers, or alone")
+                    return
 
 
 class RayExecutor(Executor):
+    """Episodes as Ray tasks; Ray reruns a task whose worker died ``retries`` times, then it
+    comes back as :class:`WorkerDied`."""
+
     name = "ray"
 
     def __init__(self, address: str, cpus_per_task: float = 1.0, retries: int = 2, **init) -> None:
@@ -84,23 +119,30 @@ class RayExecutor(Executor):
         self.cpus, self.retries = cpus_per_task, retries
 
     def map(self, fn: Callable, jobs: dict[str, tuple]) -> Iterator[tuple[str, Outcome]]:
-        remote = self.ray.remote(num_cpus=self.cpus, max_retries=self.retries)(fn)
-        refs = {key: remote.remote(*args) for key, args in jobs.items()}
-        for key, ref in refs.items():
+        ray = self.ray
+        remote = ray.remote(num_cpus=self.cpus, max_retries=self.retries)(fn)
+        keys = {remote.remote(*args): key for key, args in jobs.items()}
+        pending = list(keys)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            key = keys[ready[0]]
             try:
-                yield key, self.ray.get(ref)
-            except self.ray.exceptions.RayTaskError as exc:
-                if isinstance(exc.cause, FvlaError):
-                    yield key, exc.cause
-                else:
+                yield key, ray.get(ready[0])
+            except ray.exceptions.RayTaskError as exc:
+                if not isinstance(exc.cause, FvlaError):
                     raise
+                yield key, exc.cause
+            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
+                    ray.exceptions.OutOfMemoryError) as exc:
+                yield key, WorkerDied(f"its Ray worker died {self.retries + 1} times ({type(exc).__name__}); "
+                                      "give its task more memory (--ray-cpus) or run it alone")
 
 
 def make_executor(config: ExecutorConfig = ExecutorConfig()) -> Executor:
     if config.ray:
         return RayExecutor(config.ray, config.ray_cpus_per_task, config.retries)
     processes = config.workers or os.cpu_count() or 1
-    return Executor() if processes == 1 else PoolExecutor(processes)
+    return Executor() if processes == 1 else PoolExecutor(processes, config.retries)
 
 
 def add_executor_arguments(parser) -> None:

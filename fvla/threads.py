@@ -20,3 +20,22 @@ def one_thread(user_api: str | None = None) -> Iterator[None]:
             yield
     finally:
         cv2.setNumThreads(threads)
+
+
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def limit_process_threads(threads: int) -> None:
+    """A worker process's share of the cores for good (a process pool's initializer): the thread
+    pools already loaded (BLAS, OpenMP, OpenCV, torch) and, through the environment, those loaded
+    later. Ray does the same for its workers; without it two workers on two cores each ran a
+    pool per core and detect took 28 s where it took 16.5 s with one thread each."""
+    import os
+    import sys
+
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(threads)
+    threadpool_limits(threads)
+    cv2.setNumThreads(threads)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)

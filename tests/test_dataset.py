@@ -591,6 +591,10 @@ def test_ray_gives_the_same_bytes_as_the_local_run(built, tmp_path):
     runs = json.loads(done.stdout.strip().splitlines()[-1])
     assert runs["detect"] == {"done": 1, "unchanged": 1, "failed": 0, "rendered": None, "executor": "ray"}
     assert runs["smooth"]["done"] == 2 and runs["build"]["rendered"] == 2 and runs["build"]["failed"] == 0
+    killed = runs["killed"]  # a task whose worker is killed once is rerun; one that always dies fails alone
+    assert killed["once"] == "once" and killed["never"] == "never"
+    assert killed["runs"] == {"once": 2, "never": 1, "always": 2}
+    assert killed["always"].startswith("its Ray worker died 2 times")
     for name in ("one/handheld/ep000/tags.csv", "one/handheld/ep000/track.csv", "two/handheld/ep000/track.csv",
                  "one/handheld/ep000/samples.tar", "two/handheld/ep000/samples.tar"):
         assert (work / name).read_bytes() == (built["work"] / name).read_bytes(), name

@@ -199,3 +199,38 @@ def test_probe_reports_where_a_damaged_video_stops(tmp_path):
     path.write_bytes(b"\x00" * 1000)
     with pytest.raises(FvlaError, match="cannot open as a video"):
         probe_video(path)
+
+
+def test_ingest_on_a_process_pool_writes_the_same_bytes_and_a_killed_run_resumes(raw, tmp_path, monkeypatch):
+    from fvla.collect import ingest as ingest_module
+    from fvla.executor import PoolExecutor
+
+    inline, pooled = tmp_path / "inline", tmp_path / "pooled"
+    first = ingest(raw, inline)
+    again = ingest(raw, pooled, executor=PoolExecutor(2))
+    assert {k: v for k, v in again.items() if k != "seconds"} == {k: v for k, v in first.items() if k != "seconds"}
+    for path in sorted(inline.rglob("*")):
+        if path.is_file() and path.name != "ingest.json":  # (it holds the run's seconds)
+            assert (pooled / path.relative_to(inline)).read_bytes() == path.read_bytes(), path
+    assert json.loads((pooled / "ingest.json").read_text())["report"] == json.loads((inline / "ingest.json").read_text())["report"]
+
+    killed = tmp_path / "killed"
+    real_job, calls = ingest_module.ingest_job, []
+
+    def dies_on_the_third(*args):
+        calls.append(args[0].episode)
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # the run is killed here, before ingest.json is written
+        return real_job(*args)
+
+    monkeypatch.setattr(ingest_module, "ingest_job", dies_on_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        ingest(raw, killed)
+    assert not (killed / "ingest.json").exists() and not list(killed.rglob("*.tmp"))
+    finished = [e for e in calls[:2] if (killed / e / "episode.json").exists()]
+    monkeypatch.undo()
+    resumed = ingest(raw, killed)
+    report = json.loads((killed / "ingest.json").read_text())["report"]
+    assert set(finished) <= set(report["unchanged"]) and not set(finished) & set(report["indexed"])
+    assert resumed["episodes"] == first["episodes"]
+    assert (killed / "episodes.csv").read_bytes() == (inline / "episodes.csv").read_bytes()

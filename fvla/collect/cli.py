@@ -31,6 +31,7 @@ from fvla.collect.raw import DOMAINS
 from fvla.collect.synth import SynthConfig, synth
 from fvla.config import add_config_arguments, load_config
 from fvla.errors import run_command
+from fvla.executor import add_executor_arguments, executor_from_args
 
 PROG = "fvla-collect"
 
@@ -60,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--instruction", help="instruction for videos episodes.csv does not describe")
     i.add_argument("--domain", choices=DOMAINS, help="domain for those videos (default human)")
     add_config_arguments(i, "IngestConfig")
+    add_executor_arguments(i)
     r = sub.add_parser("record", help="record episodes from a UVC/V4L2 camera into a raw folder")
     r.add_argument("device", help="camera index (0), device path (/dev/video2), or a video file "
                                   "or image folder standing in for the camera")
@@ -111,7 +113,8 @@ def run_ingest(args: argparse.Namespace) -> None:
             overrides.append(f"{name}={getattr(args, name)}")
     config = load_config(IngestConfig, args.config, overrides)
     camera = load_camera(args.camera) if args.camera else None
-    summary = ingest(args.raw, args.out, camera, config, camera_path=args.camera, log=log_line)
+    summary = ingest(args.raw, args.out, camera, config, camera_path=args.camera, log=log_line,
+                     executor=executor_from_args(args))
     report = json.loads((args.out / "ingest.json").read_text())["report"]
     for source, reason in report["skipped"].items():
         print(f"{PROG} skipped {source}: {reason}")

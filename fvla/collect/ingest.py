@@ -32,6 +32,7 @@ from fvla.collect.raw import DOMAINS, RawScan, RawVideo, read_episodes_csv, read
 from fvla.collect.reader import FrameReader, probe_video
 from fvla.collect.recording import read_robot_recording
 from fvla.errors import FvlaError
+from fvla.executor import Executor
 from fvla.files import write_text_atomic
 
 INDEX_COLUMNS = ("episode", "source", "sha256", "frames", "fps", "duration_s", "width", "height",
@@ -263,10 +264,24 @@ def load_record(work: Path, episode: str) -> EpisodeRecord:
                         "fvla-collect ingest") from None
 
 
+def ingest_job(video: RawVideo, raw: Path, instruction: str, domain: str, camera: FisheyeCamera | None,
+               camera_name: str, config: IngestConfig, work: Path, fingerprint: dict) -> dict:
+    """One video, hashed, decoded, checked and written (in a worker: everything comes as
+    arguments): ``{"sha256", "record"}``, or ``{"sha256", "reason"}`` when it cannot be used."""
+    sha = sha256_file(video.video)
+    try:
+        record, stamps = index_episode(video, raw, sha, instruction, domain, camera, camera_name, config)
+    except FvlaError as exc:
+        return {"sha256": sha, "reason": str(exc)}
+    _write_episode(work, record, stamps, {"fingerprint": fingerprint, "sha256": sha})
+    return {"sha256": sha, "record": record}
+
+
 def ingest(raw: str | Path, work: str | Path, camera: FisheyeCamera | None = None,
            config: IngestConfig = IngestConfig(), camera_path: Path | None = None,
-           log: Callable[[str], None] = lambda message: None) -> dict:
-    """Index ``raw`` into ``work``; returns the summary (also the end of ``ingest.json``)."""
+           log: Callable[[str], None] = lambda message: None, executor: Executor | None = None) -> dict:
+    """Index ``raw`` into ``work`` (the videos on ``executor``; in this process by default);
+    returns the summary (also the end of ``ingest.json``)."""
     started = time.perf_counter()
     raw, work = Path(raw), Path(work)
     if raw.resolve() == work.resolve():
@@ -282,7 +297,8 @@ def ingest(raw: str | Path, work: str | Path, camera: FisheyeCamera | None = Non
     records: dict[str, EpisodeRecord] = {}
     state_episodes: dict[str, dict] = {}
     state_skipped: dict[str, dict] = {}
-    for n, video in enumerate(scan.videos, 1):
+    jobs: dict[str, tuple] = {}
+    for video in scan.videos:
         source = video.video.relative_to(raw).as_posix()
         try:
             info = infos.get(video.session, {}).get(video.video.stem)
@@ -293,7 +309,8 @@ def ingest(raw: str | Path, work: str | Path, camera: FisheyeCamera | None = Non
             report.skipped[source] = str(exc)
             log(f"skip {source}: {exc}")
             continue
-        before = previous.get("episodes", {}).get(video.episode) or previous.get("skipped", {}).get(source)
+        before = (previous.get("episodes", {}).get(video.episode) or previous.get("skipped", {}).get(source)
+                  or _written_before(work, video.episode))
         outcome = _up_to_date(before, fingerprint, video, work)
         if outcome is not None:
             kind, payload = outcome
@@ -306,22 +323,31 @@ def ingest(raw: str | Path, work: str | Path, camera: FisheyeCamera | None = Non
                 state_skipped[source] = {**before, "fingerprint": fingerprint}
                 log(f"skip {source}: {report.skipped[source]}")
             continue
-        log(f"[{n}/{len(scan.videos)}] {source}")
-        sha = sha256_file(video.video)
-        try:
-            record, stamps = index_episode(video, raw, sha, instruction, domain, cam, camera_name, config)
-        except FvlaError as exc:
-            report.skipped[source] = str(exc)
-            state_skipped[source] = {"fingerprint": fingerprint, "sha256": sha, "reason": str(exc)}
-            log(f"skip {source}: {exc}")
-            continue
-        _write_episode(work, record, stamps)
-        records[video.episode] = record
-        state_episodes[video.episode] = {"fingerprint": fingerprint, "sha256": sha}
-        report.indexed.append(video.episode)
-        detail = "; ".join(record.notes)
-        log(f"  {record.episode}: {record.frames} frames, {record.fps:g} fps, {record.duration_s:g} s, "
-            f"{record.domain}" + (f" ({detail})" if detail else ""))
+        jobs[video.episode] = (video, raw, instruction, domain, cam, camera_name, config, work, fingerprint)
+    sources = {v.episode: v.video.relative_to(raw).as_posix() for v in scan.videos}
+    results: dict[str, dict] = {}
+    for n, (episode, outcome) in enumerate((executor or Executor()).map(ingest_job, jobs), 1):
+        if isinstance(outcome, FvlaError):  # the worker died: nothing was written, and nothing recorded
+            outcome = {"reason": str(outcome)}
+        results[episode] = outcome
+        if "record" in outcome:
+            record = outcome["record"]
+            detail = "; ".join(record.notes)
+            log(f"[{n}/{len(jobs)}] {episode}: {record.frames} frames, {record.fps:g} fps, {record.duration_s:g} s, "
+                f"{record.domain}" + (f" ({detail})" if detail else ""))
+        else:
+            log(f"[{n}/{len(jobs)}] skip {sources[episode]}: {outcome['reason']}")
+    for episode, (video, *_, fingerprint) in jobs.items():  # in the scan's order, whoever finished first
+        outcome = results[episode]
+        if "record" in outcome:
+            records[episode] = outcome["record"]
+            state_episodes[episode] = {"fingerprint": fingerprint, "sha256": outcome["sha256"]}
+            report.indexed.append(episode)
+        else:
+            report.skipped[sources[episode]] = outcome["reason"]
+            if "sha256" in outcome:
+                state_skipped[sources[episode]] = {"fingerprint": fingerprint, "sha256": outcome["sha256"],
+                                                   "reason": outcome["reason"]}
     report.removed = sorted(set(previous.get("episodes", {})) - {v.episode for v in scan.videos})
     _write_index(work, records)
     summary = report.summary(records, time.perf_counter() - started)
@@ -385,11 +411,21 @@ def _session_infos(scan: RawScan, raw: Path, report: IngestReport) -> dict[Path,
     return infos
 
 
-def _write_episode(work: Path, record: EpisodeRecord, stamps: np.ndarray) -> None:
+def _write_episode(work: Path, record: EpisodeRecord, stamps: np.ndarray, state: dict) -> None:
+    """frames.csv, then episode.json with the record and the ingest state it was made under (so a
+    run killed before ingest.json was written still knows this episode is done)."""
     folder = episode_dir(work, record.episode)
     rows = "".join(f"{k},{t}\n" for k, t in enumerate(stamps.tolist()))
     write_text_atomic(folder / "frames.csv", "frame,t_ns\n" + rows)
-    write_text_atomic(folder / "episode.json", json.dumps({"record": asdict(record)}, indent=1) + "\n")
+    write_text_atomic(folder / "episode.json", json.dumps({"record": asdict(record), "ingest": state}, indent=1) + "\n")
+
+
+def _written_before(work: Path, episode: str) -> dict | None:
+    """The ingest state an episode's own episode.json holds (None if it holds none)."""
+    try:
+        return json.loads((episode_dir(work, episode) / "episode.json").read_text()).get("ingest")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def _write_index(work: Path, records: dict[str, EpisodeRecord]) -> None:

@@ -153,7 +153,7 @@ def build_samples(work: Path, camera: FisheyeCamera, render_config: RenderConfig
             failed.setdefault(rec.episode, "no samples")
     rendered = [s for e, s in summaries.items() if e in jobs]
     return ({"episodes": len(records), "rendered": len(rendered), "unchanged": unchanged,
-             "failed": len(failed), "failures": failed,
+             "failed": len(failed), "failures": dict(sorted(failed.items())),
              "samples": sum(s["samples"] for s in summaries.values()),
              "seconds": round(time.perf_counter() - started, 2)}, summaries)
 

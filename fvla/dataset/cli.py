@@ -75,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     scale = sub.add_parser("bench-scale", help="episodes per minute on 1, 2 and N workers and on Ray; prints JSON")
     scale.add_argument("--episodes", type=int, default=4)
     scale.add_argument("--seconds", type=float, default=3.0, help="length of each synthetic episode")
+    scale.add_argument("--scale", type=float, default=0.5, help="the camera's resolution against the paper's 1944²")
     scale.add_argument("--cache", type=Path, default=Path("out/bench-scale"))
     return parser
 
@@ -118,7 +119,7 @@ def run(args: argparse.Namespace) -> None:
     elif args.command == "bench-scale":
         from fvla.dataset.bench_scale import main_bench as scale_bench
 
-        scale_bench(args.cache, args.episodes, args.seconds)
+        scale_bench(args.cache, args.episodes, args.seconds, args.scale)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -60,7 +60,8 @@ def run_pipeline(inputs: PipelineInputs, configs: tuple = tuple(c() for c in CON
         times[name] = round(time.perf_counter() - started, 2)
         return out[name]
 
-    stage("ingest", lambda: ingest(inputs.raw, inputs.out, camera, camera_path=inputs.camera, log=log))
+    stage("ingest", lambda: ingest(inputs.raw, inputs.out, camera, camera_path=inputs.camera, log=log,
+                                   executor=inputs.executor))
     run_on = inputs.executor
     stage("detect", lambda: detect(inputs.out, camera, grippers, detect_config, inputs.episodes, log=log, executor=run_on))
     stage("smooth", lambda: smooth(inputs.out, camera, grippers, smooth_config, inputs.episodes, log=log, executor=run_on))

@@ -105,7 +105,7 @@ def run_stages(args: argparse.Namespace) -> None:
     summary = {}
     executor = executor_from_args(args)
     if args.command in ("detect", "run"):
-        ingested = ingest(args.raw, args.out, camera, camera_path=args.camera, log=log)
+        ingested = ingest(args.raw, args.out, camera, camera_path=args.camera, log=log, executor=executor)
         log(f"ingest: {json.dumps(ingested)}")
         summary["detect"] = detect(args.out, camera, grippers, detect_config, args.episodes, log=log, executor=executor)
     if args.command in ("smooth", "run"):

@@ -51,7 +51,7 @@ def run_episodes(work: Path, stage: str, episodes: str, files: Iterable[str],
     if not records:
         raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
     files = tuple(files)
-    done: list[dict] = []
+    done: dict[str, dict] = {}
     unchanged, failed, keys, jobs = 0, {}, {}, {}
     for rec in records:
         folder = episode_dir(work, rec.episode)
@@ -74,7 +74,9 @@ def run_episodes(work: Path, stage: str, episodes: str, files: Iterable[str],
             log(f"  {episode}: failed: {outcome}")
             continue
         record(episode_dir(work, episode), stage, keys[episode], outcome)
-        done.append(outcome)
+        done[episode] = outcome
         log(f"[{n}/{len(jobs)}] {episode}: {describe(outcome)}")
+    failed = {e: failed[e] for e in sorted(failed)}  # the order episodes finished in is the executor's
+    done_list = [done[e] for e in jobs if e in done]
     return ({"episodes": len(records), "done": len(done), "unchanged": unchanged, "failed": len(failed),
-             "failures": failed, "executor": executor.name, "seconds": round(time.perf_counter() - started, 2)}, done)
+             "failures": failed, "executor": executor.name, "seconds": round(time.perf_counter() - started, 2)}, done_list)
