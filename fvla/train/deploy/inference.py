@@ -70,9 +70,9 @@ class InlineInference:
 
 class SharedArrays:
     """The batch's arrays in one shared-memory block, laid out by the first batch; the pipe carries
-    only the layout's name and the small items. Pickling the ~0.6 MB of views through the pipe
-    instead cost the control loop milliseconds a tick (the pipe holds 64 kB, so the send waits on
-    the reader)."""
+    only the block's name (and the layout when it changes) and the small items. Pickled through
+    the pipe, the ~0.6 MB of views would be copied twice more, and the control thread's send
+    would block until the policy's process had drained the 64 kB pipe."""
 
     def __init__(self, batch: dict) -> None:
         self.layout, offset = [], 0
