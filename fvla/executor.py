@@ -124,18 +124,24 @@ class RayExecutor(Executor):
         keys = {remote.remote(*args): key for key, args in jobs.items()}
         pending = list(keys)
         while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
-            key = keys[ready[0]]
-            try:
-                yield key, ray.get(ready[0])
-            except ray.exceptions.RayTaskError as exc:
-                if not isinstance(exc.cause, FvlaError):
-                    raise
-                yield key, exc.cause
-            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
-                    ray.exceptions.OutOfMemoryError) as exc:
-                yield key, WorkerDied(f"its Ray worker died {self.retries + 1} times ({type(exc).__name__}); "
-                                      "give its task more memory (--ray-cpus) or run it alone")
+            # Up to a batch of finished tasks per call: one ray.wait scans the whole pending
+            # list, so one task per call would cost quadratic time on a 100,000-episode run.
+            ready, pending = ray.wait(pending, num_returns=min(len(pending), 256), timeout=0.5)
+            for ref in ready:
+                yield keys[ref], self._outcome(ref)
+
+    def _outcome(self, ref) -> Outcome:
+        ray = self.ray
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayTaskError as exc:
+            if not isinstance(exc.cause, FvlaError):
+                raise
+            return exc.cause
+        except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
+                ray.exceptions.OutOfMemoryError) as exc:
+            return WorkerDied(f"its Ray worker died {self.retries + 1} times ({type(exc).__name__}); "
+                              "give its task more memory (--ray-cpus) or run it alone")
 
 
 def make_executor(config: ExecutorConfig = ExecutorConfig()) -> Executor:
