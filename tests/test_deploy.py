@@ -266,3 +266,17 @@ def test_a_real_time_rollout_runs_the_policy_in_its_own_process():
                           RealTimeSimRobot(rig), ReplayCamera(rig.render(), 30.0), WallClock(), rig.camera,
                           rig.mounts, rig.workspaces(), config, None, realtime=True, log=lambda m: None)
     assert summary["reason"] == "policy failed: RuntimeError: CUDA error: device-side assert"
+
+
+def test_the_wall_clock_waits_for_the_tick_sleeping_or_spinning():
+    import time
+
+    from fvla.train.deploy.robot import WallClock
+
+    for clock in (WallClock(), WallClock(spin=True)):
+        deadline = time.time_ns() + 20_000_000
+        clock.sleep_until(deadline)
+        assert clock.now_ns() >= deadline
+        start = time.perf_counter()
+        clock.sleep_until(deadline - 10**9)  # a tick already past: no wait
+        assert time.perf_counter() - start < 0.005
