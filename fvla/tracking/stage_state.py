@@ -76,7 +76,7 @@ def run_episodes(work: Path, stage: str, episodes: str, files: Iterable[str],
         record(episode_dir(work, episode), stage, keys[episode], outcome)
         done[episode] = outcome
         log(f"[{n}/{len(jobs)}] {episode}: {describe(outcome)}")
-    failed = {e: failed[e] for e in sorted(failed)}  # the order episodes finished in is the executor's
+    failed = dict(sorted(failed.items()))  # the order episodes finished in is the executor's
     done_list = [done[e] for e in jobs if e in done]
     return ({"episodes": len(records), "done": len(done), "unchanged": unchanged, "failed": len(failed),
              "failures": failed, "executor": executor.name, "seconds": round(time.perf_counter() - started, 2)}, done_list)

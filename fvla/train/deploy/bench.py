@@ -23,7 +23,6 @@ from fvla.train.deploy.sim import SimConfig, SimRig, SimRobot
 from fvla.train.policy import FisheyeVLA
 
 
-
 class BenchPolicy:
     """The built-in policy at the bench's size with seeded random weights (speed, not skill); its
     chunks are scaled down to small moves."""
