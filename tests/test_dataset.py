@@ -238,6 +238,31 @@ def test_the_loader_splits_shards_across_workers_and_ranks_and_shuffles_by_epoch
     assert first != order()
 
 
+def test_batches_collated_in_the_workers_hold_the_samples_in_one_shared_buffer(built):
+    from fvla.dataset.loader import ShardDataset, make_loader
+
+    data = ShardDataset(built["dataset"], "train", LoaderConfig(shuffle_buffer=0))
+    one_by_one = list(data)
+    batches = list(make_loader(data, 7, workers=0))
+    assert [len(b["frame"]) for b in batches] == [7] * (len(one_by_one) // 7) + ([len(one_by_one) % 7] if len(one_by_one) % 7 else [])
+    k = 0
+    for batch in batches:
+        for b in range(len(batch["frame"])):
+            sample = one_by_one[k]
+            for key, value in sample.items():
+                if isinstance(value, torch.Tensor):
+                    assert batch[key].dtype == value.dtype and torch.equal(batch[key][b], value), key
+                else:
+                    assert batch[key][b] == value, key
+            k += 1
+    assert k == len(one_by_one)
+    assert all(len(b["frame"]) == 7 for b in make_loader(data, 7, workers=0, drop_last=True))
+    batch = next(iter(make_loader(data, 7, workers=1)))
+    tensors = [v for v in batch.values() if isinstance(v, torch.Tensor)]
+    assert len({t.untyped_storage().data_ptr() for t in tensors}) == 1  # one storage: one hand-over
+    assert all(torch.equal(batch[key], torch.stack([s[key] for s in one_by_one[:7]])) for key in ("images", "actions", "t_ns"))
+
+
 def test_a_truncated_shard_is_named_by_the_loader(built, tmp_path):
     from fvla.dataset.loader import ShardDataset
 

@@ -12,13 +12,16 @@
   that worker start-up and epoch ends do not dominate), against rendering samples from the raw
   frames, the path shards save. The step takes a scalar of every tensor (a GPU step would copy
   the batch and return); a second figure adds a CPU pass over every pixel (a float conversion
-  and a mean), which on this 2-core machine competes with the workers. Target: 1,000 samples/s.
+  and a mean), which on this 2-core machine competes with the workers. Each figure is the median
+  of ``loader_runs`` runs (this machine's speed drifts by a fifth from run to run), the runs
+  listed beside it. Target: 1,000 samples/s.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+import statistics
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -101,7 +104,7 @@ def reencoded_work(cache: Path, folder: Path, work: Path, mbps: float) -> Path:
     return again
 
 
-def main_bench(episodes: int, seconds: float, loader_samples: int, cache: Path) -> None:
+def main_bench(episodes: int, seconds: float, loader_samples: int, cache: Path, loader_runs: int = 5) -> None:
     setup = next(s for s in SETUPS if s.name == SETUP)
     folder = bench_session(cache / setup.name, setup, episodes, seconds, robot_episodes=0)
     camera = load_camera(folder / "camera.json")
@@ -134,8 +137,10 @@ def main_bench(episodes: int, seconds: float, loader_samples: int, cache: Path) 
     one = results[("camera-20mbps", 1)]
     rendered_per_s = one["samples"] / one["seconds"]  # one process, as a loader worker would
     for workers, pixel_pass in ((0, False), (2, False), (2, True)):
-        rate = loader_throughput(dataset, loader_samples, workers, pixel_pass)
+        rates = sorted(loader_throughput(dataset, loader_samples, workers, pixel_pass) for _ in range(loader_runs))
+        rate = statistics.median(rates)
         emit({"bench": "dataset-loader", "workers": workers, "batch": 32, "cpu_pixel_pass": pixel_pass,
-              "samples_per_s": round(rate, 1), "baseline_render_from_raw_samples_per_s": round(rendered_per_s, 1),
+              "samples_per_s": round(rate, 1), "runs_samples_per_s": [round(r) for r in rates],
+              "baseline_render_from_raw_samples_per_s": round(rendered_per_s, 1),
               "vs_baseline": round(rate / rendered_per_s, 1), "target_samples_per_s": 1000,
-              "met": rate >= 1000 if workers == 2 else None})
+              "met": rate >= 1000 if workers == 2 and not pixel_pass else None})

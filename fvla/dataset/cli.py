@@ -6,7 +6,7 @@
     fvla-dataset build WORK --camera camera.json [--gripper G.json ...] [--arms arms.json] [--out DIR]
     fvla-dataset view DATASET [--split train] [--samples N] [--out sheet.png]
     fvla-dataset export-lerobot DATASET --out DIR [--format v2.1|v3.0|both] [--frames-from WORK]
-    fvla-dataset bench [--seconds S] [--loader-samples N]
+    fvla-dataset bench [--seconds S] [--loader-samples N] [--loader-runs K]
 
 ``run`` does everything from a raw folder: ingest, detect, smooth, state (given state models),
 then ``build``: every episode's samples (the global view and one focal-tracked local view per
@@ -70,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seconds", type=float, default=6.0, help="length of each synthetic episode")
     bench.add_argument("--episodes", type=int, default=2, help="synthetic handheld episodes")
     bench.add_argument("--loader-samples", type=int, default=3000, help="samples the loader benchmark reads")
+    bench.add_argument("--loader-runs", type=int, default=5, help="runs of each loader figure (their median is reported)")
     bench.add_argument("--cache", type=Path, default=Path("out/bench-dataset"),
                        help="where the synthetic session is kept between runs")
     scale = sub.add_parser("bench-scale", help="episodes per minute on 1, 2 and N workers and on Ray; prints JSON")
@@ -115,7 +116,7 @@ def run(args: argparse.Namespace) -> None:
     elif args.command == "bench":
         from fvla.dataset.bench import main_bench
 
-        main_bench(args.episodes, args.seconds, args.loader_samples, args.cache)
+        main_bench(args.episodes, args.seconds, args.loader_samples, args.cache, args.loader_runs)
     elif args.command == "bench-scale":
         from fvla.dataset.bench_scale import main_bench as scale_bench
 

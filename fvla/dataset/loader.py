@@ -15,6 +15,8 @@ a shuffle buffer, normalised per domain with the manifest's statistics, and hand
 ``instruction``, ``episode``, ``frame``, ``t_ns``
 =================  =====================  ===============================================
 
+(per sample; :func:`make_loader`'s batches put the batch first).
+
 A shard shorter than the manifest says (truncated on disk) is an error that names it.
 With ``jitter_direction_deg`` or ``jitter_focal`` the local views are re-rendered from the raw
 frames (``frames_from=WORK``) with their centre and focal jittered, rays recomputed with them, the
@@ -23,9 +25,10 @@ augmentation that keeps images and rays consistent.
 
 from __future__ import annotations
 
+import math
 import random
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import numpy as np
 import torch
@@ -34,9 +37,17 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.dataset.config import DOMAIN_IDS, LoaderConfig
 from fvla.dataset.manifest import check_calibration, check_shards, read_manifest
-from fvla.dataset.shards import decode_sample, iter_tar_samples
+from fvla.dataset.shards import ARRAY_KEYS, IMAGE_KEYS, decode_arrays, decode_sample, decode_views, iter_tar_samples
 from fvla.dataset.stats import Normaliser
 from fvla.errors import FvlaError
+
+
+class Encoded(NamedTuple):
+    """A sample as the shuffle buffer holds it: its tar members, views still encoded."""
+
+    key: str
+    files: dict[str, bytes]
+    source: str
 
 
 def _rank_and_world(rank: int | None, world_size: int | None) -> tuple[int, int]:
@@ -101,65 +112,154 @@ class ShardDataset(IterableDataset):
         random.Random(self.config.seed + 1000003 * self.epoch).shuffle(shards)
         return shards, offset, stride
 
-    def _samples(self) -> Iterator[dict]:
+    def _items(self) -> Iterator[Encoded | dict]:
+        """This worker's samples in shard order, as the shuffle buffer holds them: the tar members
+        still encoded (a tenth of the decoded size, so the buffer stays in cache and the images
+        are decoded once, straight into their batch), or, when re-rendering, the re-rendered
+        sample (frames must be read in order)."""
         shards, offset, stride = self._my_part()
+        rng = self._rng(stream=1)  # the jitter's draws, apart from the shuffle's
         for shard in shards:
             path = self.folder / shard["name"]
             count = 0
             for key, files in iter_tar_samples(path):
                 if count % stride == offset:
-                    yield decode_sample(key, files, str(path))
+                    if self.rerender is None:
+                        yield Encoded(key, files, str(path))
+                    else:
+                        yield self.rerender(decode_sample(key, files, str(path)), rng)
                 count += 1
             if count != shard["samples"]:
                 raise FvlaError(f"{path}: {count} samples, the manifest lists {shard['samples']} "
                                 "(truncated or replaced); rebuild it with fvla-dataset build")
 
-    def __iter__(self) -> Iterator[dict]:
-        rng = random.Random(self.config.seed * 7919 + self.epoch * 104729 + self.rank * 131 +
-                            (get_worker_info().id if get_worker_info() else 0))
-        buffer: list[dict] = []
+    def _rng(self, stream: int = 0) -> random.Random:
+        info = get_worker_info()
+        return random.Random(self.config.seed * 7919 + self.epoch * 104729 + self.rank * 131 +
+                             (info.id if info else 0) + stream * 15485863)
+
+    def _shuffled(self) -> Iterator[Encoded | dict]:
+        rng = self._rng()
+        buffer: list[Encoded | dict] = []
         try:
-            for sample in self._samples():
-                if self.rerender is not None:
-                    sample = self.rerender(sample, rng)
+            for item in self._items():
                 if self.config.shuffle_buffer <= 1:
-                    yield self.to_tensors(sample)
+                    yield item
                     continue
-                buffer.append(sample)
+                buffer.append(item)
                 if len(buffer) >= self.config.shuffle_buffer:
                     k = rng.randrange(len(buffer))
                     buffer[k], buffer[-1] = buffer[-1], buffer[k]
-                    yield self.to_tensors(buffer.pop())
+                    yield buffer.pop()
         finally:
             if self.rerender is not None:
                 self.rerender.close()
         rng.shuffle(buffer)
-        for sample in buffer:
-            yield self.to_tensors(sample)
+        yield from buffer
 
-    def to_tensors(self, sample: dict) -> dict:
-        meta = sample["meta"]
-        domain = meta["domain"]
-        return {
-            "images": torch.from_numpy(np.stack(sample["images"])),
-            "token_rays": torch.from_numpy(sample["rays"]),
-            "token_valid": torch.from_numpy(sample["token_valid"]),
-            "view_geometry": torch.from_numpy(sample["views"]),
-            "state": torch.from_numpy(self.normaliser(domain, "state", sample["state"], sample["state_mask"])),
-            "state_mask": torch.from_numpy(sample["state_mask"]),
-            "actions": torch.from_numpy(self.normaliser(domain, "actions", sample["actions"], sample["action_mask"])),
-            "action_mask": torch.from_numpy(sample["action_mask"]),
-            "domain": torch.tensor(DOMAIN_IDS[domain]),
-            "instruction": meta["instruction"], "episode": meta["episode"],
-            "frame": torch.tensor(meta["frame"]), "t_ns": torch.tensor(meta["t_ns"]),
+    def __iter__(self) -> Iterator[dict]:
+        for item in self._shuffled():
+            batch = self.collate([item], shared=False)
+            yield {k: v[0] for k, v in batch.items()}
+
+    def batches(self, batch_size: int, drop_last: bool = False) -> "ShardBatches":
+        """The same stream as batches collated in the worker (what :func:`make_loader` uses)."""
+        return ShardBatches(self, batch_size, drop_last)
+
+    def collate(self, items: list[Encoded | dict], shared: bool | None = None) -> dict:
+        """A batch of the table's tensors from shuffle-buffer items.
+
+        Every tensor of the batch is a view into one buffer, in shared memory inside a loader
+        worker: torch hands each storage to the training process over its own authenticated
+        connection, so twelve storages per batch cost the two processes more than decoding the
+        batch's arrays does. The views are decoded straight into that buffer. ``shared``: in
+        shared memory or not (default: inside a loader worker)."""
+        samples = [decode_arrays(*item) if isinstance(item, Encoded) else item for item in items]
+        metas = [s["meta"] for s in samples]
+        domains = [m["domain"] for m in metas]
+        arrays = {name: np.stack([s[name] for s in samples]) for name in ARRAY_KEYS}
+        size = self.manifest["layout"]["view_size_px"]
+        values = {
+            "token_rays": arrays["rays"], "token_valid": arrays["token_valid"], "view_geometry": arrays["views"],
+            "state": self._normalise(domains, "state", arrays["state"], arrays["state_mask"]),
+            "state_mask": arrays["state_mask"],
+            "actions": self._normalise(domains, "actions", arrays["actions"], arrays["action_mask"]),
+            "action_mask": arrays["action_mask"],
+            "domain": np.array([DOMAIN_IDS[d] for d in domains], np.int64),
+            "frame": np.array([m["frame"] for m in metas], np.int64),
+            "t_ns": np.array([m["t_ns"] for m in metas], np.int64),
         }
+        layout = {"images": ((len(items), len(IMAGE_KEYS), size, size, 3), np.dtype(np.uint8)),
+                  **{name: (v.shape, v.dtype) for name, v in values.items()}}
+        batch = _views_of_one_buffer(layout, get_worker_info() is not None if shared is None else shared)
+        for name, v in values.items():
+            batch[name].numpy()[...] = v
+        pixels = batch["images"].numpy()
+        for b, (sample, item) in enumerate(zip(samples, items)):
+            views = decode_views(*item, sample["meta"]) if isinstance(item, Encoded) else sample["images"]
+            for k, image in enumerate(views):
+                if image.shape != pixels.shape[2:]:
+                    raise FvlaError(f"sample {sample['__key__']}: a {image.shape[1]}x{image.shape[0]} view, the "
+                                    f"manifest says {size}x{size}; rebuild the dataset with fvla-dataset build")
+                pixels[b, k] = image
+        return {**batch, "instruction": [m["instruction"] for m in metas], "episode": [m["episode"] for m in metas]}
+
+    def _normalise(self, domains: list[str], key: str, values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        out = np.empty(values.shape, np.float32)
+        for domain in dict.fromkeys(domains):
+            rows = [b for b, d in enumerate(domains) if d == domain]
+            out[rows] = self.normaliser(domain, key, values[rows], mask[rows])
+        return out
 
 
-def make_loader(dataset: ShardDataset, batch_size: int, workers: int = 2, **options) -> DataLoader:
-    """A DataLoader whose workers are spawned, not forked: a training process that has decoded a
-    video or logged to Rerun holds threads (FFmpeg's, Rerun's, the allocator's), and a child
-    forked from it can deadlock on a lock one of them held (seen in this project's tests)."""
+def _views_of_one_buffer(layout: dict[str, tuple[tuple, np.dtype]], shared: bool) -> dict[str, torch.Tensor]:
+    """Empty tensors of the given shapes and dtypes, all views into one byte buffer (each start
+    aligned to 64 bytes), which is in shared memory when ``shared``."""
+    starts, end = {}, 0
+    for name, (shape, dtype) in layout.items():
+        starts[name] = end
+        end += -(-math.prod(shape) * dtype.itemsize // 64) * 64
+    if shared:  # allocated in shared memory, as torch's own collation does: no private copy first
+        buffer = torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(end))
+    else:
+        buffer = torch.empty(end, dtype=torch.uint8)
+    return {name: buffer[starts[name]:starts[name] + math.prod(shape) * dtype.itemsize]
+            .view(torch.from_numpy(np.empty(0, dtype)).dtype).view(shape)
+            for name, (shape, dtype) in layout.items()}
+
+
+class ShardBatches(IterableDataset):
+    """A :class:`ShardDataset` as batches (for ``DataLoader(batch_size=None)``): each worker
+    collates its own samples, so a batch never mixes workers (as with torch's own batching of an
+    IterableDataset); ``drop_last`` drops each worker's short last batch."""
+
+    def __init__(self, dataset: ShardDataset, batch_size: int, drop_last: bool = False) -> None:
+        if batch_size < 1:
+            raise FvlaError(f"batch_size must be at least 1, got {batch_size}")
+        self.dataset, self.batch_size, self.drop_last = dataset, batch_size, drop_last
+
+    def __iter__(self) -> Iterator[dict]:
+        items: list[Encoded | dict] = []
+        for item in self.dataset._shuffled():
+            items.append(item)
+            if len(items) == self.batch_size:
+                yield self.dataset.collate(items)
+                items = []
+        if items and not self.drop_last:
+            yield self.dataset.collate(items)
+
+
+def make_loader(dataset: IterableDataset, batch_size: int, workers: int = 2, drop_last: bool = False,
+                **options) -> DataLoader:
+    """A DataLoader of the dataset's batches: a :class:`ShardDataset`'s are collated in its
+    workers (:meth:`ShardDataset.batches`), another dataset's by torch. Its workers are spawned,
+    not forked: a training process that has decoded a video or logged to Rerun holds threads
+    (FFmpeg's, Rerun's, the allocator's), and a child forked from it can deadlock on a lock one of
+    them held (seen in this project's tests)."""
     if workers:
         options.setdefault("multiprocessing_context", "spawn")
         options.setdefault("persistent_workers", True)
-    return DataLoader(dataset, batch_size=batch_size, num_workers=workers, **options)
+    if isinstance(dataset, ShardDataset):
+        return DataLoader(dataset.batches(batch_size, drop_last), batch_size=None, num_workers=workers, **options)
+    return DataLoader(dataset, batch_size=batch_size, drop_last=drop_last, num_workers=workers, **options)
+

@@ -14,6 +14,7 @@ import math
 import os
 import tarfile
 import tempfile
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 from typing import BinaryIO, Iterator
@@ -176,15 +177,33 @@ def iter_tar_samples(path: str | Path) -> Iterator[tuple[str, dict[str, bytes]]]
         yield key, files
 
 
-def decode_sample(key: str, files: dict[str, bytes], source: str) -> dict:
-    """A sample's images (uint8 RGB), arrays and metadata; a missing or unreadable member is an
-    FvlaError naming the shard and the sample."""
-    try:
-        sample = {"__key__": key, "meta": json.loads(files["json"])}
-        sample["images"] = [decode_image(files[f"{k}.{sample['meta']['image_format']}"]) for k in IMAGE_KEYS]
+def decode_sample(key: str, files: dict[str, bytes], source: str, meta: dict | None = None) -> dict:
+    """A sample's images (uint8 RGB), arrays and metadata (``meta``: its json, when already
+    parsed); a missing or unreadable member is an FvlaError naming the shard and the sample."""
+    sample = decode_arrays(key, files, source, meta)
+    sample["images"] = decode_views(key, files, source, sample["meta"])
+    return sample
+
+
+def decode_arrays(key: str, files: dict[str, bytes], source: str, meta: dict | None = None) -> dict:
+    """A sample's metadata and arrays, its views left encoded."""
+    with _unreadable(key, source):
+        sample = {"__key__": key, "meta": json.loads(files["json"]) if meta is None else meta}
         for name in ARRAY_KEYS:
             sample[name] = load_npy(files[f"{name}.npy"])
+    return sample
+
+
+def decode_views(key: str, files: dict[str, bytes], source: str, meta: dict) -> list[np.ndarray]:
+    """A sample's views, global first, as uint8 RGB."""
+    with _unreadable(key, source):
+        return [decode_image(files[f"{k}.{meta['image_format']}"]) for k in IMAGE_KEYS]
+
+
+@contextmanager
+def _unreadable(key: str, source: str) -> Iterator[None]:
+    try:
+        yield
     except (KeyError, ValueError, json.JSONDecodeError) as exc:
         raise FvlaError(f"{source}: sample {key} is incomplete or unreadable ({exc}); rebuild the "
                         "dataset with fvla-dataset build") from None
-    return sample
