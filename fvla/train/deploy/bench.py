@@ -2,8 +2,10 @@
 real time (wall clock, the policy in its own process), at the paper camera's 1944² with the
 simulated arms: once with the built-in policy at the bench's small size (random weights: speed,
 not skill) and once with the renderer alone (a policy that answers at once), each with the loop
-sleeping between ticks and spinning (``DeployConfig.spin_wait``). Targets: the loop sustains
-30 Hz and rendering stays under 5 % of the control period.
+sleeping between ticks and spinning (``DeployConfig.spin_wait``). First, the same observation
+rendered without the loop (back to back, and once per period), which separates what the loop
+costs from what waiting a period costs the machine. Targets: the loop sustains 30 Hz and
+rendering stays under 5 % of the control period.
 """
 
 from __future__ import annotations
@@ -13,14 +15,18 @@ import time
 import numpy as np
 import torch
 
+from fvla.calibrate.camera import FisheyeCamera
 from fvla.dataset.stats import Normaliser
+from fvla.render.bench import bench_views
 from fvla.render.config import RenderConfig
+from fvla.render.renderer import Renderer
 from fvla.train.bench import BENCH_MODEL, emit
 from fvla.train.deploy.config import DeployConfig
 from fvla.train.deploy.robot import Camera, WallClock
 from fvla.train.deploy.session import PolicySetup, run_session
 from fvla.train.deploy.sim import SimConfig, SimRig, SimRobot
 from fvla.train.policy import FisheyeVLA
+from fvla.threads import one_thread
 
 
 class BenchPolicy:
@@ -64,12 +70,37 @@ class RealTimeSimRobot(SimRobot):
         return super().read()
 
 
+def render_alone(camera: FisheyeCamera, frame: np.ndarray, period_s: float, repeats: int = 90) -> dict:
+    """The loop's observation rendering without the loop: back to back, and once per control
+    period with the thread sleeping or spinning in between. The gap between the two is this
+    machine's, not the loop's: a core that waited a period has lost its caches and its clock."""
+    renderer = Renderer(camera, RenderConfig())
+    views = bench_views(camera, RenderConfig())
+    out = {}
+    with one_thread():
+        for wait in ("back to back", "sleep", "spin"):
+            times = []
+            for _ in range(repeats):
+                if wait != "back to back":
+                    WallClock(wait == "spin").sleep_until(time.time_ns() + int(period_s * 1e9))
+                start = time.perf_counter()
+                renderer.observe(frame, views)
+                times.append(time.perf_counter() - start)
+            out[wait.replace(" ", "_") + "_p50_ms"] = round(float(np.median(times)) * 1e3, 3)
+    return out
+
+
 def main_bench(seconds: float = 10.0, scale: float = 1.0) -> list[dict]:
     rig = SimRig(SimConfig(scale=scale))
     frame = rig.render()
     config = DeployConfig(duration_s=seconds, inference_threads=1)  # one core for the policy, one for control
     slots = list(rig.mounts)
-    lines = []
+    alone = render_alone(rig.camera, frame, config.period_s)
+    line = {"bench": "deploy-render-alone", "camera": f"{rig.camera.width}x{rig.camera.height}", **alone,
+            "share_of_period_back_to_back": round(alone["back_to_back_p50_ms"] / (1e3 * config.period_s), 4),
+            "target_share_of_period": 0.05}
+    emit(line)
+    lines = [line]
     for spin in (False, True):
         for name, fn in (("built-in policy", BenchPolicy()), ("renderer alone", hold_still)):
             rig.t_ns = time.time_ns()

@@ -66,9 +66,10 @@ class WallClock(Clock):
     """``time.time_ns()``: the clock capture stamps frames with and robot recordings use.
 
     ``spin``: wait for the next tick by polling the clock instead of sleeping, the way real-time
-    control loops hold a dedicated core. An idle core comes back slow: on this machine the first
-    render after a 30 ms sleep took 2.7 ms against 1.1 ms back to back (caches and TLBs refilled;
-    worse on a virtual machine), and spinning removes most of it, at the price of one busy core.
+    control loops hold a dedicated core. A core that waited comes back slow: on this virtual
+    machine the observation rendered once per 33 ms period took 3.9 ms after a sleep and 2.2 ms
+    after spinning, against 1.3 ms back to back (caches and TLBs refilled; ``fvla-train
+    deploy-bench`` measures it), so spinning recovers part of it, at the price of one busy core.
     """
 
     def __init__(self, spin: bool = False) -> None:
