@@ -5,6 +5,7 @@ synthetic session."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -220,6 +221,24 @@ def test_smoothing_an_episode_never_detected_is_reported_and_skipped(tracked, tm
     summary = smooth(tmp_path / "w", camera, [load_gripper(raw / "left.gripper.json")], log=lines.append)
     assert summary["failed"] == 1 and "run fvla-track detect" in summary["failures"]["ep000"]
     assert len(lines) == 1 and not (tmp_path / "w" / "ep000" / "track.csv").exists()
+
+
+def test_a_bound_that_distrusts_many_frames_says_how_to_loosen_it(tracked, tmp_path):
+    from fvla.calibrate.camera import load_camera
+    from fvla.calibrate.gripper import load_gripper
+    from fvla.tracking.smooth import smooth
+
+    raw, work, args = tracked
+    if not (work / "ep000" / "detect.json").exists():
+        assert main(args) == 0
+    copy = tmp_path / "w"
+    shutil.copytree(work, copy)
+    lines = []
+    grippers = [load_gripper(raw / f"{side}.gripper.json") for side in ("left", "right")]
+    summary = smooth(copy, load_camera(raw / "camera.json"), grippers, SmoothConfig(max_sigma_mm=0.01), log=lines.append)
+    assert summary["done"] == 1
+    assert "max_sigma_mm=0.01" in lines[-1] and "--set max_sigma_mm" in lines[-1]
+    assert all(r["status"] == "lost" for r in read_track(copy / "ep000" / "track.csv"))
 
 
 def test_a_frame_that_pins_nothing_is_not_trusted():

@@ -122,8 +122,14 @@ def smooth(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
                                           "grippers": [g.to_dict() for g in grippers]}, sort_keys=True).encode()).hexdigest()
 
     def describe(summary: dict) -> str:
-        return "; ".join(f"{name} {s['segments']} segment(s), {s['measured']} measured, {s['interpolated']} "
+        text = "; ".join(f"{name} {s['segments']} segment(s), {s['measured']} measured, {s['interpolated']} "
                          f"interpolated, {s['untrusted']} untrusted, {s['lost']} lost" for name, s in summary.items())
+        frames = sum(s[k] for s in summary.values() for k in ("measured", "interpolated", "untrusted", "lost"))
+        if sum(s["untrusted"] for s in summary.values()) > 0.1 * frames:  # the bound may suit another camera
+            text += (f" (untrusted: sigma over max_sigma_mm={config.max_sigma_mm:g} or max_sigma_deg="
+                     f"{config.max_sigma_deg:g}, written as lost; a coarser camera or smaller tags may call for "
+                     "--set max_sigma_mm=...)")
+        return text
 
     return stage_state.run_episodes(Path(work), "smooth", episodes, ("track.csv", "track_sigma.csv"), key_of,
                                     smooth_job, (camera, grippers, config), describe, log, executor)[0]
