@@ -65,7 +65,8 @@ def parse_overrides(items: list[str] | None) -> dict[str, str]:
     for item in items or []:
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
-            raise FvlaError(f"--set expects name=value, got {item!r}")
+            raise FvlaError(f"--set expects name=value, got {item!r} (arguments that are not settings go "
+                            "before --set)")
         out[name.strip()] = value.strip()
     return out
 
@@ -103,4 +104,5 @@ def load_configs(classes: tuple[type, ...], path: str | Path | None = None,
 def add_config_arguments(parser: argparse.ArgumentParser, settings: str) -> None:
     """The ``--config FILE`` and ``--set name=value`` options every stage's commands take."""
     parser.add_argument("--config", type=Path, help=f"JSON file of {settings} settings")
-    parser.add_argument("--set", action="append", metavar="NAME=VALUE", help="override a setting")
+    parser.add_argument("--set", action="extend", nargs="+", metavar="NAME=VALUE",
+                        help="override settings (--set a=1 b=2, or --set a=1 --set b=2)")

@@ -14,7 +14,7 @@ import torch
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.collect.ingest import episode_dir
 from fvla.dataset.config import DatasetConfig
-from fvla.dataset.manifest import assemble_shards
+from fvla.dataset.manifest import assemble_shards, json_digest
 from fvla.dataset.samples import SAMPLES_FILE, sample_key
 from fvla.dataset.shards import TarWriter, encode_image, npy_bytes
 from fvla.errors import FvlaError
@@ -147,7 +147,8 @@ def test_a_handful_of_samples_is_overfitted():
 
 # -- training on shards -------------------------------------------------------------------------
 
-def fake_shards(root: Path, episodes: int = 2, frames: int = 20) -> Path:
+def fake_shards(root: Path, episodes: int = 2, frames: int = 20, domain: str = "human",
+                slots: tuple[str, str] = ("left", "right")) -> Path:
     """A dataset folder written by the dataset stage's own writer from made-up samples."""
     rng = np.random.default_rng(0)
     work = root / "work"
@@ -166,16 +167,17 @@ def fake_shards(root: Path, episodes: int = 2, frames: int = 20) -> Path:
                 files["state_mask.npy"] = npy_bytes(np.ones(20, bool))
                 files["actions.npy"] = npy_bytes((rng.normal(size=(30, 14)) * 0.01).astype(np.float32))
                 files["action_mask.npy"] = npy_bytes(np.ones((30, 14), bool))
-                files["json"] = json.dumps({"episode": name, "frame": t, "t_ns": t * 33_000_000, "domain": "human",
+                files["json"] = json.dumps({"episode": name, "frame": t, "t_ns": t * 33_000_000, "domain": domain,
                                             "instruction": "pick", "image_format": "jpg",
-                                            "slots": ["left", "right"], "slots_present": [True, True]}).encode()
+                                            "slots": list(slots), "slots_present": [True, True]}).encode()
                 tar.add_sample(sample_key(name, t), files)
-        summaries[name] = {"domain": "human", "instruction": "pick", "frames": frames, "samples": frames,
-                           "slots": ["left", "right"], "source": "track.csv", "reasons": {}}
+        summaries[name] = {"domain": domain, "instruction": "pick", "frames": frames, "samples": frames,
+                           "slots": list(slots), "source": "track.csv", "reasons": {}}
     camera = FisheyeCamera(width=640, height=640, K=[[180.0, 0, 319.5], [0, 180.0, 319.5], [0, 0, 1]],
                            D=[0.0, 0.0, 0.0, 0.0], max_fov_deg=200.0)
-    assemble_shards(work, root / "dataset", summaries, DatasetConfig(val_fraction=0.0), RenderConfig(), camera,
-                    {"camera": "", "grippers": {}, "arms": None})
+    assemble_shards(work, root / "dataset", summaries, DatasetConfig(val_fraction=0.0, arm_slots=",".join(slots)),
+                    RenderConfig(), camera,
+                    {"camera": json_digest(camera.to_dict()), "grippers": {}, "arms": None})
     return root / "dataset"
 
 
@@ -194,6 +196,19 @@ def test_a_resumed_run_takes_the_uninterrupted_runs_next_steps(tmp_path):
 
     summary = RrdReader(tmp_path / "parts" / "metrics.rrd").store().summary()
     assert "/train/loss" in summary and "rows=6" in summary.split("/train/loss")[1].splitlines()[0]
+
+
+def test_a_trained_policy_is_dry_run_in_the_simulator_through_its_own_camera_and_arm_names(tmp_path):
+    from fvla.train.deploy.config import DeployConfig
+    from fvla.train.deploy.session import deploy_sim
+
+    shards = fake_shards(tmp_path, episodes=1, frames=12, domain="robot", slots=("arm_a", "arm_b"))
+    train(shards, tmp_path / "run", TINY, TrainConfig(steps=2, batch_size=4, workers=0, warmup_steps=1))
+    summary = deploy_sim(str(tmp_path / "run"), DeployConfig(duration_s=0.3), tmp_path / "roll")
+    assert summary["reason"] == "duration" and summary["sent"] > 0
+    camera = json.loads((tmp_path / "roll" / "camera.json").read_text())
+    assert (camera["width"], camera["height"], camera["max_fov_deg"]) == (640, 640, 200.0)  # the shards' camera
+    assert set(json.loads((tmp_path / "roll" / "arms.json").read_text())) == {"arm_a", "arm_b"}
 
 
 def test_bad_runs_get_one_line_errors(tmp_path):

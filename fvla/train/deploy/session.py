@@ -10,7 +10,7 @@ arms (:mod:`.flexiv`) with a UVC camera or a recorded episode played back in rea
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -70,12 +70,18 @@ class TrainedPolicy:
         return self.normaliser.unnormalise("robot", "actions", actions)
 
 
-def trained_policy(run: str | Path, camera: FisheyeCamera, instruction: str = "", seed: int = 0) -> PolicySetup:
+def run_manifest(run: str | Path) -> tuple[Path, dict]:
+    """The shards a training run learnt from, and their manifest."""
     from fvla.train.trainer import RUN
 
     run = Path(run)
     shards = Path(read_json(run / RUN, f"{run}: not a training run (no {RUN}); train one with fvla-train")["shards"])
-    manifest = read_manifest(shards)
+    return shards, read_manifest(shards)
+
+
+def trained_policy(run: str | Path, camera: FisheyeCamera, instruction: str = "", seed: int = 0) -> PolicySetup:
+    run = Path(run)
+    shards, manifest = run_manifest(run)
     check_calibration(manifest, camera, str(shards))
     if "robot" not in manifest["stats"]:
         raise FvlaError(f"{shards}: no robot samples, so no robot statistics to act with; fine-tune on robot "
@@ -85,6 +91,15 @@ def trained_policy(run: str | Path, camera: FisheyeCamera, instruction: str = ""
     prompt = instruction or (robot_episodes[0]["instruction"] if robot_episodes else "")
     return PolicySetup(TrainedPolicy(run, normaliser, seed), list(manifest["layout"]["slots"]),
                        manifest["layout"]["action_mode"], RenderConfig(**manifest["render_config"]), normaliser, prompt)
+
+
+def policy_rig(run: str | Path) -> tuple[FisheyeCamera, tuple[str, str]]:
+    """The camera a run's shards were built with and its two arm slots."""
+    shards, manifest = run_manifest(run)
+    slots = tuple(manifest["layout"]["slots"])
+    if len(slots) != 2:
+        raise FvlaError(f"{shards}: the simulated rig has two arms, the policy {len(slots)} slot(s)")
+    return FisheyeCamera.from_dict(manifest["camera"]), slots
 
 
 def reach_policy(mounts: dict[str, ArmMount], tcps: dict[str, np.ndarray], config: DeployConfig) -> PolicySetup:
@@ -135,8 +150,14 @@ def run_session(setup: PolicySetup, robot: Robot, camera: Camera, clock: Clock, 
 def deploy_sim(policy: str, config: DeployConfig = DeployConfig(), out: Path | None = None,
                sim: SimConfig = SimConfig(), stall_after_s: float | None = None,
                log: Callable[[str], None] = lambda m: None) -> dict:
-    """A rollout in the simulated rig (virtual time): ``policy`` is ``reach`` or a run folder."""
-    rig = SimRig(sim)
+    """A rollout in the simulated rig (virtual time): ``policy`` is ``reach`` or a run folder.
+    A trained policy sees the world through the camera its data was built with, at that size,
+    and the rig's arms take its arm slots' names: a dry run of the user's own policy."""
+    if policy == "reach":
+        rig = SimRig(sim)
+    else:
+        camera, slots = policy_rig(policy)
+        rig = SimRig(replace(sim, scale=1.0), camera, slots)
     robot = SimRobot(rig)
     tcps = {a: rig.tcp_in_camera(a, rig.pose[a]) for a in rig.mounts}
     setup = (reach_policy(rig.mounts, tcps, config) if policy == "reach"

@@ -40,16 +40,19 @@ class SimConfig:
 class SimRig:
     """The simulated world's state: two arms, their grippers, the time."""
 
-    def __init__(self, config: SimConfig = SimConfig(), camera: FisheyeCamera | None = None) -> None:
+    def __init__(self, config: SimConfig = SimConfig(), camera: FisheyeCamera | None = None,
+                 arms: tuple[str, str] = ("left", "right")) -> None:
+        """``camera``: the fisheye the world is seen through (default: the paper's), at
+        ``config.scale``; ``arms``: the two arms' names, left of the camera first."""
         self.config = config
         self.camera = scaled_camera(camera or paper_camera(), config.scale)
         self.top = Tabletop()
         rng = np.random.default_rng([config.seed, 7])
         self.world = World(self.camera, room(self.top, rng), supersample=1)
         grippers = default_grippers(config.tag_size_m)
-        self.actors = {g.name: HandheldGripper(g, BoxBody(), held_by_hand=False) for g in grippers}
+        self.actors = {arm: HandheldGripper(g, BoxBody(), held_by_hand=False) for arm, g in zip(arms, grippers)}
         bases = arm_bases(self.top, np.random.default_rng([config.seed, 3]))
-        self.mounts = {g.name: ArmMount(g.name, bases[side], T_EE_GRIPPER) for g, side in zip(grippers, ("left", "right"))}
+        self.mounts = {arm: ArmMount(arm, bases[side], T_EE_GRIPPER) for arm, side in zip(arms, ("left", "right"))}
         self.arm_shapes = {name: Arm(m.T_cam_base) for name, m in self.mounts.items()}
         self.t_ns = EPOCH_NS
         self.pose: dict[str, np.ndarray] = {}
