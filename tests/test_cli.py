@@ -64,3 +64,19 @@ def test_config_file_then_overrides(tmp_path):
         load_config(RenderConfig, None, ["tau_s=soon"])
     with pytest.raises(FvlaError, match="global_filter"):
         load_config(RenderConfig, None, ["global_filter=lanczos"])
+
+
+def test_set_takes_several_settings_at_once_or_one_at_a_time():
+    import argparse
+
+    from fvla.config import add_config_arguments
+
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser, "RenderConfig")
+    together = parser.parse_args(["--set", "tau_s=0.3", "beta=0.25"]).set
+    apart = parser.parse_args(["--set", "tau_s=0.3", "--set", "beta=0.25"]).set
+    assert together == apart == ["tau_s=0.3", "beta=0.25"]
+    config = load_config(RenderConfig, None, together)
+    assert (config.tau_s, config.beta) == (0.3, 0.25)
+    with pytest.raises(FvlaError, match="before --set"):
+        load_config(RenderConfig, None, ["tau_s=0.3", "shards/"])
