@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from conftest import FISHEYE1, rays_at
+from fvla.calibrate.camera import FisheyeCamera, paper_camera
 from fvla.calibrate.se3 import angle_between, normalize
 from fvla.collect.scene import great_circle_shader, render_fisheye
 from fvla.errors import FvlaError
@@ -148,6 +149,53 @@ def test_global_token_rays(cam_paper):
     # Tokens along the middle row sweep the field from one rim to the other, past 90°.
     theta = np.degrees(np.arctan2(np.hypot(rays[:, 0], rays[:, 1]), rays[:, 2]))
     assert theta[valid].max() > 100
+
+
+def full_frame_camera() -> FisheyeCamera:
+    """A 4:3 sensor that crops a 190° image circle at its top and bottom (a full-frame fisheye)."""
+    return FisheyeCamera(width=640, height=480, K=[[186.0, 0.0, 322.6], [0.0, 187.2, 239.4], [0.0, 0.0, 1.0]],
+                         D=[0.012, -0.004, 0.0008, -0.0001], max_fov_deg=190.0)
+
+
+def test_a_non_square_frame_keeps_its_aspect_in_the_global_view():
+    camera = full_frame_camera()
+    renderer = Renderer(camera)
+    layout = renderer.global_layout
+    assert (layout.width_px, layout.height_px, layout.x0_px, layout.y0_px) == (224, 168, 0, 28)
+    image = np.random.default_rng(0).integers(1, 255, (480, 640, 3), dtype=np.uint8)
+    g = renderer.global_view(image)
+    assert (g[:28] == 0).all() and (g[196:] == 0).all()  # the bars
+    assert np.array_equal(g[28:196], cv2.resize(image, (224, 168), interpolation=cv2.INTER_LINEAR))
+    xs = np.tile(np.arange(640, dtype=np.float32), (480, 1))  # the mapping is cv2.resize's inside the bars
+    ys = np.tile(np.arange(480, dtype=np.float32)[:, None], (1, 640))
+    grid = np.stack(np.meshgrid(np.arange(224), np.arange(28, 196)), -1)
+    expected = renderer.global_to_source_px(grid)
+    assert np.abs(cv2.resize(xs, (224, 168)) - expected[..., 0])[:, 1:-1].max() < 1e-2
+    assert np.abs(cv2.resize(ys, (224, 168)) - expected[..., 1])[1:-1].max() < 1e-2
+    src = np.array([[0.0, 0.0], [639.0, 479.0], [320.5, 100.25]])
+    np.testing.assert_allclose(renderer.global_to_source_px(renderer.source_to_global_px(src)), src, atol=1e-9)
+    # Tokens whose patch centre lies in a bar see nothing; the rest see the frame.
+    rows = np.repeat(np.arange(16), 16) * 14 + 6.5
+    assert not renderer.global_token_valid[rows < 27.5].any() and not renderer.global_token_valid[rows > 195.5].any()
+    assert renderer.global_token_valid[(rows > 60) & (rows < 160)].mean() > 0.8
+    stretched = Renderer(camera, RenderConfig(global_fit="stretch")).global_view(image)
+    assert np.array_equal(stretched, cv2.resize(image, (224, 224), interpolation=cv2.INTER_LINEAR))
+
+
+def test_local_tokens_off_the_sensor_are_not_valid():
+    camera = full_frame_camera()
+    assert not camera.field_inside_image() and paper_camera().field_inside_image()
+    renderer = Renderer(camera)
+    view = VirtualView.from_fov(direction(55, 90), 50.0)  # toward the cropped bottom of the circle
+    rays, valid = renderer.local_token_rays(view)
+    uv, in_field = camera.project(rays)
+    assert in_field.all() and 0 < valid.sum() < len(valid)  # all inside 190°, some off the sensor
+    assert np.array_equal(valid, camera.in_image(uv))
+    image = np.full((480, 640, 3), 200, np.uint8)
+    local = renderer.local_view(image, view)
+    centres = np.round(np.array([[u, v] for v in np.arange(16) * 14 + 6.5 for u in np.arange(16) * 14 + 6.5])).astype(int)
+    shade = local[centres[:, 1], centres[:, 0], 0]
+    assert (shade[~valid] == 0).mean() > 0.9 and (shade[valid] == 200).mean() > 0.9  # edge tokens straddle it
 
 
 def test_observation_layout(cam_small):

@@ -199,6 +199,21 @@ class FisheyeCamera:
         valid = (theta_d <= self._theta_d_table[-1] * (1.0 + 1e-12)) & np.all(np.isfinite(uv), axis=-1)
         return rays, valid
 
+    def in_image(self, uv_px: np.ndarray) -> np.ndarray:
+        """Whether pixels (..., 2) fall on the sensor (OpenCV convention: its edges at -0.5 and
+        width - 0.5)."""
+        uv = np.asarray(uv_px, dtype=np.float64)
+        return ((uv[..., 0] >= -0.5) & (uv[..., 0] <= self.width - 0.5)
+                & (uv[..., 1] >= -0.5) & (uv[..., 1] <= self.height - 0.5))
+
+    def field_inside_image(self, azimuths: int = 720) -> bool:
+        """Whether the whole valid field lands on the sensor (its rim inside the image), as on a
+        circular fisheye; a sensor that crops the image circle (a full-frame fisheye) does not."""
+        phi = np.linspace(0.0, 2.0 * math.pi, azimuths, endpoint=False)
+        t = self.theta_max_rad
+        rim = np.stack((math.sin(t) * np.cos(phi), math.sin(t) * np.sin(phi), np.full_like(phi, math.cos(t))), axis=-1)
+        return bool(self.in_image(self.project(rim)[0]).all())
+
     def check_image_size(self, width: int, height: int, what: str = "image") -> None:
         """Raise a one-line error if an image does not have the calibrated size."""
         if (int(width), int(height)) != (self.width, self.height):

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
-from fvla.render.views import VirtualView
+from fvla.render.views import GlobalLayout, VirtualView
 from fvla.render.warp import source_map
 
 # cv2.remap's bilinear weights come from a table of 32 sub-pixel steps (INTER_TAB_SIZE).
@@ -43,11 +43,11 @@ class BatchedRenderer:
         self.camera = camera
         self.config = config
         self.device = torch.device(device)
+        self.layout = GlobalLayout.fit(camera.width, camera.height, config.view_size_px, config.global_fit)
         if config.global_filter == "area":
-            size = config.view_size_px
-            self._area_rows = torch.tensor(_area_matrix(camera.height, size), dtype=torch.float32,
+            self._area_rows = torch.tensor(_area_matrix(camera.height, self.layout.height_px), dtype=torch.float32,
                                            device=self.device)
-            self._area_cols = torch.tensor(_area_matrix(camera.width, size).T, dtype=torch.float32,
+            self._area_cols = torch.tensor(_area_matrix(camera.width, self.layout.width_px).T, dtype=torch.float32,
                                            device=self.device)
 
     def _to_batch(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -77,12 +77,15 @@ class BatchedRenderer:
     def global_views(self, images: np.ndarray | torch.Tensor) -> torch.Tensor:
         """(B, S, S, C) uint8 global views of a batch of frames."""
         x = self._to_batch(images)
-        size = self.config.view_size_px
+        layout = self.layout
         if self.config.global_filter == "area":
             out = self._area_rows @ x @ self._area_cols
         else:
-            out = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False,
+            out = F.interpolate(x, size=(layout.height_px, layout.width_px), mode="bilinear", align_corners=False,
                                 antialias=False)
+        if not layout.fills_view:  # black bars around a non-square frame, as the CPU path
+            out = F.pad(out, (layout.x0_px, layout.size_px - layout.width_px - layout.x0_px,
+                              layout.y0_px, layout.size_px - layout.height_px - layout.y0_px))
         return self._to_images(out)
 
     def local_views(self, images: np.ndarray | torch.Tensor,

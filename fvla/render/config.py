@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 GLOBAL_FILTERS = ("bilinear", "area")
+GLOBAL_FITS = ("pad", "stretch")
 
 
 @dataclass(frozen=True)
@@ -17,6 +18,7 @@ class RenderConfig:
     view_size_px: int = 224  # global and local views are square, 224x224 in the paper
     patch_px: int = 14  # the encoder's patch: 224 / 14 = 16x16 = 256 tokens per view
     global_filter: str = "bilinear"  # "bilinear" as in the paper, or "area" (anti-aliased)
+    global_fit: str = "pad"  # a non-square frame: "pad" keeps its aspect (black bars), "stretch" fills
 
     tau_s: float = 0.5  # τ, the motion-lead interval: the view looks at x + τ v
     beta: float = 0.5  # β, the expansion coefficient: α = 1 + β clip(|v| / v_ref, 0, 1)
@@ -36,6 +38,8 @@ class RenderConfig:
             )
         if self.global_filter not in GLOBAL_FILTERS:
             raise ValueError(f"global_filter must be one of {GLOBAL_FILTERS}, got {self.global_filter!r}")
+        if self.global_fit not in GLOBAL_FITS:
+            raise ValueError(f"global_fit must be one of {GLOBAL_FITS}, got {self.global_fit!r}")
         if not 0.0 < self.nominal_fov_deg < 180.0:
             raise ValueError(f"nominal_fov_deg must lie in (0, 180), got {self.nominal_fov_deg}")
         if self.v_ref_mps <= 0.0 or self.tau_s < 0.0 or self.beta < 0.0:

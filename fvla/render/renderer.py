@@ -18,7 +18,7 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.se3 import angle_from_axis
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
-from fvla.render.views import VirtualView, token_centres_px
+from fvla.render.views import GlobalLayout, VirtualView, token_centres_px
 from fvla.render.warp import source_map
 
 
@@ -40,28 +40,34 @@ class Renderer:
         self.camera = camera
         self.config = config
         size = config.view_size_px
-        self._global_scale = np.array([camera.width / size, camera.height / size])
+        self.global_layout = GlobalLayout.fit(camera.width, camera.height, size, config.global_fit)
         centres = token_centres_px(size, size, config.patch_px)
         rays, valid = camera.unproject(self.global_to_source_px(centres))
         self.global_token_rays_cam = rays
-        self.global_token_valid = valid
+        self.global_token_valid = valid & self.global_layout.shows(centres) & camera.in_image(self.global_to_source_px(centres))
+        self._field_inside_image = camera.field_inside_image()
 
     # -- the global view -------------------------------------------------------------------
 
     def global_to_source_px(self, g_px: np.ndarray) -> np.ndarray:
-        """Global-view pixel coordinates (..., 2) to the fisheye pixels they sample
-        (``cv2.resize``'s pixel-centre convention: x_src = (x + 0.5) W / S - 0.5)."""
-        return (np.asarray(g_px, dtype=np.float64) + 0.5) * self._global_scale - 0.5
+        """Global-view pixel coordinates (..., 2) to the fisheye pixels they sample."""
+        return self.global_layout.to_source_px(g_px)
 
     def source_to_global_px(self, src_px: np.ndarray) -> np.ndarray:
-        return (np.asarray(src_px, dtype=np.float64) + 0.5) / self._global_scale - 0.5
+        return self.global_layout.from_source_px(src_px)
 
     def global_view(self, image: np.ndarray) -> np.ndarray:
-        """The whole frame resized to S x S: bilinear as in the paper, or area-averaged."""
+        """The whole frame resized to S x S (a non-square one kept to its aspect between black
+        bars unless ``global_fit="stretch"``): bilinear as in the paper, or area-averaged."""
         self.check_image(image)
-        size = self.config.view_size_px
+        layout = self.global_layout
         interpolation = cv2.INTER_AREA if self.config.global_filter == "area" else cv2.INTER_LINEAR
-        return cv2.resize(image, (size, size), interpolation=interpolation)
+        resized = cv2.resize(image, (layout.width_px, layout.height_px), interpolation=interpolation)
+        if layout.fills_view:
+            return resized
+        view = np.zeros((layout.size_px, layout.size_px, *image.shape[2:]), dtype=image.dtype)
+        view[layout.y0_px:layout.y0_px + layout.height_px, layout.x0_px:layout.x0_px + layout.width_px] = resized
+        return view
 
     # -- local views -----------------------------------------------------------------------
 
@@ -81,7 +87,10 @@ class Renderer:
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
         rays = view.rays_cam(token_centres_px(view.width_px, view.height_px, self.config.patch_px))
-        return rays, angle_from_axis(rays) <= self.camera.theta_max_rad
+        valid = angle_from_axis(rays) <= self.camera.theta_max_rad
+        if not self._field_inside_image:  # the sensor crops the image circle: rays off it see nothing
+            valid &= self.camera.in_image(self.camera.project(rays)[0])
+        return rays, valid
 
     # -- the observation -------------------------------------------------------------------
 

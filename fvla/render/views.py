@@ -115,6 +115,54 @@ def token_centres_px(width_px: int, height_px: int, patch_px: int) -> np.ndarray
     return centres
 
 
+@dataclass(frozen=True)
+class GlobalLayout:
+    """Where the whole frame lies in the S x S global view: resized to ``width_px`` x
+    ``height_px`` with its top-left corner at (``x0_px``, ``y0_px``). ``fit="pad"`` keeps a
+    non-square frame's aspect ratio, centred between black bars (openpi's ``resize_with_pad``);
+    ``fit="stretch"`` resizes it to fill the view. A square frame fills it either way."""
+
+    source_width_px: int
+    source_height_px: int
+    size_px: int
+    width_px: int
+    height_px: int
+    x0_px: int
+    y0_px: int
+
+    @classmethod
+    def fit(cls, source_width_px: int, source_height_px: int, size_px: int, fit: str = "pad") -> "GlobalLayout":
+        if fit == "stretch" or source_width_px == source_height_px:
+            return cls(source_width_px, source_height_px, size_px, size_px, size_px, 0, 0)
+        longer = max(source_width_px, source_height_px)
+        w = max(1, round(source_width_px * size_px / longer))
+        h = max(1, round(source_height_px * size_px / longer))
+        return cls(source_width_px, source_height_px, size_px, w, h, (size_px - w) // 2, (size_px - h) // 2)
+
+    @property
+    def fills_view(self) -> bool:
+        return (self.width_px, self.height_px) == (self.size_px, self.size_px)
+
+    def to_source_px(self, g_px: np.ndarray) -> np.ndarray:
+        """Global-view pixels (..., 2) to the frame pixels they sample (``cv2.resize``'s
+        pixel-centre convention: x_src = (x - x0 + 0.5) W / w - 0.5)."""
+        g = np.asarray(g_px, dtype=np.float64)
+        return (g - [self.x0_px, self.y0_px] + 0.5) * self._scale - 0.5
+
+    def from_source_px(self, src_px: np.ndarray) -> np.ndarray:
+        return (np.asarray(src_px, dtype=np.float64) + 0.5) / self._scale - 0.5 + [self.x0_px, self.y0_px]
+
+    def shows(self, g_px: np.ndarray) -> np.ndarray:
+        """Whether global-view pixels (..., 2) show the frame (not a bar)."""
+        g = np.asarray(g_px, dtype=np.float64)
+        return ((g[..., 0] >= self.x0_px - 0.5) & (g[..., 0] <= self.x0_px + self.width_px - 0.5)
+                & (g[..., 1] >= self.y0_px - 0.5) & (g[..., 1] <= self.y0_px + self.height_px - 0.5))
+
+    @property
+    def _scale(self) -> np.ndarray:
+        return np.array([self.source_width_px / self.width_px, self.source_height_px / self.height_px])
+
+
 # -- the views the paper's baselines need ---------------------------------------------------------
 
 
