@@ -45,11 +45,13 @@ def markdown(result: dict) -> str:
     r = result["retention_two_ee"]
     lines += ["", f"Retention (two EE gain / all-candidate gain): {_fmt(r['estimate'])} "
               f"[{_fmt(r['ci95'][0])}, {_fmt(r['ci95'][1])}] over {r['windows']} two-handed windows.", "",
-              "| Oracle's best direction within | of an EE | chance | difference, 95% CI |", "|---|---:|---:|---|"]
+              "| Oracle's best direction within | of an EE | chance | difference, 95% CI | windows with a candidate that near |",
+              "|---|---:|---:|---|---:|"]
     for t, o in result["oracle"].items():
         d = o["hit_minus_chance"]
+        reachable = o.get("reachable_rate", {}).get("estimate")
         lines.append(f"| {t}° | {_pct(o['hit_rate']['estimate'])}% | {_pct(o['chance_rate']['estimate'])}% | "
-                     f"{_pct(d['estimate'])} [{_pct(d['ci95'][0])}, {_pct(d['ci95'][1])}] points |")
+                     f"{_pct(d['estimate'])} [{_pct(d['ci95'][0])}, {_pct(d['ci95'][1])}] points | {_pct(reachable)}% |")
     lines += ["", f"Windows with both hands still: {result['still_windows']}."]
     return "\n".join(lines) + "\n"
 

@@ -188,6 +188,10 @@ def contrasts(rows: list[dict], config: DiagnoseConfig) -> dict:
         hit = _estimate(groups, mean_first, config)
         chance = _estimate(groups, lambda x: float(np.mean(x[:, 1])), config)
         enrichment = _estimate(groups, lambda x: float(np.mean(x[:, 0] - x[:, 1])), config)
-        out["oracle"][key] = {"hit_rate": hit, "chance_rate": chance, "hit_minus_chance": enrichment}
+        # the hit rate's ceiling: windows with any candidate that near an EE (an angle below the
+        # anchor bank's spacing leaves many windows none)
+        reachable = _estimate(groups, lambda x: float(np.mean(x[:, 1] > 0)), config)
+        out["oracle"][key] = {"hit_rate": hit, "chance_rate": chance, "hit_minus_chance": enrichment,
+                              "reachable_rate": reachable}
     out["still_windows"] = sum(1 for r in rows if r["still"])
     return out
