@@ -223,8 +223,8 @@ def _views_of_one_buffer(layout: dict[str, tuple[tuple, np.dtype]], shared: bool
         buffer = torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(end))
     else:
         buffer = torch.empty(end, dtype=torch.uint8)
-    return {name: buffer[starts[name]:starts[name] + math.prod(shape) * dtype.itemsize]
-            .view(torch.from_numpy(np.empty(0, dtype)).dtype).view(shape)
+    torch_dtype = lambda dtype: torch.from_numpy(np.empty(0, dtype)).dtype  # noqa: E731  (numpy's to torch's)
+    return {name: buffer[starts[name]:starts[name] + math.prod(shape) * dtype.itemsize].view(torch_dtype(dtype)).view(shape)
             for name, (shape, dtype) in layout.items()}
 
 

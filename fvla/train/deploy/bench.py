@@ -73,7 +73,7 @@ class RealTimeSimRobot(SimRobot):
 def render_alone(camera: FisheyeCamera, frame: np.ndarray, period_s: float, repeats: int = 90) -> dict:
     """The loop's observation rendering without the loop: back to back, and once per control
     period with the thread sleeping or spinning in between. The gap between the two is this
-    machine's, not the loop's: a core that waited a period has lost its caches and its clock."""
+    machine's, not the loop's: a core that waited a period comes back with its caches cold."""
     renderer = Renderer(camera, RenderConfig())
     views = bench_views(camera, RenderConfig())
     out = {}
