@@ -171,6 +171,15 @@ class Broken:
         return np.zeros((30, 14), np.float32)
 
 
+class Stuck:
+    """Never answers."""
+
+    def __call__(self, batch, tcps):
+        import time
+
+        time.sleep(600)
+
+
 class Unloadable:
     def load(self):
         raise FileNotFoundError("ema.pt")
@@ -227,7 +236,12 @@ def test_the_policy_process_answers_like_the_policy_and_reports_its_failures():
         inference.submit(batch, tcps, 2)
         with pytest.raises(PolicyError, match="RuntimeError: CUDA error"):
             wait_for(inference)
-        inference.submit(batch, tcps, 3)
+    finally:
+        inference.close()
+
+    inference = ProcessInference(Stuck(), threads=1)  # killed mid-chunk, so it cannot answer first
+    try:
+        inference.submit(batch, tcps, 1)
         os.kill(inference.process.pid, signal.SIGKILL)
         with pytest.raises(PolicyError, match="died"):
             wait_for(inference)
