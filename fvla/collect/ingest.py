@@ -337,7 +337,7 @@ def ingest(raw: str | Path, work: str | Path, camera: FisheyeCamera | None = Non
                 f"{record.domain}" + (f" ({detail})" if detail else ""))
         else:
             log(f"[{n}/{len(jobs)}] skip {sources[episode]}: {outcome['reason']}")
-    for episode, (video, *_, fingerprint) in jobs.items():  # in the scan's order, whoever finished first
+    for episode, (*_, fingerprint) in jobs.items():  # in the scan's order, whoever finished first
         outcome = results[episode]
         if "record" in outcome:
             records[episode] = outcome["record"]

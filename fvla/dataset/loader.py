@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from fvla.buffers import packed_offsets
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.dataset.config import DOMAIN_IDS, LoaderConfig
 from fvla.dataset.manifest import check_calibration, check_shards, read_manifest
@@ -215,16 +216,15 @@ class ShardDataset(IterableDataset):
 def _views_of_one_buffer(layout: dict[str, tuple[tuple, np.dtype]], shared: bool) -> dict[str, torch.Tensor]:
     """Empty tensors of the given shapes and dtypes, all views into one byte buffer (each start
     aligned to 64 bytes), which is in shared memory when ``shared``."""
-    starts, end = {}, 0
-    for name, (shape, dtype) in layout.items():
-        starts[name] = end
-        end += -(-math.prod(shape) * dtype.itemsize // 64) * 64
+    sizes = {name: math.prod(shape) * dtype.itemsize for name, (shape, dtype) in layout.items()}
+    offsets, end = packed_offsets(sizes.values())
+    starts = dict(zip(sizes, offsets))
     if shared:  # allocated in shared memory, as torch's own collation does: no private copy first
         buffer = torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(end))
     else:
         buffer = torch.empty(end, dtype=torch.uint8)
     torch_dtype = lambda dtype: torch.from_numpy(np.empty(0, dtype)).dtype  # noqa: E731  (numpy's to torch's)
-    return {name: buffer[starts[name]:starts[name] + math.prod(shape) * dtype.itemsize].view(torch_dtype(dtype)).view(shape)
+    return {name: buffer[starts[name]:starts[name] + sizes[name]].view(torch_dtype(dtype)).view(shape)
             for name, (shape, dtype) in layout.items()}
 
 

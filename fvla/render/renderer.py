@@ -42,9 +42,10 @@ class Renderer:
         size = config.view_size_px
         self.global_layout = GlobalLayout.fit(camera.width, camera.height, size, config.global_fit)
         centres = token_centres_px(size, size, config.patch_px)
-        rays, valid = camera.unproject(self.global_to_source_px(centres))
+        sources = self.global_to_source_px(centres)
+        rays, valid = camera.unproject(sources)
         self.global_token_rays_cam = rays
-        self.global_token_valid = valid & self.global_layout.shows(centres) & camera.in_image(self.global_to_source_px(centres))
+        self.global_token_valid = valid & self.global_layout.shows(centres) & camera.in_image(sources)
         self._field_inside_image = camera.field_inside_image()
 
     # -- the global view -------------------------------------------------------------------

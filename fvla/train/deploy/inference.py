@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from fvla.buffers import packed_offsets
 from fvla.errors import FvlaError
 from fvla.train.deploy.robot import Clock
 
@@ -75,13 +76,10 @@ class SharedArrays:
     would block until the policy's process had drained the 64 kB pipe."""
 
     def __init__(self, batch: dict) -> None:
-        self.layout, offset = [], 0
-        for key, value in batch.items():
-            if isinstance(value, torch.Tensor):
-                array = value.numpy()
-                self.layout.append((key, array.shape, array.dtype.str, offset))
-                offset += -(-array.nbytes // 64) * 64  # 64-byte aligned
-        self.block = shared_memory.SharedMemory(create=True, size=max(offset, 1))
+        arrays = {key: value.numpy() for key, value in batch.items() if isinstance(value, torch.Tensor)}
+        offsets, size = packed_offsets(a.nbytes for a in arrays.values())
+        self.layout = [(key, a.shape, a.dtype.str, offset) for (key, a), offset in zip(arrays.items(), offsets)]
+        self.block = shared_memory.SharedMemory(create=True, size=max(size, 1))
 
     def fits(self, batch: dict) -> bool:
         return all(tuple(batch[k].shape) == shape and batch[k].numpy().dtype.str == dtype

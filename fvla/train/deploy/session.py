@@ -155,13 +155,12 @@ def deploy_sim(policy: str, config: DeployConfig = DeployConfig(), out: Path | N
     and the rig's arms take its arm slots' names: a dry run of the user's own policy."""
     if policy == "reach":
         rig = SimRig(sim)
+        setup = reach_policy(rig.mounts, {a: rig.tcp_in_camera(a, rig.pose[a]) for a in rig.mounts}, config)
     else:
         camera, slots = policy_rig(policy)
         rig = SimRig(replace(sim, scale=1.0), camera, slots)
+        setup = trained_policy(policy, rig.camera, config.instruction)
     robot = SimRobot(rig)
-    tcps = {a: rig.tcp_in_camera(a, rig.pose[a]) for a in rig.mounts}
-    setup = (reach_policy(rig.mounts, tcps, config) if policy == "reach"
-             else trained_policy(policy, rig.camera, config.instruction))
     return run_session(setup, robot, SimCamera(rig, stall_after_s), SimClock(rig), rig.camera, rig.mounts,
                        rig.workspaces(), config, out, realtime=False, log=log)
 
