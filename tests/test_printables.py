@@ -142,3 +142,23 @@ def test_the_layout_command_writes_a_nominal_gripper_and_refuses_what_does_not_f
         box_tag_layout("x", 0, 0.02, faces="back:2")
     assert main(["print", "tags", str(out), "--out", str(tmp_path / "t.pdf"), "--paper", "b5"]) == 2
     assert "unknown paper" in capsys.readouterr().err
+
+
+def test_finger_tags_are_laid_out_and_printed_at_their_own_size(tmp_path, capsys):
+    out = tmp_path / "g.json"
+    assert main(["layout", "--body", "0.10,0.06,0.07", "--tag-size", "0.03", "--name", "left", "--out", str(out),
+                 "--finger-tags", "0.02"]) == 0
+    assert "8 tags (2 on the fingers), ids 0..7" in capsys.readouterr().out
+    made = load_gripper(out)
+    assert [f.tag_id for f in made.finger_tags] == [6, 7] and all(f.size_m == 0.02 for f in made.finger_tags)
+    printed = tags_pdf(made, tmp_path / "tags.pdf", "a4")
+    grey = raster(printed.path, DPI)
+    px_per_mm = DPI / 25.4
+    found = {d.tag_id: d.corners_px for d in TagDetector().detect(grey)}
+    assert set(found) == set(made.all_tag_ids())
+    for tag_id, corners in found.items():
+        edge_mm = float(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1).mean()) / px_per_mm
+        assert abs(edge_mm - (20.0 if tag_id >= 6 else 30.0)) < 0.3, (tag_id, edge_mm)
+    assert main(["layout", "--body", "0.10,0.06,0.07", "--tag-size", "0.03", "--name", "left", "--out", str(out),
+                 "--finger-tags", "0.02:+x"]) == 2
+    assert "not '+x'" in capsys.readouterr().err

@@ -9,6 +9,7 @@
     fvla-calibrate print target target.json --out target.pdf [--paper a4] [--landscape]
     fvla-calibrate print tags gripper.json --out tags.pdf [--paper a4]
     fvla-calibrate layout --body X,Y,Z --tag-size S --name NAME --out gripper.json [--faces -z:2,+y:2,+x:1,-x:1]
+                          [--finger-tags SIZE[:FACE]]
     fvla-calibrate bench [--synthetic-frames N] [--gripper-frames N] [--arm-poses N]
 
 ``camera`` fits the fisheye's intrinsics to a video (a well-spread subset of frames is chosen)
@@ -85,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     lay.add_argument("--name", required=True, help="the gripper's name (the arm slot it fills)")
     lay.add_argument("--jaw", default="0.084,0.012,0.085",
                      help="open width, closed width, finger length (metres)")
+    lay.add_argument("--finger-tags", default="",
+                     help="a tag on each finger, SIZE (metres) or SIZE:FACE (-z: a fin above the body facing back, "
+                          "the default; +y: on the finger's top), ids after the body's")
     lay.add_argument("--out", type=Path, required=True)
     b = sub.add_parser("bench", help="compare with cv2.fisheye.calibrate; prints JSON")
     b.add_argument("--synthetic-frames", type=int, default=240,
@@ -115,12 +119,18 @@ def run(args: argparse.Namespace) -> None:
         print(f"{PROG}: wrote {printed.path} ({printed.page_mm[0]:.0f} x {printed.page_mm[1]:.0f} mm page)")
         return
     if args.command == "layout":
-        from fvla.calibrate.gripper import BoxBody, Jaw, box_tag_layout
+        from fvla.calibrate.gripper import BoxBody, Jaw, box_tag_layout, finger_tag_layout
 
         body, jaw = (_numbers(v, 3, option) for v, option in ((args.body, "--body"), (args.jaw, "--jaw")))
         gripper = box_tag_layout(args.name, args.first_id, args.tag_size, BoxBody(*body), Jaw(*jaw), faces=args.faces)
+        if args.finger_tags:
+            size, _, face = args.finger_tags.partition(":")
+            gripper = finger_tag_layout(gripper, max(gripper.tag_ids) + 1, _numbers(size, 1, "--finger-tags")[0],
+                                        face or "-z", BoxBody(*body))
         gripper.save(args.out)
-        print(f"{PROG}: wrote {args.out}: {len(gripper.tag_ids)} tags, ids {gripper.tag_ids[0]}..{gripper.tag_ids[-1]}")
+        ids = gripper.all_tag_ids()
+        print(f"{PROG}: wrote {args.out}: {len(ids)} tags ({len(gripper.finger_tags)} on the fingers), "
+              f"ids {ids[0]}..{ids[-1]}")
         return
     log = lambda m: print(f"{PROG} {m}", flush=True)  # noqa: E731
     overrides = list(args.set or [])

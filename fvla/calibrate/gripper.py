@@ -2,12 +2,16 @@
 
 A tag's frame is AprilTag 3's (DESIGN.md): origin at the tag centre, x right, y down, z into the
 tag, so a tag glued on a face has its z along the face's inward normal.
+
+Tags on the body (``tags``) give the gripper's pose; tags on the moving fingers
+(``finger_tags``, optional) give the jaw's opening, measured along each finger's travel once the
+body's pose is known (as UMI measures its gripper's width).
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +39,61 @@ class Jaw:
         return self.closed_width_m + open_fraction * (self.open_width_m - self.closed_width_m)
 
 
+# A finger named by its side: it moves along ±x by half the opening (a symmetric parallel jaw).
+FINGER_TRAVEL = {"+x": (0.5, 0.0, 0.0), "-x": (-0.5, 0.0, 0.0)}
+
+
+@dataclass(frozen=True, eq=False)
+class FingerTag:
+    """A tag on a moving finger. With the jaw opened to width w its pose in the gripper frame is
+    ``T_gripper_tag(w) = Trans(w · travel_gripper) · T_gripper_tag_shut``: ``T_gripper_tag_shut`` is
+    its pose with the jaw shut to width 0 (the fingers' inner faces touching), ``travel_gripper``
+    (3,) how far it moves per metre of opening (±x/2 for either finger of a symmetric jaw; x for
+    the moving finger of a jaw whose other finger is fixed)."""
+
+    tag_id: int
+    size_m: float
+    travel_gripper: np.ndarray
+    T_gripper_tag_shut: np.ndarray
+
+    def T_gripper_tag(self, width_m: float) -> np.ndarray:
+        T = self.T_gripper_tag_shut.copy()
+        T[:3, 3] += width_m * self.travel_gripper
+        return T
+
+    def corners_gripper(self, width_m: float) -> np.ndarray:
+        """(4, 3) corners in the gripper frame at opening ``width_m``, pupil-apriltags' order."""
+        T = self.T_gripper_tag(width_m)
+        return tag_corners_tag(self.size_m) @ T[:3, :3].T + T[:3, 3]
+
+    @classmethod
+    def from_dict(cls, data: Any, default_size_m: float) -> FingerTag:
+        if ("finger" in data) == ("travel" in data):
+            raise FvlaError(f"finger tag {data.get('id')}: give either 'finger' (+x or -x) or 'travel' [x, y, z]")
+        if "finger" in data:
+            if data["finger"] not in FINGER_TRAVEL:
+                raise FvlaError(f"finger tag {data['id']}: 'finger' must be +x or -x, not {data['finger']!r}; "
+                                "give 'travel' [x, y, z] for another jaw")
+            travel = np.array(FINGER_TRAVEL[data["finger"]])
+        else:
+            travel = np.array([float(v) for v in data["travel"]])
+        size = float(data.get("size_m", default_size_m))
+        tag = cls(int(data["id"]), size, travel, se3.matrix_from_pose7(data["T_gripper_tag"]))
+        if travel.shape != (3,) or not np.linalg.norm(travel) > 0 or not size > 0:
+            raise FvlaError(f"finger tag {tag.tag_id}: needs a positive size_m and a non-zero travel [x, y, z]")
+        return tag
+
+    def to_dict(self) -> dict[str, Any]:
+        side = next((k for k, v in FINGER_TRAVEL.items() if np.allclose(self.travel_gripper, v)), None)
+        moves = {"finger": side} if side else {"travel": [round(float(v), 9) for v in self.travel_gripper]}
+        return {"id": self.tag_id, "size_m": self.size_m, **moves,
+                "T_gripper_tag": [round(float(v), 9) for v in se3.pose7_from_matrix(self.T_gripper_tag_shut)]}
+
+
 @dataclass(frozen=True, eq=False)
 class Gripper:
-    """A gripper of ``gripper.json``. ``T_gripper_tag[i]`` (4x4) is the pose of ``tag_ids[i]``."""
+    """A gripper of ``gripper.json``. ``T_gripper_tag[i]`` (4x4) is the pose of body tag
+    ``tag_ids[i]``; ``finger_tags`` ride on the fingers and measure the opening."""
 
     name: str
     tag_family: str
@@ -45,16 +101,22 @@ class Gripper:
     tag_ids: tuple[int, ...]
     T_gripper_tag: tuple[np.ndarray, ...]
     jaw: Jaw
+    finger_tags: tuple[FingerTag, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.tag_ids:
             raise FvlaError(f"gripper {self.name!r} carries no tags; give at least one in 'tags'")
-        if len(set(self.tag_ids)) != len(self.tag_ids):
-            raise FvlaError(f"gripper {self.name!r} lists a tag id twice: {list(self.tag_ids)}")
+        ids = self.all_tag_ids()
+        if len(set(ids)) != len(ids):
+            raise FvlaError(f"gripper {self.name!r} lists a tag id twice (body and finger tags together): {list(ids)}")
         if not self.tag_size_m > 0:
             raise FvlaError(f"gripper {self.name!r}: tag_size_m must be positive, got {self.tag_size_m}")
         if not 0 <= self.jaw.closed_width_m < self.jaw.open_width_m:
             raise FvlaError(f"gripper {self.name!r}: the jaw needs 0 <= closed_width_m < open_width_m")
+
+    def all_tag_ids(self) -> tuple[int, ...]:
+        """The body's tags, then the fingers'."""
+        return (*self.tag_ids, *(f.tag_id for f in self.finger_tags))
 
     def tag_corners_gripper(self) -> dict[int, np.ndarray]:
         """Each tag's four corners (4, 3) in the gripper frame, pupil-apriltags' order."""
@@ -68,9 +130,10 @@ class Gripper:
             tags = data["tags"]
             ids = tuple(int(t["id"]) for t in tags)
             poses = tuple(se3.matrix_from_pose7(t["T_gripper_tag"]) for t in tags)
+            size = float(data["tag_size_m"])
+            fingers = tuple(FingerTag.from_dict(f, size) for f in data.get("finger_tags", []))
             return cls(name=str(data["name"]), tag_family=str(data.get("tag_family", "tag36h11")),
-                       tag_size_m=float(data["tag_size_m"]), tag_ids=ids, T_gripper_tag=poses,
-                       jaw=jaw)
+                       tag_size_m=size, tag_ids=ids, T_gripper_tag=poses, jaw=jaw, finger_tags=fingers)
         except FvlaError as exc:
             raise FvlaError(f"{source}: {exc}") from None
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -78,13 +141,16 @@ class Gripper:
                             "see DESIGN.md for the format") from None
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "name": self.name, "tag_family": self.tag_family, "tag_size_m": self.tag_size_m,
             "tags": [{"id": i, "T_gripper_tag": [round(float(v), 9) for v in se3.pose7_from_matrix(T)]}
                      for i, T in zip(self.tag_ids, self.T_gripper_tag)],
             "jaw": {"open_width_m": self.jaw.open_width_m, "closed_width_m": self.jaw.closed_width_m,
                     "finger_length_m": self.jaw.finger_length_m},
         }
+        if self.finger_tags:
+            out["finger_tags"] = [f.to_dict() for f in self.finger_tags]
+        return out
 
     def save(self, path: str | Path) -> None:
         write_text_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n")
@@ -172,3 +238,34 @@ def box_tag_layout(name: str, first_id: int, tag_size_m: float = 0.03,
             poses.append(se3.transform(_face_tag_rotation(normal), t))
     return Gripper(name=name, tag_family="tag36h11", tag_size_m=tag_size_m,
                    tag_ids=tuple(range(first_id, first_id + len(poses))), T_gripper_tag=tuple(poses), jaw=jaw)
+
+
+def finger_tag_layout(gripper: Gripper, first_id: int, size_m: float, face: str = "-z",
+                      body: BoxBody = BoxBody(), fin_clearance_m: float = 0.02, finger_height_m: float = 0.02,
+                      proud_m: float = 0.0005) -> Gripper:
+    """``gripper`` with one tag on each finger of its symmetric jaw, ids ``first_id`` (the +x
+    finger) and ``first_id + 1``, each on a plate that reaches outward from the finger's inner face
+    (so the two plates never overlap, even shut):
+
+    - ``face="-z"``: a fin rising from the finger's root, its tag ``fin_clearance_m`` above the
+      ``body`` and facing back toward the user, where a camera behind the gripper sees it over
+      the body (as UMI's wrist camera sees its finger tags);
+    - ``face="+y"``: flat on the finger's top face near the fingertip, seen from above and in front.
+    """
+    quiet = size_m * 10 / 8  # the tag with its white border
+    jaw = gripper.jaw
+    if face == "-z":
+        centre = [quiet / 2, body.size_y_m / 2 + fin_clearance_m + quiet / 2, -jaw.finger_length_m + 0.004]
+        normal = [0.0, 0.0, -1.0]
+    elif face == "+y":
+        if quiet + 0.008 > jaw.finger_length_m:
+            raise FvlaError(f"a {size_m * 100:.1f} cm finger tag does not fit a {jaw.finger_length_m * 100:.1f} cm finger")
+        centre = [quiet / 2, finger_height_m / 2 + proud_m, -(quiet / 2 + 0.004)]
+        normal = [0.0, 1.0, 0.0]
+    else:
+        raise FvlaError(f"finger tags go on the -z (a fin facing back) or +y (the finger's top) face, not {face!r}")
+    R = _face_tag_rotation(np.array(normal))
+    tags = tuple(FingerTag(first_id + k, size_m, np.array(FINGER_TRAVEL[side]),
+                           se3.transform(R, [sign * centre[0], centre[1], centre[2]]))
+                 for k, (side, sign) in enumerate((("+x", 1.0), ("-x", -1.0))))
+    return replace(gripper, finger_tags=tags)

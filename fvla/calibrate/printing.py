@@ -163,25 +163,28 @@ def _face(T_gripper_tag: np.ndarray) -> str:
 
 
 def tags_pdf(gripper: Gripper, out: str | Path, paper: str = "a4", margin_mm: float = 10.0) -> Printed:
-    """The gripper's tags at their true size, each in a white quiet zone of two modules with cut
-    marks at its corners, its id and face, and an arrow to the tag frame's up (-y): glue it so."""
+    """The gripper's tags at their true size (its finger tags at theirs), each in a white quiet
+    zone of two modules with cut marks at its corners, its id and face (or finger), and an arrow
+    to the tag frame's up (-y): glue it so."""
     out = Path(out)
     if gripper.tag_family != "tag36h11":
         raise FvlaError(f"printing supports tag36h11 grippers, not {gripper.tag_family}")
-    size = gripper.tag_size_m * 1000
-    module = size / 8
-    quiet = 2 * module
-    cell_w = size + 2 * quiet + 8.0  # room for the marks between neighbours
-    cell_h = size + 2 * quiet + 16.0  # and for the arrow above and the label below
+    items = [(tag_id, gripper.tag_size_m * 1000, f"face {_face(T)}") for tag_id, T in zip(gripper.tag_ids, gripper.T_gripper_tag)]
+    items += [(f.tag_id, f.size_m * 1000, f"finger, {_face(f.T_gripper_tag_shut)} side") for f in gripper.finger_tags]
+    largest = max(size for _, size, _ in items)
+    cell_w = largest * 1.5 + 8.0  # the tag in its two-module quiet zone, and room for the marks between neighbours
+    cell_h = largest * 1.5 + 16.0  # and for the arrow above and the label below
     page = paper_size(paper)
     cols = max(1, int((page[0] - 2 * margin_mm) // cell_w))
     rows_fit = int((page[1] - 2 * margin_mm - TEXT_MM) // cell_h)
     warnings = []
-    if rows_fit * cols < len(gripper.tag_ids):
-        raise FvlaError(f"{len(gripper.tag_ids)} tags of {size:.1f} mm do not fit one {paper} page; use a larger paper")
+    if rows_fit * cols < len(items):
+        raise FvlaError(f"{len(items)} tags of up to {largest:.1f} mm do not fit one {paper} page; use a larger paper")
     pdf = _Page(page, out.stem)
     placed = {}
-    for k, (tag_id, T) in enumerate(zip(gripper.tag_ids, gripper.T_gripper_tag)):
+    for k, (tag_id, size, where) in enumerate(items):
+        module = size / 8
+        quiet = 2 * module
         r, c = divmod(k, cols)
         qx = margin_mm + c * cell_w + 4.0
         qy = margin_mm + r * cell_h + 8.0
@@ -197,9 +200,12 @@ def tags_pdf(gripper: Gripper, out: str | Path, paper: str = "a4", margin_mm: fl
         pdf.line(mid, qy - 6.5, mid - 1.5, qy - 4.8, 0.3)
         pdf.line(mid, qy - 6.5, mid + 1.5, qy - 4.8, 0.3)
         pdf.text(mid + 2.5, qy - 4.0, "up", 6)
-        pdf.text(mid, qy + side + 4.5, f"{gripper.tag_family} id {tag_id}, face {_face(T)}", 7, centre=True)
+        pdf.text(mid, qy + side + 4.5, f"{gripper.tag_family} id {tag_id}, {where}", 7, centre=True)
     band = page[1] - TEXT_MM + 6
-    pdf.text(margin_mm, band, f"gripper {gripper.name}: {len(gripper.tag_ids)} tags, {size:.2f} mm black square; "
+    sizes = f"{gripper.tag_size_m * 1000:.2f} mm black square" + (
+        f"; {len(gripper.finger_tags)} finger tags of {', '.join(f'{f.size_m * 1000:.2f}' for f in gripper.finger_tags)} mm"
+        if gripper.finger_tags else "")
+    pdf.text(margin_mm, band, f"gripper {gripper.name}: {len(gripper.tag_ids)} tags, {sizes}; "
              "cut on the marks, keep the white border, glue with the arrow as the gripper.json places it", 7.5)
     pdf.scale_bar(margin_mm, band + 11)
     write_bytes_atomic(out, pdf.finish())
