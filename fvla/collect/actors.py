@@ -38,7 +38,7 @@ class HandheldGripper:
 
     def __post_init__(self) -> None:
         g = self.gripper
-        plates = tuple(tag_albedo(g.tag_family, i) for i in g.tag_ids)
+        plates = tuple(tag_albedo(g.tag_family, i) for i in g.all_tag_ids())
         object.__setattr__(self, "_plates", plates)
 
     def body_box_gripper(self) -> tuple[np.ndarray, np.ndarray]:
@@ -52,8 +52,8 @@ class HandheldGripper:
 
     def shapes(self, T_cam_gripper: np.ndarray, gap_m: float, fingers: bool = True) -> tuple[list[Shape], list[Quad]]:
         """The shapes at a pose with the fingers ``gap_m`` apart, and the tag plates among them
-        (in the order of ``gripper.tag_ids``); ``fingers=False`` leaves the two fingers out
-        (what can hide them)."""
+        (in the order of ``gripper.all_tag_ids()``: the body's, then the fingers'); ``fingers=False``
+        leaves the two fingers and their tags out (what can hide them)."""
         g = self.gripper
         T = np.asarray(T_cam_gripper, dtype=np.float64)
 
@@ -66,6 +66,9 @@ class HandheldGripper:
         centre, half = self.body_box_gripper()
         plates = [Quad(T @ T_tag, g.tag_size_m * 10 / 16, g.tag_size_m * 10 / 16, img)
                   for T_tag, img in zip(g.T_gripper_tag, self._plates)]
+        if fingers:
+            plates += [Quad(T @ f.T_gripper_tag(gap_m), f.size_m * 10 / 16, f.size_m * 10 / 16, img)
+                       for f, img in zip(g.finger_tags, self._plates[len(g.tag_ids):])]
         th = self.finger_thickness_m
         front = centre[2] + half[2]  # the body's face toward the fingers
         shapes: list[Shape] = [Box(at(centre), half, self.body_rgb)]

@@ -31,7 +31,7 @@ import numpy as np
 from fvla.calibrate import se3
 from fvla.calibrate.arms import ArmMount, save_arms
 from fvla.calibrate.camera import FisheyeCamera, paper_camera
-from fvla.calibrate.gripper import BoxBody, Gripper, Jaw, box_tag_layout
+from fvla.calibrate.gripper import BoxBody, Gripper, Jaw, box_tag_layout, finger_tag_layout
 from fvla.calibrate.target import AprilGrid, Checkerboard, Target
 from fvla.collect.actors import Arm, HandheldGripper, Occluder
 from fvla.collect.furniture import REGIONS_M, Tabletop, printed_box, room
@@ -47,7 +47,7 @@ from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic, write_text_atomic
 from fvla.trackfile import TRACK_COLUMNS
 
-TRUTH_COLUMNS = [*TRACK_COLUMNS, "visible_tags", "visible_ids"]
+TRUTH_COLUMNS = [*TRACK_COLUMNS, "visible_tags", "visible_ids", "width_m"]  # width_m: the fingers' gap
 EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01: synthetic sessions start on this day
 
 
@@ -84,6 +84,7 @@ class SynthConfig:
     jaw_open_width_m: float = 0.084  # the default grippers' jaw (gripper.json's "jaw")
     jaw_closed_width_m: float = 0.012
     finger_length_m: float = 0.085
+    finger_tag_size_m: float = 0.0  # > 0: the default grippers carry a tag this big on each finger
     # > 0: each hand carries a small light (a sphere this big, a little in front of its tool point)
     # whose colour tells which way the tool point will have moved cue_lead_s later: a world where
     # only the hand's neighbourhood carries the detail a policy needs (the placement diagnostic's)
@@ -408,7 +409,7 @@ def render_episode(world: World, episode: Episode, config: SynthConfig, video_pa
             pose = se3.pose7_from_matrix(T)
             rows.append([k, t_ns, hand.actor.gripper.name, *(f"{v:.9f}" for v in pose),
                          "measured", int(hand.plan.is_open(t)), len(seen), "0.0",
-                         len(seen), ";".join(map(str, seen))])
+                         len(seen), ";".join(map(str, seen)), f"{hand.gap_m(t):.6f}"])
 
     record_video(world, config, video_path, times, t0_ns, lambda t: episode.shapes(t)[0],
                  episode.tool_points, sensor, truth)
@@ -651,9 +652,13 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
 
 # -- the session ----------------------------------------------------------------------------------
 
-def default_grippers(tag_size_m: float, jaw: Jaw = Jaw()) -> tuple[Gripper, Gripper]:
-    """Two GN01-like grippers with disjoint tag ids (0-5 left, 6-11 right)."""
-    return (box_tag_layout("left", 0, tag_size_m, jaw=jaw), box_tag_layout("right", 6, tag_size_m, jaw=jaw))
+def default_grippers(tag_size_m: float, jaw: Jaw = Jaw(), finger_tag_size_m: float = 0.0) -> tuple[Gripper, Gripper]:
+    """Two GN01-like grippers with disjoint tag ids (0-5 left, 6-11 right; with finger tags, 12-13
+    on the left's fingers and 14-15 on the right's)."""
+    grippers = (box_tag_layout("left", 0, tag_size_m, jaw=jaw), box_tag_layout("right", 6, tag_size_m, jaw=jaw))
+    if finger_tag_size_m > 0:
+        grippers = tuple(finger_tag_layout(g, 12 + 2 * k, finger_tag_size_m) for k, g in enumerate(grippers))
+    return grippers
 
 
 def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
@@ -668,7 +673,7 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
     if grippers:
         if len(grippers) > 2:
             raise FvlaError(f"synth draws one or two grippers, not {len(grippers)}")
-        ids = [i for g in grippers for i in g.tag_ids]
+        ids = [i for g in grippers for i in g.all_tag_ids()]
         if len(set(ids)) != len(ids) or len({g.name for g in grippers}) != len(grippers):
             raise FvlaError("two grippers in one scene need different names and disjoint tag ids")
         if len(grippers) == 1:
@@ -682,7 +687,7 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
         f"{time.perf_counter() - start:.1f} s")
     body = None if grippers else BoxBody()
     jaw = Jaw(config.jaw_open_width_m, config.jaw_closed_width_m, config.finger_length_m)
-    grippers = list(grippers or default_grippers(config.tag_size_m, jaw))
+    grippers = list(grippers or default_grippers(config.tag_size_m, jaw, config.finger_tag_size_m))
     frames = record_handheld(world, config, top, grippers, body, out / "handheld", log)
     robot_frames = 0
     if config.robot_episodes > 0 or config.arm_calibration_poses > 0:
