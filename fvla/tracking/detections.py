@@ -3,10 +3,12 @@
 - ``tags.csv``: every detection of a gripper's tag, one row per tag and frame: the corners in
   fisheye pixels (OpenCV's convention, pupil's order), the decision margin, the view that found
   it, and why it was not used (``rejected``: ``margin``, ``hamming``, ``layout``; empty when used).
-  The smoother reads the used corners from here.
+  The smoother reads the used corners of the body's tags from here, the state stage those of the
+  finger tags (which never make the pose: their screening is all they get).
 - ``coverage.csv``: per frame and gripper, why it has a pose or not (``reason``: ``measured``,
-  ``not_in_view``, ``rejected``, ``nothing_found``, ``decode_failed``), the tags found and used,
-  and the views searched, so that a user sees where coverage is lost.
+  ``not_in_view``, ``rejected``, ``nothing_found``, ``decode_failed``), the tags found (finger tags
+  included) and used for the pose, and the views searched, so that a user sees where coverage is
+  lost.
 """
 
 from __future__ import annotations

@@ -41,8 +41,9 @@ def episode_inputs(folder: Path, camera: FisheyeCamera, grippers: list[Gripper]
     """An episode's stamps, and per gripper its frames' corners and per-frame poses."""
     stamps = read_frames_csv(folder / "frames.csv")
     rows: dict[tuple[str, int], list] = {}
+    body = {g.name: set(g.tag_ids) for g in grippers}  # finger tags move: they measure the jaw, not the pose
     for r in read_tags(folder / "tags.csv", used_only=False):
-        if r.rejected in SMOOTHED_FROM:
+        if r.rejected in SMOOTHED_FROM and r.tag_id in body.get(r.gripper, ()):
             rows.setdefault((r.gripper, r.frame), []).append(r)
     corners: dict[str, dict[int, FrameCorners]] = {g.name: {} for g in grippers}
     for (name, frame), tags in rows.items():

@@ -64,7 +64,7 @@ def check_disjoint(grippers: list[Gripper]) -> None:
         raise FvlaError(f"the grippers use different tag families ({', '.join(sorted(families))}); "
                         "one detector family per scene is supported")
     for g in grippers:
-        for tag_id in g.tag_ids:
+        for tag_id in g.all_tag_ids():
             if tag_id in owner:
                 raise FvlaError(f"tag id {tag_id} is on both gripper {owner[tag_id]!r} and {g.name!r}; "
                                 "grippers in one scene need disjoint tag ids (fix their gripper.json)")
@@ -94,7 +94,7 @@ class GripperTracker:
         self.detector = TagDetector(grippers[0].tag_family, decode_sharpening=config.decode_sharpening,
                                     threads=config.detector_threads)
         self.tracks = [_Track(g) for g in grippers]
-        self.owner = {i: t for t in self.tracks for i in t.gripper.tag_ids}
+        self.owner = {i: t for t in self.tracks for i in t.gripper.all_tag_ids()}
         self.tiles = search_tiles(camera, config.search_tile_px, config.search_overlap_px)
         self._next_tile = 0
         self._first = True
@@ -118,7 +118,7 @@ class GripperTracker:
                 views[name].append(f"track:{name}")
                 seen[name] += self._detect_view(grey, view, f"track:{name}", track)
 
-        missing = [t for t in self.tracks if not _usable(seen[t.gripper.name])]
+        missing = [t for t in self.tracks if not _usable(seen[t.gripper.name], t.gripper)]
         if missing:
             found = self._search(grey, missing, t_ns)
             for track in missing:
@@ -134,7 +134,7 @@ class GripperTracker:
                 view = gripper_view(self.camera, track.gripper, seed.T_cam_gripper, self.config)
                 again = self._detect_view(grey, view, f"track:{name}", track) if view is not None else []
                 views[name].append(f"track:{name}")
-                seen[name] += again if _usable(again) else tags
+                seen[name] += again if _usable(again, track.gripper) else tags
         self._first = False
         return [self._finish(track, t_ns, seen[track.gripper.name], views[track.gripper.name],
                              predictions[track.gripper.name]) for track in self.tracks]
@@ -199,9 +199,14 @@ class GripperTracker:
                     "margin" if d.decision_margin < self.config.min_decision_margin else "")
         return TagSeen(d.tag_id, uv, d.decision_margin, d.hamming, view, rejected)
 
-    def _finish(self, track: _Track, t_ns: int, tags: list[TagSeen], views: list[str],
+    def _finish(self, track: _Track, t_ns: int, seen: list[TagSeen], views: list[str],
                 prediction: np.ndarray | None) -> GripperFrame:
+        """The pose from the body's tags; the fingers' tags ride along (they measure the opening
+        once the pose is known) with only their own screening's verdict."""
         name = track.gripper.name
+        body = set(track.gripper.tag_ids)
+        tags = [s for s in seen if s.tag_id in body]
+        finger = [s for s in seen if s.tag_id not in body]
         good = {s.tag_id: s.corners_px for s in tags if not s.rejected}
         prior = prediction if self._fresh(track, t_ns) else None
         fit = fit_gripper_pose(self.camera, track.gripper, good, prior, self.config) if good else None
@@ -218,11 +223,12 @@ class GripperTracker:
             reason = "rejected"
         else:
             reason = "not_in_view" if track.out_of_view else "nothing_found"
-        return GripperFrame(name, reason, fit, tuple(tags), tuple(dict.fromkeys(views)))
+        return GripperFrame(name, reason, fit, (*tags, *finger), tuple(dict.fromkeys(views)))
 
 
-def _usable(tags: list[TagSeen]) -> bool:
-    return any(not s.rejected for s in tags)
+def _usable(tags: list[TagSeen], gripper: Gripper) -> bool:
+    """Whether any of the body's tags passed screening (finger tags alone give no pose)."""
+    return any(not s.rejected and s.tag_id in gripper.tag_ids for s in tags)
 
 
 def _mark(s: TagSeen, why: str) -> TagSeen:

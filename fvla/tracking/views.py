@@ -66,16 +66,29 @@ def facing_tags(gripper: Gripper, T_cam_gripper: np.ndarray, camera: FisheyeCame
     return out
 
 
+def facing_finger_corners(gripper: Gripper, T_cam_gripper: np.ndarray, camera: FisheyeCamera) -> list[np.ndarray]:
+    """The corners (4, 3) in the gripper frame of the finger tags that would face the camera,
+    at both ends of the jaw's travel (the view must hold them however far it is open)."""
+    out = []
+    jaw = gripper.jaw
+    for f in gripper.finger_tags:
+        T = T_cam_gripper @ f.T_gripper_tag((jaw.open_width_m + jaw.closed_width_m) / 2)
+        if T[:3, 3] @ T[:3, 2] > 0 and float(se3.angle_from_axis(T[:3, 3])) <= camera.theta_max_rad:
+            out += [f.corners_gripper(jaw.closed_width_m), f.corners_gripper(jaw.open_width_m)]
+    return out
+
+
 def gripper_view(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndarray,
                  config: DetectConfig, pad_rad: float = 0.0) -> VirtualView | None:
     """The magnified view around a gripper at a (predicted) pose: it holds the tags that face
-    the camera, zoomed so that the typical one spans ``target_tag_px``. None when no tag would
-    face the camera inside the valid field."""
+    the camera (the fingers' too), zoomed so that the smallest spans ``target_tag_px``. None when
+    no body tag would face the camera inside the valid field."""
     facing = facing_tags(gripper, T_cam_gripper, camera)
     if not facing:
         return None
     corners = gripper.tag_corners_gripper()
-    points = np.concatenate([corners[i] for i in facing]) @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
+    quads_g = [corners[i] for i in facing] + facing_finger_corners(gripper, T_cam_gripper, camera)
+    points = np.concatenate(quads_g) @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
     uv, valid = camera.project(points)
     quads = uv.reshape(-1, 4, 2)[valid.reshape(-1, 4).all(axis=1)]
     sizes = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
