@@ -1,8 +1,8 @@
 """``fvla-dataset run``: the whole pipeline over a raw folder, in one command.
 
-ingest → detect → smooth → state (given state models) → samples and shards, each stage skipping
-what is up to date and isolating an episode that fails; it ends with a summary table (episodes,
-frames, samples, coverage, time per stage) and a Rerun recording of one episode.
+ingest → detect → smooth → state (given state models or finger tags) → samples and shards, each
+stage skipping what is up to date and isolating an episode that fails; it ends with a summary
+table (episodes, frames, samples, coverage, time per stage) and a Rerun recording of one episode.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def run_pipeline(inputs: PipelineInputs, configs: tuple = tuple(c() for c in CON
     run_on = inputs.executor
     stage("detect", lambda: detect(inputs.out, camera, grippers, detect_config, inputs.episodes, log=log, executor=run_on))
     stage("smooth", lambda: smooth(inputs.out, camera, grippers, smooth_config, inputs.episodes, log=log, executor=run_on))
-    if inputs.state_models:
+    if inputs.state_models or any(g.finger_tags for g in grippers):
         stage("state", lambda: state(inputs.out, camera, grippers, inputs.state_models, state_config, inputs.episodes,
                                      log=log, executor=run_on))
     built = stage("build", lambda: build(inputs.out, camera, inputs.dataset, render_config, dataset_config,

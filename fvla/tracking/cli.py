@@ -2,7 +2,7 @@
 
     fvla-track detect|smooth|run RAW --camera camera.json --gripper G.json [--gripper G2.json] --out WORK
                       [--state-model G.state ...] [--episodes PATTERN] [--config F] [--set name=value ...]
-    fvla-track state RAW --camera camera.json --gripper G.json [...] --out WORK --state-model G.state [...]
+    fvla-track state RAW --camera camera.json --gripper G.json [...] --out WORK [--state-model G.state ...]
     fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K]
     fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
     fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES]
@@ -13,9 +13,10 @@ in each episode (in magnified rectified views around the predicted gripper, sear
 image when one is lost) and writes per episode ``tags.csv``, ``coverage.csv``, ``track.csv`` and
 ``detect.json`` under ``WORK/<episode>/``; ``smooth`` fuses each gripper's detections over the
 episode in a GTSAM smoother (gaps interpolated, a sigma per frame) and rewrites ``track.csv``;
-``state`` classifies each gripper's open/closed state from jaw views with its state model
-(``fvla-calibrate state``) and fills ``track.csv``'s ``open``; ``run`` does detect, smooth and,
-given ``--state-model``, state in order; ``view`` writes one
+``state`` finds each gripper's open/closed state, from the opening its finger tags measure where
+its gripper.json has them and from jaw views with its state model (``fvla-calibrate state``)
+elsewhere, and fills ``track.csv``'s ``open``; ``run`` does detect, smooth and, given
+``--state-model`` or finger tags, state in order; ``view`` writes one
 episode's frames, detections, poses and plots to a Rerun recording. ``bench`` measures accuracy and speed on synthetic
 episodes with ground truth against the naive full-frame baseline, and prints JSON.
 """
@@ -39,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     for name, helptext, settings in (("detect", "tag detections and per-frame gripper poses", "DetectConfig"),
                                      ("smooth", "the detections fused over each episode (GTSAM)", "SmoothConfig"),
-                                     ("state", "the open/closed state from jaw views", "StateConfig"),
-                                     ("run", "detect, smooth, then state (given --state-model)",
+                                     ("state", "the open/closed state from finger tags and jaw views", "StateConfig"),
+                                     ("run", "detect, smooth, then state (given --state-model or finger tags)",
                                       "DetectConfig, SmoothConfig and StateConfig")):
         d = sub.add_parser(name, help=helptext)
         d.add_argument("raw", type=Path, help="the raw folder (ingested into WORK on the way)")
@@ -49,8 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a gripper.json (once per gripper in the scene)")
         d.add_argument("--out", type=Path, required=True, help="the work folder")
         d.add_argument("--episodes", default="*", help="only episodes whose id matches this pattern")
-        d.add_argument("--state-model", type=Path, action="append", default=[], required=name == "state",
-                       help="a gripper's state model (fvla-calibrate state), once per gripper")
+        d.add_argument("--state-model", type=Path, action="append", default=[],
+                       help="a gripper's state model (fvla-calibrate state), once per gripper "
+                            "(a gripper with finger tags needs none)")
         add_config_arguments(d, settings)
         add_executor_arguments(d)
     b = sub.add_parser("bench", help="accuracy and speed against the naive baseline; prints JSON")
@@ -77,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("bench-state", help="the open/closed state against plain crops; prints JSON")
     t.add_argument("--episodes", type=int, default=4, help="synthetic two-handed episodes (the first is the clip)")
     t.add_argument("--setups", default="1944px-220deg-30mm", help="comma-separated camera setups, or all")
-    t.add_argument("--jaws", default="all", help="comma-separated synthetic jaws (default-jaw, wide-jaw), or all")
+    t.add_argument("--jaws", default="all", help="comma-separated synthetic jaws (default-jaw, wide-jaw, finger-tags), or all")
     t.add_argument("--label-gap", type=int, default=2, help="clip frames left unlabelled either side of a change")
     t.add_argument("--cache", type=Path, default=Path("out/bench-state"),
                    help="where the synthetic episodes are kept between runs")
@@ -110,7 +112,7 @@ def run_stages(args: argparse.Namespace) -> None:
         summary["detect"] = detect(args.out, camera, grippers, detect_config, args.episodes, log=log, executor=executor)
     if args.command in ("smooth", "run"):
         summary["smooth"] = smooth(args.out, camera, grippers, smooth_config, args.episodes, log=log, executor=executor)
-    if args.command == "state" or (args.command == "run" and args.state_model):
+    if args.command == "state" or (args.command == "run" and (args.state_model or any(g.finger_tags for g in grippers))):
         summary["state"] = state(args.out, camera, grippers, args.state_model, state_config, args.episodes, log=log,
                                  executor=executor)
     print(f"{PROG}: {json.dumps(summary[args.command] if args.command != 'run' else summary)}")

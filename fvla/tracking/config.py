@@ -91,6 +91,14 @@ class StateConfig:
     # single frame is certain enough to outweigh its neighbours
     batch_frames: int = 256  # views classified together
 
+    # -- finger tags (gripper.json's finger_tags): the opening measured, used where they are seen --
+    finger_open_fraction: float = 0.75  # the jaw counts as open above this share of its travel
+    # (closed_width_m to open_width_m): above the widest object it holds, which keeps it that far open
+    finger_max_rms_px: float = 1.5  # a finger tag's corners must fit the measured width this well
+    finger_noise_px: float = 0.5  # the least corner noise assumed for the width's standard error
+    finger_sigma_floor_m: float = 0.001  # ... and the least standard error (the body pose's own error)
+    finger_slack_m: float = 0.01  # a width this far outside the jaw's travel is a wrong detection
+
     def __post_init__(self) -> None:
         if self.view_px < 8 or self.view_supersample < 1 or self.view_margin <= 0:
             raise ValueError("need view_px >= 8, view_supersample >= 1 and view_margin > 0")
@@ -103,3 +111,7 @@ class StateConfig:
             raise ValueError("holdout_block_frames must be >= 1 and holdout_every 0 or >= 2")
         if not self.switch_per_s > 0 or not 0 < self.p_floor < 0.5:
             raise ValueError("switch_per_s must be positive and p_floor in (0, 0.5)")
+        if not 0 < self.finger_open_fraction < 1 or min(self.finger_max_rms_px, self.finger_noise_px,
+                                                         self.finger_sigma_floor_m) <= 0 or self.finger_slack_m < 0:
+            raise ValueError("finger_open_fraction must lie in (0, 1), the finger tolerances be positive and "
+                             "finger_slack_m >= 0")

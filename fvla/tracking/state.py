@@ -1,13 +1,17 @@
-"""``fvla-track state``: every tracked episode's open/closed state, per gripper with a state model.
+"""``fvla-track state``: every tracked episode's open/closed state, per gripper with a state
+model or finger tags.
 
-For each frame whose gripper was measured (its tags seen), the pose-normalised jaw view is
-rendered from the frame at the detect stage's pose and classified (P(open)); the two-state HMM of
-:mod:`fvla.tracking.state_decode` decodes the episode, and every row of the gripper in
-``track.csv`` gets its ``open`` (interpolated and lost frames the decoded state, flagged in
-``state.csv``). Writes per episode ``state.csv`` (``frame,t_ns,gripper,p_open,p_decoded,open,
-source``: the classifier's probability, empty where no view was classified, the HMM's posterior,
-the state, and ``image`` or ``decoded``), rewrites ``track.csv`` with the ``open`` column filled,
-and last ``state.json``.
+Per frame, the evidence is P(open) from one of two sources:
+- ``fingers``: where the gripper's finger tags (gripper.json's ``finger_tags``) were detected, the
+  opening measured from them at the tracked pose (:mod:`fvla.tracking.fingers`);
+- ``image``: elsewhere, where the gripper was measured (its tags seen) and it has a state model,
+  the pose-normalised jaw view rendered from the frame at the detect stage's pose and classified.
+The two-state HMM of :mod:`fvla.tracking.state_decode` decodes the episode, and every row of the
+gripper in ``track.csv`` gets its ``open`` (frames without evidence the decoded state, source
+``decoded``). Writes per episode ``state.csv`` (``frame,t_ns,gripper,p_open,width_m,p_decoded,
+open,source``: the frame's evidence, empty where it has none, the measured opening in metres,
+empty where no finger tag gave one, the HMM's posterior, the state, and its source), rewrites
+``track.csv`` with the ``open`` column filled, and last ``state.json``.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -30,11 +34,14 @@ from fvla.files import write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose
 from fvla.tracking import stage_state
 from fvla.tracking.config import StateConfig
+from fvla.tracking.detections import read_tags
+from fvla.tracking.fingers import FingerWidth, measure_width, open_probability
 from fvla.tracking.jaw import JawRenderer
 from fvla.tracking.state_decode import decode_states, transitions
 from fvla.tracking.state_model import StateModel
 
-STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "p_decoded", "open", "source")
+STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
+VERSION = 2  # 2: finger tags, and state.csv's width_m
 
 
 @dataclass
@@ -44,11 +51,18 @@ class ViewTimer:
     render_s: float = 0.0
     classify_s: float = 0.0
     views: int = 0
+    fingers_s: float = 0.0
+    widths: int = 0  # frames whose finger tags were fitted
 
     def ms_per_view(self) -> dict:
         n = max(self.views, 1)
         return {"render_ms": round(1e3 * self.render_s / n, 3), "classify_ms": round(1e3 * self.classify_s / n, 3),
-                "views": self.views}
+                "views": self.views, "width_ms": round(1e3 * self.fingers_s / max(self.widths, 1), 3),
+                "widths": self.widths}
+
+    def add(self, other: dict) -> None:
+        for k in ("render_s", "classify_s", "views", "fingers_s", "widths"):
+            setattr(self, k, getattr(self, k) + other[k])
 
 
 @dataclass
@@ -97,45 +111,90 @@ class GripperState:
 
     frames: np.ndarray  # (N,) frame indices
     t_ns: np.ndarray  # (N,)
-    p_open: np.ndarray  # (N,) the classifier's P(open), NaN where no view was classified
+    p_open: np.ndarray  # (N,) the frame's evidence P(open), NaN where it has none
+    width_m: np.ndarray  # (N,) the opening measured from the finger tags, NaN where none was
+    source: np.ndarray  # (N,) str: "fingers", "image" or "decoded" (no evidence of its own)
     p_decoded: np.ndarray  # (N,) the HMM's posterior
     open: np.ndarray  # (N,) bool
+
+
+def finger_widths(folder: Path, rows: list[dict[str, str]], camera: FisheyeCamera, gripper: Gripper,
+                  config: StateConfig) -> dict[int, FingerWidth]:
+    """frame -> the opening measured from the gripper's finger tags (tags.csv's detections that
+    passed screening) at its pose: track.csv's (smoothed where the smoother ran), else the
+    detect stage's own (the smoother may distrust a fast frame's pose by millimetres, which move
+    the opening by less)."""
+    fingers = {f.tag_id for f in gripper.finger_tags}
+    poses = measured_poses(folder, gripper.name)
+    poses.update({int(r["frame"]): row_pose(r) for r in rows if r["gripper"] == gripper.name and r["status"] != "lost"})
+    seen: dict[int, dict[int, np.ndarray]] = {}
+    for t in read_tags(folder / "tags.csv"):
+        if t.gripper == gripper.name and t.tag_id in fingers and t.frame in poses:
+            seen.setdefault(t.frame, {})[t.tag_id] = t.corners_px
+    out = {}
+    for frame, corners in seen.items():
+        m = measure_width(camera, gripper, poses[frame], corners, config.finger_max_rms_px, config.finger_noise_px,
+                          config.finger_sigma_floor_m, config.finger_slack_m)
+        if m is not None:
+            out[frame] = m
+    return out
 
 
 def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: list[Gripper],
                      models: dict[str, StateModel], config: StateConfig, timer: ViewTimer
                      ) -> tuple[list[dict[str, str]], dict[str, GripperState]]:
-    """The track's rows and every modelled gripper's decoded state."""
+    """The track's rows and the decoded state of every gripper with a model or finger tags.
+    Where both could speak, the finger tags' measured opening is used, not rendered at all."""
     folder = episode_dir(work, episode)
     rows = read_track(folder / "track.csv")
+    handled = [g for g in grippers if g.name in models or g.finger_tags]
+    widths = {}
+    for g in handled:
+        if g.finger_tags:
+            started = time.perf_counter()
+            widths[g.name] = finger_widths(folder, rows, camera, g, config)
+            timer.fingers_s += time.perf_counter() - started
+            timer.widths += len(widths[g.name])
     requests = {}
-    for g in grippers:
+    for g in handled:
         if g.name in models:
-            poses = measured_poses(folder, g.name)
+            poses = {k: T for k, T in measured_poses(folder, g.name).items() if k not in widths.get(g.name, {})}
             requests[g.name] = ViewRequests(JawRenderer(camera, g.jaw, models[g.name].view),
                                             {k: [T] for k, T in poses.items()})
-    render_requested(episode_frames(work, episode), requests, timer)
+    if requests:
+        render_requested(episode_frames(work, episode), requests, timer)
     states = {}
-    for name, r in requests.items():
+    for g in handled:
+        name = g.name
         own = [row for row in rows if row["gripper"] == name]
-        frames = np.array([int(row["frame"]) for row in own])
-        t_ns = np.array([int(row["t_ns"]) for row in own])
+        frames = np.array([int(row["frame"]) for row in own], dtype=np.int64)
+        t_ns = np.array([int(row["t_ns"]) for row in own], dtype=np.int64)
         p = np.full(len(own), np.nan)
-        seen = [k for k, f in enumerate(frames) if int(f) in r.views]
+        width = np.full(len(own), np.nan)
+        source = np.full(len(own), "decoded", dtype=object)
+        r = requests.get(name)
+        seen = [k for k, f in enumerate(frames) if r is not None and int(f) in r.views]
         if seen:
             started = time.perf_counter()
             p[seen] = models[name].predict(np.concatenate([r.views[int(frames[k])] for k in seen]), config.batch_frames)
             timer.classify_s += time.perf_counter() - started
-        if not seen:
-            states[name] = GripperState(frames, t_ns, p, np.full(len(own), np.nan), np.zeros(len(own), bool))
+            source[seen] = "image"
+        open_above = g.jaw.width_m(config.finger_open_fraction)
+        for k, f in enumerate(frames):
+            m = widths.get(name, {}).get(int(f))
+            if m is not None:
+                width[k], p[k], source[k] = m.width_m, open_probability(m, open_above), "fingers"
+        if not np.isfinite(p).any():
+            states[name] = GripperState(frames, t_ns, p, width, source, np.full(len(own), np.nan),
+                                        np.zeros(len(own), bool))
             continue
         is_open, posterior = decode_states(t_ns, p, config.switch_per_s, config.p_floor)
-        states[name] = GripperState(frames, t_ns, p, posterior, is_open)
+        states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open)
     return rows, states
 
 
 def write_state(folder: Path, rows: list[dict[str, str]], states: dict[str, GripperState]) -> None:
-    """state.csv, then track.csv with the ``open`` column of every modelled, classified gripper."""
+    """state.csv, then track.csv with the ``open`` column of every gripper with evidence."""
     opened: dict[tuple[str, int], str] = {}
     out = []
     for name, s in states.items():
@@ -145,8 +204,8 @@ def write_state(folder: Path, rows: list[dict[str, str]], states: dict[str, Grip
             opened[(name, int(s.frames[k]))] = value
             out.append([int(s.frames[k]), int(s.t_ns[k]), name,
                         f"{s.p_open[k]:.4f}" if np.isfinite(s.p_open[k]) else "",
-                        f"{s.p_decoded[k]:.4f}" if classified else "", value,
-                        "image" if np.isfinite(s.p_open[k]) else "decoded"])
+                        f"{s.width_m[k]:.5f}" if np.isfinite(s.width_m[k]) else "",
+                        f"{s.p_decoded[k]:.4f}" if classified else "", value, s.source[k]])
     out.sort(key=lambda r: (r[0], r[2]))
     track = []
     for row in rows:
@@ -163,6 +222,7 @@ def summarise(states: dict[str, GripperState]) -> dict:
     for name, s in states.items():
         classified = int(np.isfinite(s.p_open).sum())
         out[name] = {"frames": len(s.frames), "classified": classified,
+                     "from_fingers": int(np.sum(s.source == "fingers")),
                      "open_frames": int(s.open.sum()) if classified else None,
                      "transitions": [int(s.frames[k]) for k in transitions(s.open)] if classified else [],
                      "uncertain_frames": int(np.sum(np.abs(s.p_decoded - 0.5) < 0.4)) if classified else None}
@@ -200,29 +260,32 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
     that fails (or was never tracked) is reported and skipped. Returns the run's summary."""
     work = Path(work)
     models, digests = load_models(model_paths, grippers)
-    if not models:
-        raise FvlaError("give at least one --state-model G.state (make one with fvla-calibrate state)")
-    decoding = {k: getattr(config, k) for k in ("switch_per_s", "p_floor")}
+    if not models and not any(g.finger_tags for g in grippers):
+        raise FvlaError("give at least one --state-model G.state (make one with fvla-calibrate state), "
+                        "or declare finger_tags in the gripper.json (see DESIGN.md)")
+    decoding = {k: v for k, v in asdict(config).items()
+                if k in ("switch_per_s", "p_floor") or k.startswith("finger_")}
+    fingers = {g.name: [f.to_dict() for f in g.finger_tags] for g in grippers if g.finger_tags}
     timer = ViewTimer()
 
     def key_of(record, folder: Path) -> str:
         tracked = {s: stage_state.fingerprint_of(folder, s) for s in ("detect", "smooth")}
         if tracked["detect"] is None:
             raise FvlaError("not tracked yet; run fvla-track run (or detect) first")
-        return hashlib.sha256(json.dumps({"tracked": tracked, "models": digests, "decoding": decoding},
+        return hashlib.sha256(json.dumps({"version": VERSION, "tracked": tracked, "models": digests,
+                                          "fingers": fingers, "decoding": decoding},
                                          sort_keys=True).encode()).hexdigest()
 
     def describe(summary: dict) -> str:
-        return "; ".join(f"{name} {s['classified']}/{s['frames']} classified, transitions at {s['transitions'] or 'none'}"
+        return "; ".join(f"{name} {s['classified']}/{s['frames']} with evidence ({s['from_fingers']} from finger tags), "
+                         f"transitions at {s['transitions'] or 'none'}"
                          if s["classified"] else f"{name} never measured: no state"
                          for name, s in summary.items() if name != "timing")
 
     run, done = stage_state.run_episodes(work, "state", episodes, ("state.csv", "track.csv"), key_of, state_job,
                                          (camera, grippers, models, config), describe, log, executor)
     for summary in done:  # each job timed its own views
-        t = summary.pop("timing")
-        timer.render_s, timer.classify_s, timer.views = (timer.render_s + t["render_s"],
-                                                         timer.classify_s + t["classify_s"], timer.views + t["views"])
+        timer.add(summary.pop("timing"))
     return {**run, **timer.ms_per_view()}
 
 
@@ -232,5 +295,4 @@ def state_job(work: str, record: EpisodeRecord, camera: FisheyeCamera, grippers:
     timer = ViewTimer()
     rows, states = classify_episode(Path(work), record.episode, camera, grippers, models, config, timer)
     write_state(episode_dir(Path(work), record.episode), rows, states)
-    return {**summarise(states), "timing": {"render_s": timer.render_s, "classify_s": timer.classify_s,
-                                            "views": timer.views}}
+    return {**summarise(states), "timing": asdict(timer)}

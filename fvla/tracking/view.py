@@ -12,8 +12,8 @@ On one time line (``frame``, and ``capture_time`` from the stamps):
   the track's TCP path coloured by status (measured green, interpolated amber, lost absent);
 - ``views/<gripper>``: the perspective local view at the TCP that the renderer makes from the frame;
 - ``plots/<gripper>/...``: reprojection error, position sigma, the open/closed state (when the
-  track has one), and the state stage's per-frame P(open) and decoded posterior
-  (``p_open``, ``p_decoded``) as time series.
+  track has one), and the state stage's per-frame P(open), decoded posterior and, where finger
+  tags measured it, the opening in mm (``p_open``, ``p_decoded``, ``width_mm``) as time series.
 
 Rerun has no fisheye camera model (its ``Pinhole`` is perspective only), so the image is a 2D
 view with 2D overlays, and the poses live in a 3D view of the camera frame.
@@ -127,14 +127,16 @@ def write_view(work: str | Path, episode: str, camera: FisheyeCamera, grippers: 
 
 
 def _read_states(path: Path) -> dict[tuple[int, str], dict[str, float]]:
-    """(frame, gripper) -> the state stage's P(open) and posterior, where it wrote them."""
+    """(frame, gripper) -> the state stage's P(open), posterior and opening (mm), where it wrote
+    them (a state.csv from before finger tags has no width_m)."""
     if not path.exists():
         return {}
-    from fvla.tracking.state import STATE_COLUMNS
-
     out = {}
-    for r in read_csv_rows(path, STATE_COLUMNS, "state.csv", "run fvla-track state first"):
-        out[(int(r["frame"]), r["gripper"])] = {c: float(r[c]) for c in ("p_open", "p_decoded") if r[c]}
+    for r in read_csv_rows(path, ("frame", "gripper", "p_open", "p_decoded"), "state.csv", "run fvla-track state first"):
+        values = {c: float(r[c]) for c in ("p_open", "p_decoded") if r[c]}
+        if r.get("width_m"):
+            values["width_mm"] = 1e3 * float(r["width_m"])
+        out[(int(r["frame"]), r["gripper"])] = values
     return out
 
 
