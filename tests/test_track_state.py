@@ -24,7 +24,7 @@ from fvla.tracking.cli import main as track_main
 from fvla.tracking.config import StateConfig
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, jaw_centre_gripper, jaw_span_m, jaw_view
 from fvla.tracking.state import STATE_COLUMNS
-from fvla.tracking.state_decode import decode_states, transitions
+from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import JawNet, StateModel, load_state_model
 from fvla.tracking.state_train import read_labels
 
@@ -245,3 +245,27 @@ def test_a_clip_where_the_gripper_is_never_tracked_is_refused(session, capsys):
                            "--out", str(root / "other.state")])
     assert code != 0 and not (root / "other.state").exists()
     assert f"gripper {other!r} is never tracked in the clip" in capsys.readouterr().err
+
+
+def test_a_change_no_frame_shows_is_placed_where_the_hand_is_still_and_one_bad_still_frame_flips_nothing():
+    t = np.arange(120) * 33_333_333
+    p = np.full(120, np.nan)
+    p[:30], p[90:] = 0.95, 0.05  # open, then 60 frames with the jaw hidden, then closed
+    positions = np.zeros((120, 3))
+    positions[:, 0] = 0.3 * t * 1e-9  # moving at 0.3 m/s ...
+    positions[70:, 0] = positions[70, 0]  # ... until the hand stops at frame 70
+    config = StateConfig()
+    weights = still_weights(t, positions, config.speed_window_s, config.still_speed_mps, config.still_switch_boost)
+    assert weights[:60].max() < 1.01 and weights[75:].min() > 9.9
+    states, posterior = decode_states(t, p, config.switch_per_s, config.p_floor, weights)
+    assert len(transitions(states)) == 1 and 70 <= transitions(states)[0] <= 90  # in the still stretch
+    plain, _ = decode_states(t, p, config.switch_per_s, config.p_floor)
+    assert 55 <= transitions(plain)[0] <= 65  # with no speed, the middle of the hidden stretch
+    # A lost track (NaN positions) keeps the plain rate.
+    positions[40:50] = np.nan
+    assert np.allclose(still_weights(t, positions, 0.2, 0.05, 9.0)[41:48], 1.0)
+    # While the hand is still, one confidently wrong frame still flips nothing.
+    q = np.full(120, 0.05)
+    q[60] = 1.0
+    states, _ = decode_states(t, q, config.switch_per_s, config.p_floor, np.full(119, 1 + config.still_switch_boost))
+    assert not states.any()

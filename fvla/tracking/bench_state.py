@@ -6,7 +6,10 @@ each state, ``label_gap`` frames around every change left unlabelled, as a perso
 by eye would); each gripper's classifier is trained on it twice, on pose-normalised jaw views
 (ours) and on plain fixed-size crops around the projected TCP (the baseline: the same network,
 training and decoding; the crop's side is the clip's median jaw extent). Both are tested on the
-other episodes, tracked by ``fvla-track run``.
+other episodes, tracked by ``fvla-track run``. The ``finger-tags`` jaw also carries a tag on each
+finger (a fin above the body, facing back): there "ours" uses the opening they measure where they
+are seen and the jaw classifier elsewhere, and the bench adds the two parts alone (``fingers_only``,
+``jaw_only``) and the measured opening's error against the true one.
 
 Reported per method: frame accuracy of the decoded state on tracked frames (a pose in
 track.csv) and on every frame; the classifier's own accuracy per classified frame (before the
@@ -22,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +34,7 @@ from fvla.calibrate.gripper import BoxBody, Gripper
 from fvla.collect.actors import HandheldGripper
 from fvla.collect.ingest import read_index
 from fvla.errors import FvlaError
+from fvla.files import read_csv_rows
 from fvla.trackfile import read_track, row_pose
 from fvla.tracking.bench import SETUPS, Setup, detected_session
 from fvla.tracking.config import StateConfig
@@ -44,7 +49,8 @@ MATCH_FRAMES = 15
 # The synthetic grippers: the default (its closed fingers sit behind its 10 cm body, hidden from a
 # camera above and behind them), and a jaw that opens past the body's sides (as a 2F-140 does).
 JAWS = {"default-jaw": {}, "wide-jaw": {"jaw_open_width_m": 0.13, "jaw_closed_width_m": 0.02,
-                                         "finger_length_m": 0.10}}
+                                         "finger_length_m": 0.10},
+        "finger-tags": {"finger_tag_size_m": 0.025}}
 
 
 def truth_states(folder: Path, episode: str) -> dict[str, dict[int, tuple[int, np.ndarray]]]:
@@ -53,6 +59,13 @@ def truth_states(folder: Path, episode: str) -> dict[str, dict[int, tuple[int, n
     for r in read_track(folder / "truth" / f"{episode}.truth.csv"):
         out.setdefault(r["gripper"], {})[int(r["frame"])] = (int(r["open"]), row_pose(r))
     return out
+
+
+def truth_widths(folder: Path, episode: str) -> dict[tuple[str, int], float]:
+    """(gripper, frame) -> the fingers' true gap (m)."""
+    rows = read_csv_rows(folder / "truth" / f"{episode}.truth.csv", ("frame", "gripper", "width_m"), "truth.csv",
+                         "make the session with fvla-collect synth")
+    return {(r["gripper"], int(r["frame"])): float(r["width_m"]) for r in rows}
 
 
 def clip_labels(truth: dict[int, tuple[int, np.ndarray]], gap: int) -> np.ndarray:
@@ -103,11 +116,15 @@ def _rate(hits: list[bool]) -> float | None:
 def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: list[Gripper], models: dict,
              config: StateConfig, visible: dict) -> dict:
     timer = ViewTimer()
-    tracked, every, raw, seen_ok, seen_raw, errors = [], [], [], [], [], []
+    tracked, every, raw, seen_ok, seen_raw, errors, width_mm = [], [], [], [], [], [], []
     misses = spurious = 0
     for ep in episodes:
         truth = truth_states(folder, ep)
         rows, states = classify_episode(work, ep, camera, grippers, models, config, timer)
+        if any(g.finger_tags for g in grippers):
+            gaps = truth_widths(folder, ep)
+            width_mm += [1e3 * abs(w - gaps[(name, int(f))]) for name, s in states.items()
+                         for f, w in zip(s.frames, s.width_m) if np.isfinite(w)]
         status = {(r["gripper"], int(r["frame"])): r["status"] for r in rows}
         for name, s in states.items():
             if not np.isfinite(s.p_open).any():
@@ -138,7 +155,13 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
             "transitions": len(errors) + misses, "transition_errors_frames": sorted(errors, key=abs),
             "transitions_within_2": _rate([bool(a <= 2) for a in abs_e] + [False] * misses),
             "transitions_missed": misses, "spurious_transitions": spurious,
-            **timer.ms_per_view(), "ms_per_frame": round(1e3 * (timer.render_s + timer.classify_s) / max(timer.views, 1), 3)}
+            **({"frames_from_fingers": len(width_mm),
+                "width_error_mm": {"median": round(float(np.median(width_mm)), 3),
+                                   "p95": round(float(np.percentile(width_mm, 95)), 3),
+                                   "max": round(float(np.max(width_mm)), 3)}} if width_mm else {}),
+            **timer.ms_per_view(),
+            "ms_per_frame": round(1e3 * (timer.render_s + timer.classify_s + timer.fingers_s)
+                                  / max(timer.views + timer.widths, 1), 3)}
 
 
 def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,
@@ -173,8 +196,12 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
                 visible[(ep, name, k)] = jaw_visible(g, T, is_open)
     result = {"video": f"{d.camera.width}x{d.camera.height}", "tag_mm": setup.tag_mm, "clip": clip,
               "test_episodes": tests, "jaw_visible_fraction": _rate(list(visible.values())), "training": training}
-    for method in ("ours", "baseline"):
-        result[method] = evaluate(d.folder, d.work, tests, d.camera, d.grippers, models[method], config, visible)
+    bare = [replace(g, finger_tags=()) for g in d.grippers]  # what the classifiers see alone
+    runs = {"ours": (d.grippers, models["ours"]), "baseline": (bare, models["baseline"])}
+    if any(g.finger_tags for g in d.grippers):
+        runs.update({"fingers_only": (d.grippers, {}), "jaw_only": (bare, models["ours"])})
+    for method, (grippers, chosen) in runs.items():
+        result[method] = evaluate(d.folder, d.work, tests, d.camera, grippers, chosen, config, visible)
     o, b = result["ours"], result["baseline"]
     result["frame_errors_ratio_baseline_to_ours"] = round(b["frame_errors_tracked"] / max(o["frame_errors_tracked"], 1), 2)
     return result

@@ -86,7 +86,11 @@ class StateConfig:
     seed: int = 0
 
     # -- temporal decoding (a two-state HMM) -----------------------------------------------------
-    switch_per_s: float = 0.2  # the prior rate of open/closed changes
+    switch_per_s: float = 0.2  # the prior rate of open/closed changes while the hand moves ...
+    still_switch_boost: float = 9.0  # ... and 1 + this times it while the hand is still (the jaw
+    # works while the hand pauses: where the jaw cannot be seen, a change is placed there)
+    still_speed_mps: float = 0.05  # the TCP speed below which the hand counts as still
+    speed_window_s: float = 0.2  # the speed is the displacement over this long
     p_floor: float = 0.02  # a frame's probability is clipped to [p_floor, 1 - p_floor]: no
     # single frame is certain enough to outweigh its neighbours
     batch_frames: int = 256  # views classified together
@@ -111,6 +115,8 @@ class StateConfig:
             raise ValueError("holdout_block_frames must be >= 1 and holdout_every 0 or >= 2")
         if not self.switch_per_s > 0 or not 0 < self.p_floor < 0.5:
             raise ValueError("switch_per_s must be positive and p_floor in (0, 0.5)")
+        if self.still_switch_boost < 0 or not self.still_speed_mps > 0 or not self.speed_window_s > 0:
+            raise ValueError("still_switch_boost must be >= 0, still_speed_mps and speed_window_s positive")
         if not 0 < self.finger_open_fraction < 1 or min(self.finger_max_rms_px, self.finger_noise_px,
                                                          self.finger_sigma_floor_m) <= 0 or self.finger_slack_m < 0:
             raise ValueError("finger_open_fraction must lie in (0, 1), the finger tolerances be positive and "

@@ -37,11 +37,11 @@ from fvla.tracking.config import StateConfig
 from fvla.tracking.detections import read_tags
 from fvla.tracking.fingers import FingerWidth, measure_width, open_probability
 from fvla.tracking.jaw import JawRenderer
-from fvla.tracking.state_decode import decode_states, transitions
+from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import StateModel
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 2  # 2: finger tags, and state.csv's width_m
+VERSION = 3  # 2: finger tags, and state.csv's width_m; 3: posterior decisions, the still hand's switch rate
 
 
 @dataclass
@@ -188,7 +188,10 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             states[name] = GripperState(frames, t_ns, p, width, source, np.full(len(own), np.nan),
                                         np.zeros(len(own), bool))
             continue
-        is_open, posterior = decode_states(t_ns, p, config.switch_per_s, config.p_floor)
+        positions = np.array([row_pose(row)[:3, 3] if row["status"] != "lost" else np.full(3, np.nan) for row in own])
+        weights = still_weights(t_ns, positions.reshape(-1, 3), config.speed_window_s, config.still_speed_mps,
+                                config.still_switch_boost)
+        is_open, posterior = decode_states(t_ns, p, config.switch_per_s, config.p_floor, weights)
         states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open)
     return rows, states
 
@@ -264,7 +267,8 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
         raise FvlaError("give at least one --state-model G.state (make one with fvla-calibrate state), "
                         "or declare finger_tags in the gripper.json (see DESIGN.md)")
     decoding = {k: v for k, v in asdict(config).items()
-                if k in ("switch_per_s", "p_floor") or k.startswith("finger_")}
+                if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s")
+                or k.startswith("finger_")}
     fingers = {g.name: [f.to_dict() for f in g.finger_tags] for g in grippers if g.finger_tags}
     timer = ViewTimer()
 
