@@ -265,7 +265,7 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
     models, digests = load_models(model_paths, grippers)
     if not models and not any(g.finger_tags for g in grippers):
         raise FvlaError("give at least one --state-model G.state (make one with fvla-calibrate state), "
-                        "or declare finger_tags in the gripper.json (see DESIGN.md)")
+                        "or declare finger_tags in the gripper.json (see the README's open/closed state section)")
     decoding = {k: v for k, v in asdict(config).items()
                 if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s")
                 or k.startswith("finger_")}
