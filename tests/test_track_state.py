@@ -259,8 +259,7 @@ def test_a_change_no_frame_shows_is_placed_where_the_hand_is_still_and_one_bad_s
     assert weights[:60].max() < 1.01 and weights[75:].min() > 9.9
     states, posterior = decode_states(t, p, config.switch_per_s, config.p_floor, weights)
     assert len(transitions(states)) == 1 and 70 <= transitions(states)[0] <= 90  # in the still stretch
-    plain, _ = decode_states(t, p, config.switch_per_s, config.p_floor)
-    assert 55 <= transitions(plain)[0] <= 65  # with no speed, the middle of the hidden stretch
+    assert posterior[75] < posterior[65] < posterior[35]  # the stretch is uncertain, less so where still
     # A lost track (NaN positions) keeps the plain rate.
     positions[40:50] = np.nan
     assert np.allclose(still_weights(t, positions, 0.2, 0.05, 9.0)[41:48], 1.0)

@@ -41,7 +41,7 @@ from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import StateModel
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 3  # 2: finger tags, and state.csv's width_m; 3: posterior decisions, the still hand's switch rate
+VERSION = 3  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate
 
 
 @dataclass

@@ -4,13 +4,12 @@ per-frame probabilities.
 The state switches at a prior rate ``switch_per_s`` (the switch probability over a frame
 interval dt is ``1 - exp(-rate dt)``, so irregular stamps are handled), scaled per interval by a
 weight: a person (or a robot) holds the hand still while the jaw works, so the tracker's TCP
-speed makes a change likelier where the hand is still (:func:`still_weights`). A frame's P(open)
-is its emission, clipped to ``[p_floor, 1 - p_floor]`` so that no single frame outweighs its
-neighbours (one blurred frame cannot flip the state, a few consistent ones can); a frame with no
-evidence (jaw hidden, tags lost) emits nothing. Forward-backward gives the posterior P(open) per
-frame, and the state is the likelier one at each frame: that makes the fewest expected frame
-errors, and inside a stretch with no evidence it puts a change at the middle of where the
-prior places it (the still part of the stretch), not at either end.
+speed makes a change likelier where the hand is still (:func:`still_weights`), and a change that
+no frame shows (the jaw hidden) is placed at the stillest moment of the hidden stretch. A frame's
+P(open) is its emission, clipped to ``[p_floor, 1 - p_floor]`` so that no single frame outweighs
+its neighbours (one blurred frame cannot flip the state, a few consistent ones can); a frame with
+no evidence (jaw hidden, tags lost) emits nothing. Viterbi gives the states, forward-backward
+the posterior P(open) per frame.
 """
 
 from __future__ import annotations
@@ -42,6 +41,22 @@ def decode_states(t_ns: np.ndarray, p_open: np.ndarray, switch_per_s: float, p_f
         return np.zeros(0, bool), np.zeros(0)
     switch = _switch_probabilities(t_ns, switch_per_s, switch_weights)
     e = _emissions(p_open, p_floor)
+    log_e = np.log(e)
+    log_stay, log_switch = np.log1p(-switch), np.log(np.maximum(switch, 1e-300))
+
+    # Viterbi
+    score = np.log(0.5) + log_e[0]
+    back = np.zeros((n, 2), dtype=np.int8)
+    for k in range(1, n):
+        stay, move = score + log_stay[k - 1], score[::-1] + log_switch[k - 1]
+        back[k] = np.where(stay >= move, [0, 1], [1, 0])
+        score = np.maximum(stay, move) + log_e[k]
+    states = np.zeros(n, dtype=np.int8)
+    states[-1] = int(np.argmax(score))
+    for k in range(n - 1, 0, -1):
+        states[k - 1] = back[k, states[k]]
+
+    # forward-backward, normalised per step
     alpha = np.zeros((n, 2))
     alpha[0] = 0.5 * e[0]
     alpha[0] /= alpha[0].sum()
@@ -60,7 +75,7 @@ def decode_states(t_ns: np.ndarray, p_open: np.ndarray, switch_per_s: float, p_f
         beta /= beta.sum()
         post = alpha[k] * beta
         posterior[k] = post[1] / post.sum()
-    return posterior >= 0.5, posterior
+    return states.astype(bool), posterior
 
 
 def still_weights(t_ns: np.ndarray, positions_m: np.ndarray, window_s: float, still_mps: float,
