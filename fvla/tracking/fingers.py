@@ -40,26 +40,33 @@ def _fit(camera: FisheyeCamera, T_cam_gripper: np.ndarray, shut_g: np.ndarray, t
     corner leaves the field."""
     R, t = T_cam_gripper[:3, :3], T_cam_gripper[:3, 3]
     dp_dw = travel_g @ R.T  # (M, 3): the corners' motion in the camera frame per metre
-    w = width0_m
-    for _ in range(iterations):
+
+    def linearised(w: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(residuals (2M,), their derivative in w (2M,)) at opening w."""
         p = (shut_g + w * travel_g) @ R.T + t
         if not camera.project(p)[1].all():
             return None
         uv, J = project_jacobian(camera.K, camera.D, p)
-        du_dw = np.einsum("nij,nj->ni", J, dp_dw).ravel()  # (2M,)
-        r = (uv - uv_px).ravel()
-        h = float(du_dw @ du_dw)
+        return (uv - uv_px).ravel(), np.einsum("nij,nj->ni", J, dp_dw).ravel()
+
+    w = width0_m
+    for _ in range(iterations):
+        lin = linearised(w)
+        if lin is None:
+            return None
+        r, dr_dw = lin
+        h = float(dr_dw @ dr_dw)
         if h <= 0:
             return None
-        step = -float(du_dw @ r) / h
+        step = -float(dr_dw @ r) / h
         w += step
         if abs(step) < 1e-7:
             break
-    p = (shut_g + w * travel_g) @ R.T + t
-    uv, J = project_jacobian(camera.K, camera.D, p)
-    du_dw = np.einsum("nij,nj->ni", J, dp_dw).ravel()
-    rms = float(np.sqrt(np.mean(np.sum((uv - uv_px) ** 2, axis=1))))
-    return w, rms, math.sqrt(float(du_dw @ du_dw))
+    lin = linearised(w)
+    if lin is None:
+        return None
+    r, dr_dw = lin
+    return w, float(np.sqrt(np.mean(np.sum(r.reshape(-1, 2) ** 2, axis=1)))), math.sqrt(float(dr_dw @ dr_dw))
 
 
 def measure_width(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndarray,
