@@ -242,7 +242,7 @@ def box_tag_layout(name: str, first_id: int, tag_size_m: float = 0.03,
 
 def finger_tag_layout(gripper: Gripper, first_id: int, size_m: float, face: str = "-z",
                       body: BoxBody = BoxBody(), fin_clearance_m: float = 0.02, finger_height_m: float = 0.02,
-                      proud_m: float = 0.0005) -> Gripper:
+                      inset_m: float = 0.004, proud_m: float = 0.0005) -> Gripper:
     """``gripper`` with one tag on each finger of its symmetric jaw, ids ``first_id`` (the +x
     finger) and ``first_id + 1``, each on a plate that reaches outward from the finger's inner face
     (so the two plates never overlap, even shut):
@@ -251,16 +251,18 @@ def finger_tag_layout(gripper: Gripper, first_id: int, size_m: float, face: str 
       ``body`` and facing back toward the user, where a camera behind the gripper sees it over
       the body (as UMI's wrist camera sees its finger tags);
     - ``face="+y"``: flat on the finger's top face near the fingertip, seen from above and in front.
+
+    ``inset_m`` keeps the plate that far from the finger's root (a fin) or tip (on top).
     """
     quiet = size_m * 10 / 8  # the tag with its white border
     jaw = gripper.jaw
     if face == "-z":
-        centre = [quiet / 2, body.size_y_m / 2 + fin_clearance_m + quiet / 2, -jaw.finger_length_m + 0.004]
+        centre = [quiet / 2, body.size_y_m / 2 + fin_clearance_m + quiet / 2, -jaw.finger_length_m + inset_m]
         normal = [0.0, 0.0, -1.0]
     elif face == "+y":
-        if quiet + 0.008 > jaw.finger_length_m:
+        if quiet + 2 * inset_m > jaw.finger_length_m:
             raise FvlaError(f"a {size_m * 100:.1f} cm finger tag does not fit a {jaw.finger_length_m * 100:.1f} cm finger")
-        centre = [quiet / 2, finger_height_m / 2 + proud_m, -(quiet / 2 + 0.004)]
+        centre = [quiet / 2, finger_height_m / 2 + proud_m, -(quiet / 2 + inset_m)]
         normal = [0.0, 1.0, 0.0]
     else:
         raise FvlaError(f"finger tags go on the -z (a fin facing back) or +y (the finger's top) face, not {face!r}")
