@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -61,8 +61,9 @@ class ViewTimer:
                 "widths": self.widths}
 
     def add(self, other: dict) -> None:
-        for k in ("render_s", "classify_s", "views", "fingers_s", "widths"):
-            setattr(self, k, getattr(self, k) + other[k])
+        """Add another timer's counts (as ``asdict`` gives them, from a job)."""
+        for f in fields(self):
+            setattr(self, f.name, getattr(self, f.name) + other[f.name])
 
 
 @dataclass
@@ -118,14 +119,14 @@ class GripperState:
     open: np.ndarray  # (N,) bool
 
 
-def finger_widths(folder: Path, rows: list[dict[str, str]], camera: FisheyeCamera, gripper: Gripper,
-                  config: StateConfig) -> dict[int, FingerWidth]:
+def finger_widths(folder: Path, rows: list[dict[str, str]], measured: dict[int, np.ndarray], camera: FisheyeCamera,
+                  gripper: Gripper, config: StateConfig) -> dict[int, FingerWidth]:
     """frame -> the opening measured from the gripper's finger tags (tags.csv's detections that
     passed screening) at its pose: track.csv's (smoothed where the smoother ran), else the
-    detect stage's own (the smoother may distrust a fast frame's pose by millimetres, which move
-    the opening by less)."""
+    detect stage's own, ``measured`` (the smoother may distrust a fast frame's pose by
+    millimetres, which move the opening by less)."""
     fingers = {f.tag_id for f in gripper.finger_tags}
-    poses = measured_poses(folder, gripper.name)
+    poses = dict(measured)
     poses.update({int(r["frame"]): row_pose(r) for r in rows if r["gripper"] == gripper.name and r["status"] != "lost"})
     seen: dict[int, dict[int, np.ndarray]] = {}
     for t in read_tags(folder / "tags.csv"):
@@ -148,17 +149,18 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
     folder = episode_dir(work, episode)
     rows = read_track(folder / "track.csv")
     handled = [g for g in grippers if g.name in models or g.finger_tags]
+    measured = {g.name: measured_poses(folder, g.name) for g in handled}
     widths = {}
     for g in handled:
         if g.finger_tags:
             started = time.perf_counter()
-            widths[g.name] = finger_widths(folder, rows, camera, g, config)
+            widths[g.name] = finger_widths(folder, rows, measured[g.name], camera, g, config)
             timer.fingers_s += time.perf_counter() - started
             timer.widths += len(widths[g.name])
     requests = {}
     for g in handled:
         if g.name in models:
-            poses = {k: T for k, T in measured_poses(folder, g.name).items() if k not in widths.get(g.name, {})}
+            poses = {k: T for k, T in measured[g.name].items() if k not in widths.get(g.name, {})}
             requests[g.name] = ViewRequests(JawRenderer(camera, g.jaw, models[g.name].view),
                                             {k: [T] for k, T in poses.items()})
     if requests:

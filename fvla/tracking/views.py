@@ -57,13 +57,14 @@ def _rim_radius_px(camera: FisheyeCamera) -> float:
 
 def facing_tags(gripper: Gripper, T_cam_gripper: np.ndarray, camera: FisheyeCamera) -> list[int]:
     """Tags whose front faces the camera and whose centre lies inside the valid field."""
-    out = []
-    for tag_id, T_gripper_tag in zip(gripper.tag_ids, gripper.T_gripper_tag):
-        T = T_cam_gripper @ T_gripper_tag
-        # z points into the tag: it faces us when z points away from the camera
-        if T[:3, 3] @ T[:3, 2] > 0 and float(se3.angle_from_axis(T[:3, 3])) <= camera.theta_max_rad:
-            out.append(tag_id)
-    return out
+    return [tag_id for tag_id, T_gripper_tag in zip(gripper.tag_ids, gripper.T_gripper_tag)
+            if _faces_camera(T_cam_gripper @ T_gripper_tag, camera)]
+
+
+def _faces_camera(T_cam_tag: np.ndarray, camera: FisheyeCamera) -> bool:
+    # z points into the tag: it faces us when z points away from the camera
+    return bool(T_cam_tag[:3, 3] @ T_cam_tag[:3, 2] > 0
+                and float(se3.angle_from_axis(T_cam_tag[:3, 3])) <= camera.theta_max_rad)
 
 
 def facing_finger_corners(gripper: Gripper, T_cam_gripper: np.ndarray, camera: FisheyeCamera) -> list[np.ndarray]:
@@ -72,8 +73,7 @@ def facing_finger_corners(gripper: Gripper, T_cam_gripper: np.ndarray, camera: F
     out = []
     jaw = gripper.jaw
     for f in gripper.finger_tags:
-        T = T_cam_gripper @ f.T_gripper_tag((jaw.open_width_m + jaw.closed_width_m) / 2)
-        if T[:3, 3] @ T[:3, 2] > 0 and float(se3.angle_from_axis(T[:3, 3])) <= camera.theta_max_rad:
+        if _faces_camera(T_cam_gripper @ f.T_gripper_tag((jaw.open_width_m + jaw.closed_width_m) / 2), camera):
             out += [f.corners_gripper(jaw.closed_width_m), f.corners_gripper(jaw.open_width_m)]
     return out
 
