@@ -5,7 +5,8 @@ tag, so a tag glued on a face has its z along the face's inward normal.
 
 Tags on the body (``tags``) give the gripper's pose; tags on the moving fingers
 (``finger_tags``, optional) give the jaw's opening, measured along each finger's travel once the
-body's pose is known (as UMI measures its gripper's width).
+body's pose is known (as UMI measures its gripper's width). The body's box (``body``, optional)
+says what hides the fingers from the camera; without it the box spanning the body's tags stands in.
 """
 
 from __future__ import annotations
@@ -91,9 +92,31 @@ class FingerTag:
 
 
 @dataclass(frozen=True, eq=False)
+class BodyBounds:
+    """The gripper's body as a box, axis-aligned in the gripper frame, from corner ``lo_gripper``
+    (3,) to ``hi_gripper`` (3,): what can stand between the camera and the fingers."""
+
+    lo_gripper: np.ndarray
+    hi_gripper: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.lo_gripper.shape != (3,) or self.hi_gripper.shape != (3,) or not np.all(self.hi_gripper > self.lo_gripper):
+            raise FvlaError("body: 'min_m' and 'max_m' must be [x, y, z] with every max above its min")
+
+    @classmethod
+    def from_dict(cls, data: Any) -> BodyBounds:
+        return cls(np.array([float(v) for v in data["min_m"]]), np.array([float(v) for v in data["max_m"]]))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"min_m": [round(float(v), 9) for v in self.lo_gripper],
+                "max_m": [round(float(v), 9) for v in self.hi_gripper]}
+
+
+@dataclass(frozen=True, eq=False)
 class Gripper:
     """A gripper of ``gripper.json``. ``T_gripper_tag[i]`` (4x4) is the pose of body tag
-    ``tag_ids[i]``; ``finger_tags`` ride on the fingers and measure the opening."""
+    ``tag_ids[i]``; ``finger_tags`` ride on the fingers and measure the opening; ``body``, when
+    declared, is the body's box (see :meth:`body_bounds`)."""
 
     name: str
     tag_family: str
@@ -102,6 +125,7 @@ class Gripper:
     T_gripper_tag: tuple[np.ndarray, ...]
     jaw: Jaw
     finger_tags: tuple[FingerTag, ...] = ()
+    body: BodyBounds | None = None
 
     def __post_init__(self) -> None:
         if not self.tag_ids:
@@ -118,6 +142,17 @@ class Gripper:
         """The body's tags, then the fingers'."""
         return (*self.tag_ids, *(f.tag_id for f in self.finger_tags))
 
+    def body_bounds(self) -> BodyBounds:
+        """The declared body box, else the box spanning the body tags' corners: the tags sit on
+        the body's faces, so the body fills at least that much (less than all of it where no tag
+        reaches an edge)."""
+        if self.body is not None:
+            return self.body
+        corners = np.concatenate(list(self.tag_corners_gripper().values()))
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        thin = hi - lo < 1e-3  # one flat face of tags: a body at least a millimetre deep
+        return BodyBounds(np.where(thin, lo - 5e-4, lo), np.where(thin, hi + 5e-4, hi))
+
     def tag_corners_gripper(self) -> dict[int, np.ndarray]:
         """Each tag's four corners (4, 3) in the gripper frame, pupil-apriltags' order."""
         c = tag_corners_tag(self.tag_size_m)
@@ -132,8 +167,9 @@ class Gripper:
             poses = tuple(se3.matrix_from_pose7(t["T_gripper_tag"]) for t in tags)
             size = float(data["tag_size_m"])
             fingers = tuple(FingerTag.from_dict(f, size) for f in data.get("finger_tags", []))
+            body = BodyBounds.from_dict(data["body"]) if "body" in data else None
             return cls(name=str(data["name"]), tag_family=str(data.get("tag_family", "tag36h11")),
-                       tag_size_m=size, tag_ids=ids, T_gripper_tag=poses, jaw=jaw, finger_tags=fingers)
+                       tag_size_m=size, tag_ids=ids, T_gripper_tag=poses, jaw=jaw, finger_tags=fingers, body=body)
         except FvlaError as exc:
             raise FvlaError(f"{source}: {exc}") from None
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -150,6 +186,8 @@ class Gripper:
         }
         if self.finger_tags:
             out["finger_tags"] = [f.to_dict() for f in self.finger_tags]
+        if self.body is not None:
+            out["body"] = self.body.to_dict()
         return out
 
     def save(self, path: str | Path) -> None:
@@ -175,6 +213,10 @@ class BoxBody:
 
     def half_extents_m(self) -> np.ndarray:
         return np.array([self.size_x_m, self.size_y_m, self.size_z_m]) / 2
+
+    def bounds(self, jaw: Jaw) -> BodyBounds:
+        centre, half = self.centre_gripper(jaw), self.half_extents_m()
+        return BodyBounds(centre - half, centre + half)
 
 
 def _face_tag_rotation(normal_gripper: np.ndarray) -> np.ndarray:
@@ -237,7 +279,8 @@ def box_tag_layout(name: str, first_id: int, tag_size_m: float = 0.03,
             t = centre + offset + normal * (half[axis] + proud_m)
             poses.append(se3.transform(_face_tag_rotation(normal), t))
     return Gripper(name=name, tag_family="tag36h11", tag_size_m=tag_size_m,
-                   tag_ids=tuple(range(first_id, first_id + len(poses))), T_gripper_tag=tuple(poses), jaw=jaw)
+                   tag_ids=tuple(range(first_id, first_id + len(poses))), T_gripper_tag=tuple(poses), jaw=jaw,
+                   body=body.bounds(jaw))
 
 
 def finger_tag_layout(gripper: Gripper, first_id: int, size_m: float, face: str = "-z",

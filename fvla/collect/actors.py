@@ -18,8 +18,9 @@ class HandheldGripper:
     """A rigid gripper of ``gripper.json`` with the shapes that make it visible (a robot's
     gripper too, with ``held_by_hand`` off).
 
-    ``body`` is the box under the tags (``None``: the box around the tags' plates, which fits
-    any layout whose tags sit on the faces of a box); a pistol grip under the body's -y face is
+    ``body`` is the box under the tags (``None``: the gripper.json's declared ``body``, else the
+    box around the tags' plates, which fits any layout whose tags sit on the faces of a box); a
+    pistol grip under the body's -y face is
     held by a hand, whose forearm leaves toward ``forearm_dir_gripper``.
     """
 
@@ -45,6 +46,9 @@ class HandheldGripper:
         """(centre, half extents) of the body in the gripper frame."""
         if self.body is not None:
             return self.body.centre_gripper(self.gripper.jaw), self.body.half_extents_m()
+        if self.gripper.body is not None:
+            lo, hi = self.gripper.body.lo_gripper, self.gripper.body.hi_gripper
+            return (lo + hi) / 2, (hi - lo) / 2
         corners = np.concatenate([c * 1.25 - c.mean(0) * 0.25
                                   for c in self.gripper.tag_corners_gripper().values()])
         lo, hi = corners.min(axis=0), corners.max(axis=0)
