@@ -81,19 +81,22 @@ def test_the_fingers_look_the_same_anywhere_in_the_field_but_plain_crops_do_not(
     T0 = facing_pose([0.1, -0.2, 1.0], 0.45, 0.7)
     T0 = T0 @ se3.transform(se3.rotation_from_rotvec([0.5, 0.2, 0.0]), np.zeros(3))  # oblique
     crop_side = 60.0
-    views, crops = [], []
+    views, masked, crops = [], [], []
     for axis, angle in (((1, 0, 0), 0.0), ((1, 1, 0), 1.0), ((0, 1, 0), -1.75)):
         R = se3.rotation_from_rotvec(se3.normalize(np.array(axis, float)) * angle)
         T = se3.transform(R, np.zeros(3)) @ T0
         grey = cv2.cvtColor(world.render([actor.shapes(T, JAW.open_width_m)[0]]), cv2.COLOR_RGB2GRAY)
-        views.append(JawRenderer(cam, JAW, JawViewConfig()).render(grey, T))
-        crops.append(JawRenderer(cam, JAW, JawViewConfig(kind="crop", crop_px=crop_side)).render(grey, T))
+        views.append(JawRenderer(cam, LEFT, JawViewConfig(mask=False)).render(grey, T))
+        masked.append(JawRenderer(cam, LEFT, JawViewConfig()).render(grey, T))
+        crops.append(JawRenderer(cam, LEFT, JawViewConfig(kind="crop", crop_px=crop_side)).render(grey, T))
 
     def corr(a, b):
         return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
 
     for k in (1, 2):
         assert corr(views[0], views[k]) > 0.95
+        assert corr(masked[0], masked[k]) > 0.93  # the blanked pixels' grey follows the kept ones' mean
+        assert np.mean(masked[k] == masked[k][0, 0]) == pytest.approx(np.mean(masked[0] == masked[0][0, 0]), abs=0.01)
         assert corr(crops[0], crops[k]) < 0.85
 
 
@@ -225,7 +228,7 @@ def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
     with open(work / "ep001" / "state.csv", newline="") as f:
         state_rows = list(csv.DictReader(f))
     assert tuple(state_rows[0]) == STATE_COLUMNS and len(state_rows) == len(rows)
-    assert {r["source"] for r in state_rows} <= {"image", "decoded"}
+    assert {r["source"] for r in state_rows} <= {"image", "hidden", "decoded"}
     assert all((r["source"] == "image") == (r["p_open"] != "") for r in state_rows)
     # Again: nothing to do.
     assert track_main(args) == 0

@@ -173,16 +173,19 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
     if not tests:
         raise FvlaError("bench-state needs at least two episodes: one clip and one to test on")
     clip_truth = truth_states(d.folder, clip)
-    models: dict[str, dict] = {"ours": {}, "baseline": {}}
+    # ours_tag_box: a gripper.json that declares no body, whose tags' box stands in for it
+    methods = {"ours": "jaw", "baseline": "crop", "ours_tag_box": "jaw"}
+    models: dict[str, dict] = {m: {} for m in methods}
     training = {}
     for g in d.grippers:
         if g.name not in clip_truth:
             continue
         labels = clip_labels(clip_truth[g.name], label_gap)
-        for method, kind in (("ours", "jaw"), ("baseline", "crop")):
+        for method, kind in methods.items():
             started = time.perf_counter()
+            gripper = replace(g, body=None) if method == "ours_tag_box" else g
             try:
-                models[method][g.name] = train_state_model(d.work, clip, d.camera, g, labels, config, kind=kind)
+                models[method][g.name] = train_state_model(d.work, clip, d.camera, gripper, labels, config, kind=kind)
             except FvlaError as exc:  # a gripper the clip shows in one state only
                 training[f"{method}/{g.name}"] = str(exc)
                 continue
@@ -197,7 +200,8 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
     result = {"video": f"{d.camera.width}x{d.camera.height}", "tag_mm": setup.tag_mm, "clip": clip,
               "test_episodes": tests, "jaw_visible_fraction": _rate(list(visible.values())), "training": training}
     bare = [replace(g, finger_tags=()) for g in d.grippers]  # what the classifiers see alone
-    runs = {"ours": (d.grippers, models["ours"]), "baseline": (bare, models["baseline"])}
+    runs = {"ours": (d.grippers, models["ours"]), "baseline": (bare, models["baseline"]),
+            "ours_tag_box": ([replace(g, body=None) for g in d.grippers], models["ours_tag_box"])}
     if any(g.finger_tags for g in d.grippers):
         runs.update({"fingers_only": (d.grippers, {}), "jaw_only": (bare, models["ours"])})
     for method, (grippers, chosen) in runs.items():

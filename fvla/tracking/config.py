@@ -69,6 +69,10 @@ class StateConfig:
     view_px: int = 48  # the classifier's input, square
     view_supersample: int = 2  # rendered this much larger, then area-averaged
     view_margin: float = 1.4  # the view spans the jaw region's larger side times this
+    view_mask: bool = True  # blank the pixels that cannot show the fingers (behind the body, or off the jaw)
+    view_mask_region_m: float = 0.02  # the fingers' sweep: this far beyond their inner faces, and deep
+    jaw_min_sight: float = 0.5  # a view is rendered (for training and classifying) only where this
+    # share of the fingers is in sight, closed or open (not behind the body: tracking/sight.py); 0: always
 
     # -- training ----------------------------------------------------------------------------------
     augment_copies: int = 6  # views per labelled frame, each at a pose jittered by ...
@@ -106,6 +110,8 @@ class StateConfig:
     def __post_init__(self) -> None:
         if self.view_px < 8 or self.view_supersample < 1 or self.view_margin <= 0:
             raise ValueError("need view_px >= 8, view_supersample >= 1 and view_margin > 0")
+        if not 0 <= self.jaw_min_sight <= 1:
+            raise ValueError("jaw_min_sight must lie in [0, 1]")
         if self.augment_copies < 1 or min(self.augment_pos_mm, self.augment_rot_deg, self.augment_gain,
                                           self.augment_noise) < 0:
             raise ValueError("augment_copies must be >= 1 and the augmentation sizes >= 0")

@@ -6,7 +6,10 @@ looking at the centre of the finger region (``gripper.json``'s jaw: the fingers 
 gripper's jaw axis x runs along the image's u axis and its approach axis z down the image, and
 with a focal proportional to the region's distance, so that the region always spans the same
 pixels. Seen from the gripper's other side the image is mirrored back, so that +x is always to
-the right: the fingers look the same wherever the gripper is in the 220° field.
+the right: the fingers look the same wherever the gripper is in the 220° field. Pixels that
+cannot show the fingers (their rays meet the body first, or miss the space the fingers sweep:
+:func:`fvla.tracking.sight.jaw_pixels_in_sight`) are blanked to the mean of the others, so the
+classifier never learns the body's tags or the room, which change with the viewpoint, for the state.
 
 The baseline the bench compares against is the plain crop: a fixed-size square of the fisheye
 image centred on the projected TCP, resized to the classifier's input.
@@ -21,9 +24,10 @@ import cv2
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
-from fvla.calibrate.gripper import Jaw
+from fvla.calibrate.gripper import Gripper, Jaw
 from fvla.render.renderer import Renderer
-from fvla.render.views import VirtualView
+from fvla.render.views import VirtualView, pixel_grid
+from fvla.tracking.sight import jaw_pixels_in_sight
 
 VIEW_KINDS = ("jaw", "crop")  # pose-normalised jaw views, or the baseline's plain crops
 
@@ -37,12 +41,16 @@ class JawViewConfig:
     supersample: int = 2  # rendered this many times larger, then area-averaged (no aliasing)
     margin: float = 1.4  # the view spans the jaw region's larger side times this
     crop_px: float = 0.0  # "crop": the square's side in fisheye pixels (0: not set yet)
+    mask: bool = True  # "jaw": blank the pixels that cannot show the fingers
+    mask_region_m: float = 0.02  # the fingers' sweep reaches this far beyond their inner faces
 
     def __post_init__(self) -> None:
         if self.kind not in VIEW_KINDS:
             raise ValueError(f"view kind must be one of {', '.join(VIEW_KINDS)}, got {self.kind!r}")
         if self.size_px < 8 or self.supersample < 1 or self.margin <= 0 or self.crop_px < 0:
             raise ValueError("need size_px >= 8, supersample >= 1, margin > 0 and crop_px >= 0")
+        if not self.mask_region_m > 0:
+            raise ValueError("mask_region_m must be positive")
 
 
 def jaw_centre_gripper(jaw: Jaw) -> np.ndarray:
@@ -104,13 +112,16 @@ def crop_side_px(camera: FisheyeCamera, T_cam_gripper: np.ndarray, jaw: Jaw, mar
 class JawRenderer:
     """Renders the classifier's input (size_px², float32 in [0, 1]) for a frame and a pose."""
 
-    def __init__(self, camera: FisheyeCamera, jaw: Jaw, config: JawViewConfig) -> None:
+    def __init__(self, camera: FisheyeCamera, gripper: Gripper, config: JawViewConfig) -> None:
         if config.kind == "crop" and not config.crop_px > 0:
             raise ValueError("a crop view needs crop_px > 0")
         self.camera = camera
-        self.jaw = jaw
+        self.gripper = gripper
+        self.jaw = gripper.jaw
         self.config = config
         self._renderer = Renderer(camera)
+        # The output pixels' centres in the rendered (supersampled) view.
+        self._out_uv = (pixel_grid(config.size_px, config.size_px) + 0.5) * config.supersample - 0.5
 
     def render(self, grey: np.ndarray, T_cam_gripper: np.ndarray) -> np.ndarray:
         c = self.config
@@ -119,10 +130,12 @@ class JawRenderer:
             side = max(int(round(c.crop_px)), 2)
             patch = cv2.getRectSubPix(grey, (side, side), tuple(float(v) for v in tcp[0])) if valid[0] \
                 else np.zeros((side, side), np.uint8)
-        else:
-            jv = jaw_view(T_cam_gripper, self.jaw, c)
-            patch = self._renderer.local_view(grey, jv.view)
-            if jv.mirrored:
-                patch = patch[:, ::-1]
-        out = cv2.resize(np.ascontiguousarray(patch), (c.size_px, c.size_px), interpolation=cv2.INTER_AREA)
-        return out.astype(np.float32) / 255.0
+            out = cv2.resize(patch, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA)
+            return out.astype(np.float32) / 255.0
+        jv = jaw_view(T_cam_gripper, self.jaw, c)
+        patch = self._renderer.local_view(grey, jv.view)
+        out = cv2.resize(patch, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        if c.mask:
+            sight = jaw_pixels_in_sight(jv.view.rays_cam(self._out_uv), self.gripper, T_cam_gripper, c.mask_region_m)
+            out[~sight] = out[sight].mean() if sight.any() else out.mean()
+        return np.ascontiguousarray(out[:, ::-1]) if jv.mirrored else out

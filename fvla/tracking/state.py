@@ -5,12 +5,15 @@ Per frame, the evidence is P(open) from one of two sources:
 - ``fingers``: where the gripper's finger tags (gripper.json's ``finger_tags``) were detected, the
   opening measured from them at the tracked pose (:mod:`fvla.tracking.fingers`);
 - ``image``: elsewhere, where the gripper was measured (its tags seen) and it has a state model,
-  the pose-normalised jaw view rendered from the frame at the detect stage's pose and classified.
+  the pose-normalised jaw view rendered from the frame at the detect stage's pose and classified;
+  where the fingers cannot be in sight at that pose (behind the body, or out of the field:
+  :mod:`fvla.tracking.sight`) no view is rendered and the frame's source is ``hidden``.
 The two-state HMM of :mod:`fvla.tracking.state_decode` decodes the episode, and every row of the
 gripper in ``track.csv`` gets its ``open`` (frames without evidence the decoded state, source
 ``decoded``). Writes per episode ``state.csv`` (``frame,t_ns,gripper,p_open,width_m,p_decoded,
 open,source``: the frame's evidence, empty where it has none, the measured opening in metres,
-empty where no finger tag gave one, the HMM's posterior, the state, and its source), rewrites
+empty where no finger tag gave one, the HMM's posterior, the state, and its source: ``fingers``,
+``image``, ``hidden`` or ``decoded``, no measured pose), rewrites
 ``track.csv`` with the ``open`` column filled, and last ``state.json``.
 """
 
@@ -37,11 +40,12 @@ from fvla.tracking.config import StateConfig
 from fvla.tracking.detections import read_tags
 from fvla.tracking.fingers import FingerWidth, measure_width, open_probability
 from fvla.tracking.jaw import JawRenderer
+from fvla.tracking.sight import jaw_can_show
 from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import StateModel
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 3  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate
+VERSION = 4  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws
 
 
 @dataclass
@@ -114,7 +118,7 @@ class GripperState:
     t_ns: np.ndarray  # (N,)
     p_open: np.ndarray  # (N,) the frame's evidence P(open), NaN where it has none
     width_m: np.ndarray  # (N,) the opening measured from the finger tags, NaN where none was
-    source: np.ndarray  # (N,) str: "fingers", "image" or "decoded" (no evidence of its own)
+    source: np.ndarray  # (N,) str: "fingers", "image", "hidden" (the jaw out of sight) or "decoded"
     p_decoded: np.ndarray  # (N,) the HMM's posterior
     open: np.ndarray  # (N,) bool
 
@@ -157,12 +161,13 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             widths[g.name] = finger_widths(folder, rows, measured[g.name], camera, g, config)
             timer.fingers_s += time.perf_counter() - started
             timer.widths += len(widths[g.name])
-    requests = {}
+    requests, hidden = {}, {}
     for g in handled:
         if g.name in models:
             poses = {k: T for k, T in measured[g.name].items() if k not in widths.get(g.name, {})}
-            requests[g.name] = ViewRequests(JawRenderer(camera, g.jaw, models[g.name].view),
-                                            {k: [T] for k, T in poses.items()})
+            hidden[g.name] = {k for k, T in poses.items() if not jaw_can_show(camera, g, T, config.jaw_min_sight)}
+            requests[g.name] = ViewRequests(JawRenderer(camera, g, models[g.name].view),
+                                            {k: [T] for k, T in poses.items() if k not in hidden[g.name]})
     if requests:
         render_requested(episode_frames(work, episode), requests, timer)
     states = {}
@@ -174,6 +179,7 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
         p = np.full(len(own), np.nan)
         width = np.full(len(own), np.nan)
         source = np.full(len(own), "decoded", dtype=object)
+        source[[k for k, f in enumerate(frames) if int(f) in hidden.get(name, ())]] = "hidden"
         r = requests.get(name)
         seen = [k for k, f in enumerate(frames) if r is not None and int(f) in r.views]
         if seen:
@@ -228,6 +234,7 @@ def summarise(states: dict[str, GripperState]) -> dict:
         classified = int(np.isfinite(s.p_open).sum())
         out[name] = {"frames": len(s.frames), "classified": classified,
                      "from_fingers": int(np.sum(s.source == "fingers")),
+                     "jaw_hidden": int(np.sum(s.source == "hidden")),
                      "open_frames": int(s.open.sum()) if classified else None,
                      "transitions": [int(s.frames[k]) for k in transitions(s.open)] if classified else [],
                      "uncertain_frames": int(np.sum(np.abs(s.p_decoded - 0.5) < 0.4)) if classified else None}
@@ -269,8 +276,8 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
         raise FvlaError("give at least one --state-model G.state (make one with fvla-calibrate state), "
                         "or declare finger_tags in the gripper.json (see the README's open/closed state section)")
     decoding = {k: v for k, v in asdict(config).items()
-                if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s")
-                or k.startswith("finger_")}
+                if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s",
+                         "jaw_min_sight") or k.startswith("finger_")}
     fingers = {g.name: [f.to_dict() for f in g.finger_tags] for g in grippers if g.finger_tags}
     timer = ViewTimer()
 
@@ -283,7 +290,8 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
                                          sort_keys=True).encode()).hexdigest()
 
     def describe(summary: dict) -> str:
-        return "; ".join(f"{name} {s['classified']}/{s['frames']} with evidence ({s['from_fingers']} from finger tags), "
+        return "; ".join(f"{name} {s['classified']}/{s['frames']} with evidence ({s['from_fingers']} from finger tags, "
+                         f"{s['jaw_hidden']} with the jaw out of sight), "
                          f"transitions at {s['transitions'] or 'none'}"
                          if s["classified"] else f"{name} never measured: no state"
                          for name, s in summary.items() if name != "timing")

@@ -24,7 +24,7 @@ from fvla.tracking.config import StateConfig
 from fvla.tracking.jaw import JawViewConfig
 
 FORMAT = "fvla-state"
-VERSION = 1
+VERSION = 2  # 2: jaw views masked to the pixels that can show the fingers
 
 
 class JawNet(nn.Module):

@@ -1,7 +1,9 @@
 """``fvla-calibrate state``: a gripper's open/closed classifier from a short labelled clip.
 
 The clip is tracked like any episode (ingest, detect, smooth, into a work folder of its own);
-every labelled frame where the gripper was measured gives ``augment_copies`` jaw views at its
+every labelled frame where the gripper was measured and its fingers can be in sight
+(:mod:`fvla.tracking.sight`: a view of the body's back teaches the network nothing it could
+use) gives ``augment_copies`` jaw views at its
 pose jittered by the tracker's noise (the frame's sigma from the smoother, at least the
 configured floor), and the network is fitted to them. Blocks of frames are held out to report
 how it does on frames it did not see.
@@ -27,6 +29,7 @@ from fvla.files import read_csv_rows
 from fvla.tracking.smooth import read_sigmas
 from fvla.tracking.config import StateConfig
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, crop_side_px
+from fvla.tracking.sight import jaw_can_show
 from fvla.tracking.state import ViewRequests, ViewTimer, episode_frames, measured_poses, render_requested
 from fvla.tracking.state_model import StateModel, train_net
 
@@ -73,7 +76,8 @@ def jittered(T: np.ndarray, pos_sigma_m: float, rot_sigma_rad: float, rng: np.ra
 
 
 def view_config_for(kind: str, config: StateConfig) -> JawViewConfig:
-    return JawViewConfig(kind=kind, size_px=config.view_px, supersample=config.view_supersample, margin=config.view_margin)
+    return JawViewConfig(kind=kind, size_px=config.view_px, supersample=config.view_supersample, margin=config.view_margin,
+                         mask=config.view_mask and kind == "jaw", mask_region_m=config.view_mask_region_m)
 
 
 def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: Gripper, labels: np.ndarray,
@@ -82,20 +86,21 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
     ``kind="crop"`` trains the same network on plain TCP crops (the bench's baseline)."""
     folder = work.joinpath(*episode.split("/"))
     poses = measured_poses(folder, gripper.name)
-    usable = {k: T for k, T in poses.items() if k < len(labels) and labels[k] >= 0}
     if not poses:
         raise FvlaError(f"gripper {gripper.name!r} is never tracked in the clip {episode!r}: its tags were not seen "
                         "in any frame; record it in view of the camera (and check --gripper and --camera)")
+    labelled = {k: T for k, T in poses.items() if k < len(labels) and labels[k] >= 0}
+    usable = {k: T for k, T in labelled.items() if jaw_can_show(camera, gripper, T, config.jaw_min_sight)}
     counts = {s: sum(labels[k] == v for k in usable) for s, v in LABEL_STATES.items()}
     short = [f"{s}: {n}" for s, n in counts.items() if n < config.min_frames_per_state]
     if short:
         raise FvlaError(f"the clip {episode!r} has too few labelled frames where gripper {gripper.name!r} is tracked "
-                        f"({', '.join(short)}; need {config.min_frames_per_state} per state); label more frames "
-                        "or record a longer clip")
+                        f"with its fingers in sight ({', '.join(short)}; need {config.min_frames_per_state} per state); "
+                        "label more frames or record a longer clip with the jaw facing the camera")
     view = view_config_for(kind, config)
     if kind == "crop":
         side = float(np.median([crop_side_px(camera, T, gripper.jaw, config.view_margin) for T in usable.values()]))
-        view = JawViewConfig(kind="crop", size_px=config.view_px, crop_px=side)
+        view = JawViewConfig(kind="crop", size_px=config.view_px, crop_px=side, mask=False)
     rng = np.random.default_rng(config.seed)
     sigmas = read_sigmas(folder / "track_sigma.csv")
     requests = {}
@@ -104,7 +109,7 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
         pos = max(pos_mm, config.augment_pos_mm) / 1e3
         rot = np.radians(max(rot_deg, config.augment_rot_deg))
         requests[k] = [T] + [jittered(T, pos, rot, rng) for _ in range(config.augment_copies - 1)]
-    req = ViewRequests(JawRenderer(camera, gripper.jaw, view), requests)
+    req = ViewRequests(JawRenderer(camera, gripper, view), requests)
     render_requested(episode_frames(work, episode), {gripper.name: req}, ViewTimer())
     frames = sorted(req.views)
     held = [k for k in frames if config.holdout_every and (k // config.holdout_block_frames) % config.holdout_every
@@ -120,7 +125,7 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
         summary["holdout_frames"] = len(held)
         summary["holdout_accuracy"] = round(float(np.mean((p >= 0.5) == (labels[held] == 1))), 4)
     summary.update({"clip": episode, "labelled_tracked_frames": {s: int(n) for s, n in counts.items()},
-                    "view": kind})
+                    "jaw_hidden_frames": len(labelled) - len(usable), "view": kind})
     return model
 
 

@@ -1,0 +1,88 @@
+"""Whether the camera can see a gripper's fingers at a pose.
+
+A jaw view shows the state only where the fingers are in sight: inside the lens's valid field
+and not behind the gripper's own body (``gripper.json``'s ``body`` box, else the box its tags
+span). The closed jaw of a gripper seen from behind usually sits behind its body while the open
+one reaches past it, so a view counts as informative when the fingers would be in sight at
+either end of the travel: then what it shows (fingers, or none where open ones would be) tells
+the state. Where neither could be seen the classifier would only guess, so the frame gets no
+evidence and the temporal decoding carries the state across it.
+
+Within a view, only the pixels whose rays reach the jaw's box (the space the fingers sweep)
+before the body's show the state; the rest show the body's tags, the hand or the room, which
+change with the viewpoint and not with the state, so the classifier is given the former alone
+(:func:`jaw_pixels_in_sight`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.gripper import BodyBounds, Gripper, Jaw
+
+
+def finger_points_gripper(jaw: Jaw, width_m: float, samples: int = 5) -> np.ndarray:
+    """(2 * samples, 3) points along the middle of both fingers' distal part (10-60 % of their
+    length back from the TCP) with the jaw open to ``width_m``, in the gripper frame."""
+    z = -np.linspace(0.1, 0.6, samples) * jaw.finger_length_m
+    return np.array([[side * width_m / 2, 0.0, zz] for side in (-1.0, 1.0) for zz in z])
+
+
+def box_entry(origin: np.ndarray, directions: np.ndarray, box: BodyBounds) -> np.ndarray:
+    """(N,) the parameter t >= 0 at which ``origin + t * direction`` enters ``box`` (0 from
+    inside it), inf for a ray that misses it; ``directions`` (N, 3), all in the box's frame
+    (slab test, one axis at a time: ten times faster than over (N, 3) arrays)."""
+    d = np.ascontiguousarray(np.asarray(directions, dtype=np.float64).T)
+    d[np.abs(d) < 1e-12] = 1e-12  # parallel to a slab: its planes at infinity
+    inv = 1.0 / d
+    enter = np.zeros(d.shape[1])
+    leave = np.full(d.shape[1], np.inf)
+    for k in range(3):
+        t1 = (box.lo_gripper[k] - origin[k]) * inv[k]
+        t2 = (box.hi_gripper[k] - origin[k]) * inv[k]
+        np.maximum(enter, np.minimum(t1, t2), out=enter)
+        np.minimum(leave, np.maximum(t1, t2), out=leave)
+    enter[leave < enter] = np.inf
+    return enter
+
+
+def jaw_box_gripper(jaw: Jaw, region_m: float) -> BodyBounds:
+    """The space the fingers sweep, in the gripper frame: from the TCP back along the fingers,
+    as wide as the open jaw, ``region_m`` beyond the fingers' inner faces to either side
+    (their thickness, with a margin) and deep."""
+    half_x = jaw.open_width_m / 2 + region_m
+    return BodyBounds(np.array([-half_x, -region_m, -jaw.finger_length_m]), np.array([half_x, region_m, region_m / 2]))
+
+
+def finger_sight(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndarray, width_m: float) -> float:
+    """The share of the fingers' sample points the camera sees with the jaw open to ``width_m``."""
+    T = np.asarray(T_cam_gripper, dtype=np.float64)
+    points_g = finger_points_gripper(gripper.jaw, width_m)
+    camera_g = -T[:3, :3].T @ T[:3, 3]
+    _, in_field = camera.project(points_g @ T[:3, :3].T + T[:3, 3])
+    hidden = box_entry(camera_g, points_g - camera_g, gripper.body_bounds()) < 1.0
+    return float(np.mean(in_field & ~hidden))
+
+
+def jaw_can_show(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndarray, min_sight: float) -> bool:
+    """Whether a jaw view at this pose can show the state: at least ``min_sight`` of the fingers
+    in sight with the jaw closed or open (0: always)."""
+    if min_sight <= 0:
+        return True
+    jaw = gripper.jaw
+    return max(finger_sight(camera, gripper, T_cam_gripper, w) for w in (jaw.closed_width_m, jaw.open_width_m)) \
+        >= min_sight
+
+
+def jaw_pixels_in_sight(rays_cam: np.ndarray, gripper: Gripper, T_cam_gripper: np.ndarray,
+                        region_m: float) -> np.ndarray:
+    """(...) bool per ray (..., 3) of a view: whether it reaches the jaw's box
+    (:func:`jaw_box_gripper`) before the body's, so that what it sees can show the state."""
+    T = np.asarray(T_cam_gripper, dtype=np.float64)
+    shape = rays_cam.shape[:-1]
+    rays_g = rays_cam.reshape(-1, 3) @ T[:3, :3]
+    camera_g = -T[:3, :3].T @ T[:3, 3]
+    t_jaw = box_entry(camera_g, rays_g, jaw_box_gripper(gripper.jaw, region_m))
+    t_body = box_entry(camera_g, rays_g, gripper.body_bounds())
+    return (np.isfinite(t_jaw) & (t_jaw <= t_body)).reshape(shape)

@@ -1,0 +1,117 @@
+"""What the camera can see of a gripper's fingers: the body's box in gripper.json (declared, or
+the box its tags span), the slab test against ray casting, the share of the fingers in sight
+from in front and from behind, and the jaw view's mask against the synthetic world's shapes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fvla.calibrate import se3
+from fvla.calibrate.camera import paper_camera
+from fvla.calibrate.gripper import BodyBounds, BoxBody, Gripper, Jaw, box_tag_layout, load_gripper
+from fvla.collect.actors import HandheldGripper
+from fvla.collect.synth import scaled_camera
+from fvla.errors import FvlaError
+from fvla.render.views import pixel_grid
+from fvla.tracking.jaw import JawViewConfig, jaw_view
+from fvla.tracking.sight import box_entry, finger_sight, jaw_can_show, jaw_pixels_in_sight
+
+CAM = scaled_camera(paper_camera(), 0.4)
+LEFT = box_tag_layout("left", 0)
+WIDE = box_tag_layout("wide", 0, jaw=Jaw(open_width_m=0.13, closed_width_m=0.02, finger_length_m=0.10))
+
+
+def looking_at(camera_gripper: np.ndarray, target_gripper: np.ndarray) -> np.ndarray:
+    """T_cam_gripper for a camera at ``camera_gripper`` whose optical axis points at ``target_gripper``."""
+    z = se3.normalize(np.asarray(target_gripper, float) - camera_gripper)
+    helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = se3.normalize(np.cross(helper, z))
+    R_gripper_cam = np.column_stack((x, np.cross(z, x), z))
+    return se3.invert(se3.transform(R_gripper_cam, camera_gripper))
+
+
+def test_the_body_box_round_trips_and_old_files_fall_back_to_the_tags_box(tmp_path):
+    assert LEFT.body is not None  # the layout knows its box
+    np.testing.assert_allclose(LEFT.body.hi_gripper, [0.05, 0.03, -0.085])
+    LEFT.save(tmp_path / "g.json")
+    back = load_gripper(tmp_path / "g.json")
+    np.testing.assert_allclose(back.body.lo_gripper, LEFT.body.lo_gripper)
+    data = json.loads((tmp_path / "g.json").read_text())
+    del data["body"]
+    (tmp_path / "old.json").write_text(json.dumps(data))
+    old = load_gripper(tmp_path / "old.json")
+    assert old.body is None
+    box = old.body_bounds()
+    corners = np.concatenate(list(old.tag_corners_gripper().values()))
+    assert np.all(corners >= box.lo_gripper - 1e-12) and np.all(corners <= box.hi_gripper + 1e-12)
+    assert np.all(box.lo_gripper >= LEFT.body.lo_gripper - 1e-3)  # inside the real body, give or take the tags' gloss
+    data["body"] = {"min_m": [0, 0, 0], "max_m": [0.1, -0.1, 0.1]}
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(FvlaError, match="every max above its min"):
+        load_gripper(tmp_path / "bad.json")
+
+
+def test_box_entry_agrees_with_ray_casting_a_box():
+    rng = np.random.default_rng(3)
+    box = BodyBounds(np.array([-0.05, -0.03, -0.15]), np.array([0.05, 0.03, -0.08]))
+    origin = np.array([0.02, 0.2, 0.1])
+    directions = rng.normal(size=(2000, 3))
+    directions[:1000] = (rng.uniform(box.lo_gripper, box.hi_gripper, (1000, 3)) - origin)  # aimed inside
+    t = box_entry(origin, directions, box)
+    hit = np.isfinite(t)
+    assert hit[:1000].all() and 0 < hit[1000:].mean() < 0.5
+    entry = origin + t[hit, None] * directions[hit]
+    on_face = np.isclose(entry, box.lo_gripper, atol=1e-9) | np.isclose(entry, box.hi_gripper, atol=1e-9)
+    assert on_face.any(axis=1).all()  # it enters on a face ...
+    inside = np.all((entry >= box.lo_gripper - 1e-9) & (entry <= box.hi_gripper + 1e-9), axis=1)
+    assert inside.all()
+    before = origin + 0.999 * t[hit, None] * directions[hit]  # ... and not before
+    assert not np.all((before > box.lo_gripper) & (before < box.hi_gripper), axis=1).any()
+    assert box_entry(np.array([0.0, 0.0, -0.1]), np.array([[0.0, 0.0, 1.0]]), box)[0] == 0.0  # from inside
+
+
+@pytest.mark.parametrize("gripper", [LEFT, WIDE], ids=["default", "wide"])
+def test_fingers_in_sight_from_in_front_but_behind_the_body_from_behind(gripper):
+    jaw = gripper.jaw
+    front = looking_at(np.array([0.0, 0.15, 0.45]), [0.0, 0.0, -0.04])  # ahead of the fingertips, above
+    behind = looking_at(np.array([0.0, 0.02, -1.2]), [0.0, 0.0, -0.04])  # far behind the body
+    for w in (jaw.closed_width_m, jaw.open_width_m):
+        assert finger_sight(CAM, gripper, front, w) == 1.0
+    assert finger_sight(CAM, gripper, behind, jaw.closed_width_m) == 0.0
+    wide_open = jaw.open_width_m / 2 > gripper.body_bounds().hi_gripper[0]
+    assert finger_sight(CAM, gripper, behind, jaw.open_width_m) == (1.0 if wide_open else 0.0)
+    # From behind a jaw view can tell the state only where the open fingers reach past the body.
+    assert jaw_can_show(CAM, gripper, behind, 0.5) == wide_open
+    assert jaw_can_show(CAM, gripper, behind, 0.0)  # 0: always
+    away = looking_at(np.array([0.0, 0.15, 0.45]), [0.0, 0.15, 2.0])  # the lens faces away: behind it
+    assert finger_sight(CAM, gripper, away, jaw.open_width_m) == 0.0 and not jaw_can_show(CAM, gripper, away, 0.5)
+
+
+def test_the_jaw_views_mask_keeps_every_finger_pixel_and_drops_the_body_in_front():
+    """Cast the view's rays at the synthetic gripper's own shapes: a pixel that sees a finger is
+    always kept, most that see the body are dropped."""
+    actor = HandheldGripper(WIDE, None, held_by_hand=False)
+    config = JawViewConfig()
+    uv = (pixel_grid(config.size_px, config.size_px) + 0.5) * config.supersample - 0.5
+    kept_behind = kept_front = None
+    for name, eye in (("front", [0.05, 0.2, 0.4]), ("oblique", [0.25, 0.25, -0.2]), ("behind", [0.03, 0.12, -0.6])):
+        T = looking_at(np.array(eye), [0.0, 0.0, -0.05])
+        for w in (WIDE.jaw.closed_width_m, WIDE.jaw.open_width_m):
+            rays = jaw_view(T, WIDE.jaw, config).view.rays_cam(uv).reshape(-1, 3)
+            shapes = actor.shapes(T, w)[0]
+            t = np.stack([s.hit(rays) for s in shapes])  # body, rail, two fingers, tag plates
+            nearest = np.argmin(t, axis=0)
+            sees = np.isfinite(t.min(axis=0))
+            kept = jaw_pixels_in_sight(rays, WIDE, T, config.mask_region_m)
+            fingers = sees & np.isin(nearest, [2, 3])
+            assert kept[fingers].all() and (fingers.any() or (name == "behind" and w < 0.05))
+            body = sees & (nearest == 0)
+            assert name == "front" or kept[body].mean() < 0.3  # from in front the body shows through the sweep
+            if name == "behind" and w == WIDE.jaw.open_width_m:
+                kept_behind = kept.mean()
+            if name == "front" and w == WIDE.jaw.open_width_m:
+                kept_front = kept.mean()
+    assert kept_behind < 0.5 * kept_front  # from behind the body hides most of the jaw's space
