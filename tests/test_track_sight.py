@@ -17,7 +17,7 @@ from fvla.collect.synth import scaled_camera
 from fvla.errors import FvlaError
 from fvla.render.views import pixel_grid
 from fvla.tracking.jaw import JawViewConfig, jaw_view
-from fvla.tracking.sight import box_entry, finger_sight, jaw_can_show, jaw_pixels_in_sight
+from fvla.tracking.sight import JawRays, box_entry, finger_sight, jaw_can_show
 
 CAM = scaled_camera(paper_camera(), 0.4)
 LEFT = box_tag_layout("left", 0)
@@ -105,7 +105,7 @@ def test_the_jaw_views_mask_keeps_every_finger_pixel_and_drops_the_body_in_front
             t = np.stack([s.hit(rays) for s in shapes])  # body, rail, two fingers, tag plates
             nearest = np.argmin(t, axis=0)
             sees = np.isfinite(t.min(axis=0))
-            kept = jaw_pixels_in_sight(rays, WIDE, T, config.mask_region_m)
+            kept = JawRays.cast(rays, WIDE, T).in_sight(config.mask_region_m)
             fingers = sees & np.isin(nearest, [2, 3])
             assert kept[fingers].all() and (fingers.any() or (name == "behind" and w < 0.05))
             body = sees & (nearest == 0)
@@ -115,3 +115,25 @@ def test_the_jaw_views_mask_keeps_every_finger_pixel_and_drops_the_body_in_front
             if name == "front" and w == WIDE.jaw.open_width_m:
                 kept_front = kept.mean()
     assert kept_behind < 0.5 * kept_front  # from behind the body hides most of the jaw's space
+
+
+def test_where_the_fingers_would_show_matches_ray_casting_the_synthetic_fingers():
+    """The prior channels' finger boxes (1.5 cm, the synthetic fingers are 1.2 x 2 cm) cover the
+    pixels that see the fingers, closed and open, and not much more; from behind, the closed
+    fingers show nowhere."""
+    actor = HandheldGripper(WIDE, None, held_by_hand=False)
+    config = JawViewConfig()
+    uv = (pixel_grid(config.size_px, config.size_px) + 0.5) * config.supersample - 0.5
+    for name, eye in (("front", [0.05, 0.2, 0.4]), ("oblique", [0.25, 0.25, -0.2]), ("behind", [0.03, 0.12, -0.6])):
+        T = looking_at(np.array(eye), [0.0, 0.0, -0.05])
+        rays = jaw_view(T, WIDE.jaw, config).view.rays_cam(uv).reshape(-1, 3)
+        for w in (WIDE.jaw.closed_width_m, WIDE.jaw.open_width_m):
+            t = np.stack([s.hit(rays) for s in actor.shapes(T, w)[0]])
+            sees = np.isfinite(t.min(axis=0)) & np.isin(np.argmin(t, axis=0), [2, 3])
+            predicted = JawRays.cast(rays, WIDE, T).fingers(w, config.finger_thickness_m)
+            if name == "behind" and w < 0.05:
+                assert not sees.any() and not predicted.any()
+                continue
+            assert sees.sum() > 20 and predicted[sees].mean() > 0.8, (name, w)
+            if name != "behind":  # from behind the synthetic gripper's rail hides the fingers' roots too
+                assert sees[predicted].mean() > 0.6, (name, w)

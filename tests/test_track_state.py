@@ -86,17 +86,19 @@ def test_the_fingers_look_the_same_anywhere_in_the_field_but_plain_crops_do_not(
         R = se3.rotation_from_rotvec(se3.normalize(np.array(axis, float)) * angle)
         T = se3.transform(R, np.zeros(3)) @ T0
         grey = cv2.cvtColor(world.render([actor.shapes(T, JAW.open_width_m)[0]]), cv2.COLOR_RGB2GRAY)
-        views.append(JawRenderer(cam, LEFT, JawViewConfig(mask=False)).render(grey, T))
-        masked.append(JawRenderer(cam, LEFT, JawViewConfig()).render(grey, T))
-        crops.append(JawRenderer(cam, LEFT, JawViewConfig(kind="crop", crop_px=crop_side)).render(grey, T))
+        views.append(JawRenderer(cam, LEFT, JawViewConfig(mask=False, priors=False)).render(grey, T)[0])
+        masked.append(JawRenderer(cam, LEFT, JawViewConfig()).render(grey, T))  # grey, closed, open
+        crops.append(JawRenderer(cam, LEFT, JawViewConfig(kind="crop", crop_px=crop_side)).render(grey, T)[0])
 
     def corr(a, b):
         return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
 
     for k in (1, 2):
         assert corr(views[0], views[k]) > 0.95
-        assert corr(masked[0], masked[k]) > 0.93  # the blanked pixels' grey follows the kept ones' mean
-        assert np.mean(masked[k] == masked[k][0, 0]) == pytest.approx(np.mean(masked[0] == masked[0][0, 0]), abs=0.01)
+        assert corr(masked[0][0], masked[k][0]) > 0.93  # the blanked pixels' grey follows the kept ones' mean
+        blank = [m[0] == m[0][0, 0] for m in (masked[0], masked[k])]
+        assert np.mean(blank[0] != blank[1]) < 0.01
+        assert np.mean(masked[0][1:] != masked[k][1:]) < 0.01  # the fingers' places agree too
         assert corr(crops[0], crops[k]) < 0.85
 
 
@@ -163,11 +165,11 @@ def test_labels_are_read_per_frame_and_bad_ranges_are_refused(tmp_path):
 
 
 def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
-    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawNet(), {"note": 1})
+    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawNet(channels=JawViewConfig().channels), {"note": 1})
     path = tmp_path / "left.state"
     model.save(path)
     back = load_state_model(path)
-    views = np.random.default_rng(0).random((5, 48, 48), dtype=np.float32)
+    views = np.random.default_rng(0).random((5, 3, 48, 48), dtype=np.float32)
     np.testing.assert_allclose(back.predict(views), model.predict(views), atol=1e-6)
     assert back.gripper == "left" and back.view == JawViewConfig() and back.summary == {"note": 1}
     back.check_gripper(LEFT)

@@ -71,6 +71,8 @@ class StateConfig:
     view_margin: float = 1.4  # the view spans the jaw region's larger side times this
     view_mask: bool = True  # blank the pixels that cannot show the fingers (behind the body, or off the jaw)
     view_mask_region_m: float = 0.02  # the fingers' sweep: this far beyond their inner faces, and deep
+    view_priors: bool = True  # two more input channels: where closed and open fingers would show ...
+    view_finger_thickness_m: float = 0.015  # ... were they this thick and deep
     jaw_min_sight: float = 0.5  # a view is rendered (for training and classifying) only where this
     # share of the fingers is in sight, closed or open (not behind the body: tracking/sight.py); 0: always
 

@@ -8,7 +8,7 @@ with a focal proportional to the region's distance, so that the region always sp
 pixels. Seen from the gripper's other side the image is mirrored back, so that +x is always to
 the right: the fingers look the same wherever the gripper is in the 220° field. Pixels that
 cannot show the fingers (their rays meet the body first, or miss the space the fingers sweep:
-:func:`fvla.tracking.sight.jaw_pixels_in_sight`) are blanked to the mean of the others, so the
+:meth:`fvla.tracking.sight.JawRays.in_sight`) are blanked to the mean of the others, so the
 classifier never learns the body's tags or the room, which change with the viewpoint, for the state.
 
 The baseline the bench compares against is the plain crop: a fixed-size square of the fisheye
@@ -27,7 +27,7 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper, Jaw
 from fvla.render.renderer import Renderer
 from fvla.render.views import VirtualView, pixel_grid
-from fvla.tracking.sight import jaw_pixels_in_sight
+from fvla.tracking.sight import JawRays
 
 VIEW_KINDS = ("jaw", "crop")  # pose-normalised jaw views, or the baseline's plain crops
 
@@ -43,14 +43,20 @@ class JawViewConfig:
     crop_px: float = 0.0  # "crop": the square's side in fisheye pixels (0: not set yet)
     mask: bool = True  # "jaw": blank the pixels that cannot show the fingers
     mask_region_m: float = 0.02  # the fingers' sweep reaches this far beyond their inner faces
+    priors: bool = True  # "jaw": two more channels, where the fingers would show closed and open ...
+    finger_thickness_m: float = 0.015  # ... were they this thick and deep
+
+    @property
+    def channels(self) -> int:
+        return 3 if self.kind == "jaw" and self.priors else 1
 
     def __post_init__(self) -> None:
         if self.kind not in VIEW_KINDS:
             raise ValueError(f"view kind must be one of {', '.join(VIEW_KINDS)}, got {self.kind!r}")
         if self.size_px < 8 or self.supersample < 1 or self.margin <= 0 or self.crop_px < 0:
             raise ValueError("need size_px >= 8, supersample >= 1, margin > 0 and crop_px >= 0")
-        if not self.mask_region_m > 0:
-            raise ValueError("mask_region_m must be positive")
+        if not self.mask_region_m > 0 or not self.finger_thickness_m > 0:
+            raise ValueError("mask_region_m and finger_thickness_m must be positive")
 
 
 def jaw_centre_gripper(jaw: Jaw) -> np.ndarray:
@@ -110,7 +116,8 @@ def crop_side_px(camera: FisheyeCamera, T_cam_gripper: np.ndarray, jaw: Jaw, mar
 
 
 class JawRenderer:
-    """Renders the classifier's input (size_px², float32 in [0, 1]) for a frame and a pose."""
+    """Renders the classifier's input (channels, size_px, size_px), float32 in [0, 1], for a
+    frame and a pose: the grey view, then (with ``priors``) where closed and open fingers would show."""
 
     def __init__(self, camera: FisheyeCamera, gripper: Gripper, config: JawViewConfig) -> None:
         if config.kind == "crop" and not config.crop_px > 0:
@@ -120,8 +127,10 @@ class JawRenderer:
         self.jaw = gripper.jaw
         self.config = config
         self._renderer = Renderer(camera)
-        # The output pixels' centres in the rendered (supersampled) view.
-        self._out_uv = (pixel_grid(config.size_px, config.size_px) + 0.5) * config.supersample - 0.5
+        # The output pixels' centres in the rendered (supersampled) view, from its centre.
+        size = config.size_px * config.supersample
+        self._out_xy = ((pixel_grid(config.size_px, config.size_px) + 0.5) * config.supersample - 0.5
+                        - (size - 1) / 2.0).reshape(-1, 2)
 
     def render(self, grey: np.ndarray, T_cam_gripper: np.ndarray) -> np.ndarray:
         c = self.config
@@ -131,11 +140,21 @@ class JawRenderer:
             patch = cv2.getRectSubPix(grey, (side, side), tuple(float(v) for v in tcp[0])) if valid[0] \
                 else np.zeros((side, side), np.uint8)
             out = cv2.resize(patch, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA)
-            return out.astype(np.float32) / 255.0
+            return out[None].astype(np.float32) / 255.0
         jv = jaw_view(T_cam_gripper, self.jaw, c)
         patch = self._renderer.local_view(grey, jv.view)
         out = cv2.resize(patch, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-        if c.mask:
-            sight = jaw_pixels_in_sight(jv.view.rays_cam(self._out_uv), self.gripper, T_cam_gripper, c.mask_region_m)
-            out[~sight] = out[sight].mean() if sight.any() else out.mean()
-        return np.ascontiguousarray(out[:, ::-1]) if jv.mirrored else out
+        planes = [out]
+        if c.mask or c.priors:
+            v = jv.view
+            rays_view = np.column_stack((self._out_xy / v.focal_px, np.ones(len(self._out_xy))))
+            rays = JawRays.cast(rays_view @ v.R_cam_view.T, self.gripper, T_cam_gripper)
+            shape = out.shape
+            if c.mask:
+                sight = rays.in_sight(c.mask_region_m).reshape(shape)
+                out[~sight] = out[sight].mean() if sight.any() else out.mean()
+            if c.priors:
+                planes += [rays.fingers(w, c.finger_thickness_m).reshape(shape).astype(np.float32)
+                           for w in (self.jaw.closed_width_m, self.jaw.open_width_m)]
+        stack = np.stack(planes)
+        return np.ascontiguousarray(stack[:, :, ::-1]) if jv.mirrored else stack

@@ -11,10 +11,15 @@ evidence and the temporal decoding carries the state across it.
 Within a view, only the pixels whose rays reach the jaw's box (the space the fingers sweep)
 before the body's show the state; the rest show the body's tags, the hand or the room, which
 change with the viewpoint and not with the state, so the classifier is given the former alone
-(:func:`jaw_pixels_in_sight`).
+(:meth:`JawRays.in_sight`), with the pixels where the fingers would show, closed and open
+(:meth:`JawRays.fingers`), so that it can tell the fingers' presence from their absence at
+viewpoints the labelled clip never had.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -29,15 +34,11 @@ def finger_points_gripper(jaw: Jaw, width_m: float, samples: int = 5) -> np.ndar
     return np.array([[side * width_m / 2, 0.0, zz] for side in (-1.0, 1.0) for zz in z])
 
 
-def box_entry(origin: np.ndarray, directions: np.ndarray, box: BodyBounds) -> np.ndarray:
-    """(N,) the parameter t >= 0 at which ``origin + t * direction`` enters ``box`` (0 from
-    inside it), inf for a ray that misses it; ``directions`` (N, 3), all in the box's frame
-    (slab test, one axis at a time: ten times faster than over (N, 3) arrays)."""
-    d = np.ascontiguousarray(np.asarray(directions, dtype=np.float64).T)
-    d[np.abs(d) < 1e-12] = 1e-12  # parallel to a slab: its planes at infinity
-    inv = 1.0 / d
-    enter = np.zeros(d.shape[1])
-    leave = np.full(d.shape[1], np.inf)
+def _slab_entry(origin: np.ndarray, inv: np.ndarray, box: BodyBounds) -> np.ndarray:
+    """The slab test, one axis at a time (ten times faster than over (N, 3) arrays): ``inv``
+    (3, N) holds 1 / direction per axis."""
+    enter = np.zeros(inv.shape[1])
+    leave = np.full(inv.shape[1], np.inf)
     for k in range(3):
         t1 = (box.lo_gripper[k] - origin[k]) * inv[k]
         t2 = (box.hi_gripper[k] - origin[k]) * inv[k]
@@ -45,6 +46,18 @@ def box_entry(origin: np.ndarray, directions: np.ndarray, box: BodyBounds) -> np
         np.minimum(leave, np.maximum(t1, t2), out=leave)
     enter[leave < enter] = np.inf
     return enter
+
+
+def _inverse(directions: np.ndarray) -> np.ndarray:
+    d = np.ascontiguousarray(np.asarray(directions, dtype=np.float64).T)
+    d[np.abs(d) < 1e-12] = 1e-12  # parallel to a slab: its planes at infinity
+    return 1.0 / d
+
+
+def box_entry(origin: np.ndarray, directions: np.ndarray, box: BodyBounds) -> np.ndarray:
+    """(N,) the parameter t >= 0 at which ``origin + t * direction`` enters ``box`` (0 from
+    inside it), inf for a ray that misses it; ``directions`` (N, 3), all in the box's frame."""
+    return _slab_entry(origin, _inverse(directions), box)
 
 
 def jaw_box_gripper(jaw: Jaw, region_m: float) -> BodyBounds:
@@ -75,14 +88,46 @@ def jaw_can_show(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndar
         >= min_sight
 
 
-def jaw_pixels_in_sight(rays_cam: np.ndarray, gripper: Gripper, T_cam_gripper: np.ndarray,
-                        region_m: float) -> np.ndarray:
-    """(...) bool per ray (..., 3) of a view: whether it reaches the jaw's box
-    (:func:`jaw_box_gripper`) before the body's, so that what it sees can show the state."""
-    T = np.asarray(T_cam_gripper, dtype=np.float64)
-    shape = rays_cam.shape[:-1]
-    rays_g = rays_cam.reshape(-1, 3) @ T[:3, :3]
-    camera_g = -T[:3, :3].T @ T[:3, 3]
-    t_jaw = box_entry(camera_g, rays_g, jaw_box_gripper(gripper.jaw, region_m))
-    t_body = box_entry(camera_g, rays_g, gripper.body_bounds())
-    return (np.isfinite(t_jaw) & (t_jaw <= t_body)).reshape(shape)
+def finger_boxes_gripper(jaw: Jaw, width_m: float, thickness_m: float) -> tuple[BodyBounds, BodyBounds]:
+    """The two fingers of the symmetric jaw open to ``width_m`` as boxes in the gripper frame:
+    ``thickness_m`` thick outward from their inner faces and as deep, from the TCP back
+    ``finger_length_m``."""
+    y, z = np.array([-thickness_m / 2, thickness_m / 2]), np.array([-jaw.finger_length_m, 0.0])
+    inner, outer = width_m / 2, width_m / 2 + thickness_m
+    return (BodyBounds(np.array([inner, y[0], z[0]]), np.array([outer, y[1], z[1]])),
+            BodyBounds(np.array([-outer, y[0], z[0]]), np.array([-inner, y[1], z[1]])))
+
+
+@dataclass(frozen=True, eq=False)
+class JawRays:
+    """A view's rays (any length: unit rays are not needed) cast at a gripper: which can show
+    the state, and where its fingers would show."""
+
+    gripper: Gripper
+    origin_g: np.ndarray  # (3,) the camera centre in the gripper frame
+    inv_g: np.ndarray  # (3, N) 1 / the rays' directions in the gripper frame, per axis
+
+    @classmethod
+    def cast(cls, rays_cam: np.ndarray, gripper: Gripper, T_cam_gripper: np.ndarray) -> JawRays:
+        """``rays_cam`` (N, 3) in the camera frame."""
+        T = np.asarray(T_cam_gripper, dtype=np.float64)
+        return cls(gripper, -T[:3, :3].T @ T[:3, 3], _inverse(np.asarray(rays_cam).reshape(-1, 3) @ T[:3, :3]))
+
+    @cached_property
+    def _body_t(self) -> np.ndarray:
+        return _slab_entry(self.origin_g, self.inv_g, self.gripper.body_bounds())
+
+    def _before_body(self, t: np.ndarray) -> np.ndarray:
+        return np.isfinite(t) & (t <= self._body_t)
+
+    def in_sight(self, region_m: float) -> np.ndarray:
+        """(N,) bool: the ray reaches the jaw's box (:func:`jaw_box_gripper`) before the body's,
+        so that what it sees can show the state."""
+        return self._before_body(_slab_entry(self.origin_g, self.inv_g, jaw_box_gripper(self.gripper.jaw, region_m)))
+
+    def fingers(self, width_m: float, thickness_m: float) -> np.ndarray:
+        """(N,) bool: the ray would meet a finger of the jaw open to ``width_m`` before the body
+        (:func:`finger_boxes_gripper`: where the fingers would show in the image)."""
+        right, left = finger_boxes_gripper(self.gripper.jaw, width_m, thickness_m)
+        return self._before_body(np.minimum(_slab_entry(self.origin_g, self.inv_g, right),
+                                            _slab_entry(self.origin_g, self.inv_g, left)))

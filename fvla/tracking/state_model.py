@@ -24,14 +24,15 @@ from fvla.tracking.config import StateConfig
 from fvla.tracking.jaw import JawViewConfig
 
 FORMAT = "fvla-state"
-VERSION = 2  # 2: jaw views masked to the pixels that can show the fingers
+VERSION = 3  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels
 
 
 class JawNet(nn.Module):
-    """Three conv blocks and a small head: P(open) from one grey jaw view. Each view is
-    standardised first, so exposure and gain do not matter."""
+    """Three conv blocks and a small head: P(open) from one jaw view, its grey image then any
+    geometric channels (where the fingers would show). The grey image is standardised first, so
+    exposure and gain do not matter."""
 
-    def __init__(self, width: int = 16) -> None:
+    def __init__(self, width: int = 16, channels: int = 1) -> None:
         super().__init__()
         w = width
 
@@ -39,16 +40,16 @@ class JawNet(nn.Module):
             return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.BatchNorm2d(c_out), nn.ReLU(),
                                  nn.MaxPool2d(2))
 
-        self.features = nn.Sequential(block(1, w), block(w, 2 * w), block(2 * w, 2 * w), nn.AdaptiveAvgPool2d(4))
+        self.features = nn.Sequential(block(channels, w), block(w, 2 * w), block(2 * w, 2 * w), nn.AdaptiveAvgPool2d(4))
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(2 * w * 16, 32), nn.ReLU(), nn.Dropout(0.2),
                                   nn.Linear(32, 1))
 
     def forward(self, views: torch.Tensor) -> torch.Tensor:
-        """(N, S, S) views in [0, 1] to (N,) logits of P(open)."""
-        x = views[:, None]
-        mean = x.mean(dim=(2, 3), keepdim=True)
-        std = x.std(dim=(2, 3), keepdim=True).clamp_min(0.02)
-        return self.head(self.features((x - mean) / std))[:, 0]
+        """(N, C, S, S) views in [0, 1] to (N,) logits of P(open)."""
+        grey = views[:, :1]
+        mean = grey.mean(dim=(2, 3), keepdim=True)
+        std = grey.std(dim=(2, 3), keepdim=True).clamp_min(0.02)
+        return self.head(self.features(torch.cat(((grey - mean) / std, views[:, 1:]), dim=1)))[:, 0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,7 +78,7 @@ class StateModel:
                             f"differs from the one the model was trained with ({self.jaw}); recalibrate the state model")
 
     def predict(self, views: np.ndarray, batch: int = 256) -> np.ndarray:
-        """P(open) of each of the (N, S, S) views."""
+        """P(open) of each of the (N, C, S, S) views."""
         self.net.eval()
         out = []
         with torch.inference_mode():
@@ -105,10 +106,10 @@ def load_state_model(path: str | Path) -> StateModel:
         raise FvlaError(f"{path}: not a state model; make one with fvla-calibrate state")
     if data.get("version") != VERSION:
         raise FvlaError(f"{path}: state model version {data.get('version')} is not {VERSION}; recalibrate it")
-    net = JawNet()
     try:
-        net.load_state_dict(data["weights"])
         view = JawViewConfig(**data["view"])
+        net = JawNet(channels=view.channels)
+        net.load_state_dict(data["weights"])
     except (RuntimeError, TypeError, ValueError, KeyError) as exc:
         raise FvlaError(f"{path}: a damaged state model ({exc}); recalibrate it") from None
     return StateModel(str(data["gripper"]), tuple(int(i) for i in data["tag_ids"]), dict(data["jaw"]), view, net,
@@ -116,22 +117,24 @@ def load_state_model(path: str | Path) -> StateModel:
 
 
 def _augment(views: torch.Tensor, config: StateConfig, generator: torch.Generator) -> torch.Tensor:
-    """Brightness, contrast, noise and a left-right flip (the jaw is symmetric in x)."""
+    """Brightness, contrast and noise on the grey image, and a left-right flip of every channel
+    (the jaw is symmetric in x)."""
     n = views.shape[0]
     g = config.augment_gain
     gain = 1.0 + (torch.rand(n, 1, 1, generator=generator) * 2 - 1) * g
     offset = (torch.rand(n, 1, 1, generator=generator) * 2 - 1) * g * 0.5
-    out = views * gain + offset + torch.randn(views.shape, generator=generator) * config.augment_noise
+    out = views.clone()
+    out[:, 0] = views[:, 0] * gain + offset + torch.randn(views[:, 0].shape, generator=generator) * config.augment_noise
     flip = torch.rand(n, generator=generator) < 0.5
     out[flip] = out[flip].flip(-1)
     return out
 
 
 def train_net(views: np.ndarray, labels: np.ndarray, config: StateConfig) -> tuple[JawNet, dict]:
-    """Fit a :class:`JawNet` to (N, S, S) views and their 0/1 labels (1: open)."""
+    """Fit a :class:`JawNet` to (N, C, S, S) views and their 0/1 labels (1: open)."""
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
-    net = JawNet()
+    net = JawNet(channels=views.shape[1])
     x = torch.from_numpy(np.ascontiguousarray(views, dtype=np.float32))
     y = torch.from_numpy(np.asarray(labels, dtype=np.float32))
     optimiser = torch.optim.AdamW(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)

@@ -77,7 +77,8 @@ def jittered(T: np.ndarray, pos_sigma_m: float, rot_sigma_rad: float, rng: np.ra
 
 def view_config_for(kind: str, config: StateConfig) -> JawViewConfig:
     return JawViewConfig(kind=kind, size_px=config.view_px, supersample=config.view_supersample, margin=config.view_margin,
-                         mask=config.view_mask and kind == "jaw", mask_region_m=config.view_mask_region_m)
+                         mask=config.view_mask and kind == "jaw", mask_region_m=config.view_mask_region_m,
+                         priors=config.view_priors and kind == "jaw", finger_thickness_m=config.view_finger_thickness_m)
 
 
 def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: Gripper, labels: np.ndarray,
@@ -100,7 +101,7 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
     view = view_config_for(kind, config)
     if kind == "crop":
         side = float(np.median([crop_side_px(camera, T, gripper.jaw, config.view_margin) for T in usable.values()]))
-        view = JawViewConfig(kind="crop", size_px=config.view_px, crop_px=side, mask=False)
+        view = JawViewConfig(kind="crop", size_px=config.view_px, crop_px=side, mask=False, priors=False)
     rng = np.random.default_rng(config.seed)
     sigmas = read_sigmas(folder / "track_sigma.csv")
     requests = {}
