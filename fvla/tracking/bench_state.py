@@ -17,7 +17,8 @@ HMM); the same on frames where the jaw can be seen at all (its fingers not hidde
 body or the hand, by ray casting the synthetic gripper at its true pose: from straight behind, no
 image shows the opening); every true transition's error in frames (matched to the nearest
 decoded change of the same direction within ``match_frames``), misses and spurious changes; and
-the time per classified frame (rendering, network). Prints one JSON line.
+the time per classified frame (rendering, network; the rendering thread's CPU time, and its wall
+time, which the reader decoding the next frames on the same cores inflates). Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -161,7 +162,9 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
                                    "max": round(float(np.max(width_mm)), 3)}} if width_mm else {}),
             **timer.ms_per_view(),
             "ms_per_frame": round(1e3 * (timer.render_s + timer.classify_s + timer.fingers_s)
-                                  / max(timer.views + timer.widths, 1), 3)}
+                                  / max(timer.views + timer.widths, 1), 3),
+            "ms_per_frame_wall": round(1e3 * (timer.render_wall_s + timer.classify_s + timer.fingers_s)
+                                       / max(timer.views + timer.widths, 1), 3)}
 
 
 def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,

@@ -26,7 +26,8 @@ import numpy as np
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper, Jaw
 from fvla.render.renderer import Renderer
-from fvla.render.views import VirtualView, pixel_grid
+from fvla.calibrate.se3 import rotation_between
+from fvla.render.views import OPTICAL_AXIS, VirtualView, pixel_grid
 from fvla.tracking.sight import JawRays
 
 VIEW_KINDS = ("jaw", "crop")  # pose-normalised jaw views, or the baseline's plain crops
@@ -86,11 +87,12 @@ def jaw_view(T_cam_gripper: np.ndarray, jaw: Jaw, config: JawViewConfig = JawVie
     distance = float(np.linalg.norm(centre_cam))
     size = config.size_px * config.supersample
     focal = size * distance / (jaw_span_m(jaw) * config.margin)
-    upright = VirtualView(centre_cam, focal, size, size)
-    # Where the gripper's x and z axes point in the unrolled view (central differences).
+    # Where the gripper's x and z axes point in the unrolled view (central differences; the
+    # pinhole of a VirtualView without roll, written out: this runs once a frame per gripper).
     step = 0.25 * jaw.finger_length_m
     ends = centre_cam + np.stack([R[:, 0], -R[:, 0], R[:, 2], -R[:, 2]]) * step
-    uv, _ = upright.project_to_view(ends)
+    ends_view = ends @ rotation_between(OPTICAL_AXIS, centre_cam / distance)
+    uv = ends_view[:, :2] / ends_view[:, 2:3] * focal
     a_x, a_z = uv[0] - uv[1], uv[2] - uv[3]
     mirrored = bool(a_x[0] * a_z[1] - a_x[1] * a_z[0] < 0.0)  # seen from the gripper's -y side
     b_x = np.array([-1.0 if mirrored else 1.0, 0.0]) * np.linalg.norm(a_x)

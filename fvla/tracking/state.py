@@ -50,9 +50,12 @@ VERSION = 4  # 2: finger tags, and state.csv's width_m; 3: the still hand's swit
 
 @dataclass
 class ViewTimer:
-    """Where the state's time goes, per classified view."""
+    """Where the state's time goes, per classified view. Rendering runs while the reader decodes
+    the next frames on other threads, so its wall time depends on how many cores are free; the
+    CPU time its own thread spends is what it adds."""
 
-    render_s: float = 0.0
+    render_s: float = 0.0  # CPU time of the rendering thread
+    render_wall_s: float = 0.0
     classify_s: float = 0.0
     views: int = 0
     fingers_s: float = 0.0
@@ -60,7 +63,8 @@ class ViewTimer:
 
     def ms_per_view(self) -> dict:
         n = max(self.views, 1)
-        return {"render_ms": round(1e3 * self.render_s / n, 3), "classify_ms": round(1e3 * self.classify_s / n, 3),
+        return {"render_ms": round(1e3 * self.render_s / n, 3), "render_wall_ms": round(1e3 * self.render_wall_s / n, 3),
+                "classify_ms": round(1e3 * self.classify_s / n, 3),
                 "views": self.views, "width_ms": round(1e3 * self.fingers_s / max(self.widths, 1), 3),
                 "widths": self.widths}
 
@@ -90,9 +94,10 @@ def render_requested(frames: Iterable[tuple[int, np.ndarray]], requests: dict[st
         for r in requests.values():
             poses = r.poses.get(index)
             if poses:
-                started = time.perf_counter()
+                started, started_cpu = time.perf_counter(), time.thread_time()
                 r.views[index] = np.stack([r.renderer.render(grey, T) for T in poses])
-                timer.render_s += time.perf_counter() - started
+                timer.render_s += time.thread_time() - started_cpu
+                timer.render_wall_s += time.perf_counter() - started
                 timer.views += len(poses)
 
 
