@@ -210,7 +210,7 @@ def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
     model = root / f"{name}.state"
     assert calibrate_main(["state", str(raw / "ep000.mp4"), "--camera", str(raw / "camera.json"), "--gripper",
                            str(gripper), "--labels", str(root / "labels.csv"), "--out", str(model),
-                           "--set", "augment_copies=4"]) == 0
+                           "--set", "augment_copies=2", "epochs=8"]) == 0
     trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])
     assert trained["gripper"] == name and trained["labelled_tracked_frames"]["closed"] >= 10
     assert 0.0 <= trained["holdout_accuracy"] <= 1.0

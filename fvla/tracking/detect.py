@@ -26,6 +26,7 @@ from fvla.collect.raw import read_frames_csv
 from fvla.executor import Executor
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
+from fvla.threads import one_thread
 from fvla.trackfile import TRACK_COLUMNS, track_row
 from fvla.tracking import stage_state
 from fvla.tracking.config import DetectConfig
@@ -128,7 +129,9 @@ def detect_episode(work: Path, record: EpisodeRecord, camera: FisheyeCamera, gri
             last_note[0] = now
             log(f"  {record.episode}: frame {index + 1}/{len(stamps)} ({(index + 1) / (now - started):.1f} frames/s)")
 
-    with open_episode(work, record.episode, colour="grey") as reader:
+    # One thread for BLAS and OpenCV: the reader's decoder holds the other core, and the same
+    # pools in a pool or Ray worker (held to its share) give the same bytes as here.
+    with open_episode(work, record.episode, colour="grey") as reader, one_thread():
         frames = ((f.index, f.t_ns, f.image) for f in reader)
         results, tracker, error = track_frames(frames, stamps, camera, grippers, config, progress)
     seconds = time.perf_counter() - started
