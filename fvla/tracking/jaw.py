@@ -25,8 +25,8 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper, Jaw
-from fvla.render.renderer import Renderer
 from fvla.calibrate.se3 import rotation_between
+from fvla.render.renderer import Renderer
 from fvla.render.views import OPTICAL_AXIS, VirtualView, pixel_grid
 from fvla.tracking.sight import JawRays
 
