@@ -149,6 +149,10 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
             misses += m
             spurious += sp
     abs_e = np.abs(errors) if errors else np.zeros(0)
+
+    def per_frame_ms(render_s: float) -> float:  # per frame with evidence: a view or a finger-tag fit
+        return round(1e3 * (render_s + timer.classify_s + timer.fingers_s) / max(timer.views + timer.widths, 1), 3)
+
     return {"accuracy_tracked": _rate(tracked), "accuracy_all_frames": _rate(every), "frames_tracked": len(tracked),
             "frame_errors_tracked": int(len(tracked) - sum(tracked)),
             "classifier_accuracy": _rate(raw), "accuracy_jaw_visible": _rate(seen_ok),
@@ -161,10 +165,7 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
                                    "p95": round(float(np.percentile(width_mm, 95)), 3),
                                    "max": round(float(np.max(width_mm)), 3)}} if width_mm else {}),
             **timer.ms_per_view(),
-            "ms_per_frame": round(1e3 * (timer.render_s + timer.classify_s + timer.fingers_s)
-                                  / max(timer.views + timer.widths, 1), 3),
-            "ms_per_frame_wall": round(1e3 * (timer.render_wall_s + timer.classify_s + timer.fingers_s)
-                                       / max(timer.views + timer.widths, 1), 3)}
+            "ms_per_frame": per_frame_ms(timer.render_s), "ms_per_frame_wall": per_frame_ms(timer.render_wall_s)}
 
 
 def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,
