@@ -16,7 +16,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.camera import FisheyeCamera, project_kannala_brandt
 from fvla.render.config import RenderConfig
 from fvla.render.views import VirtualView, pixel_grid
 
@@ -92,24 +92,26 @@ def source_map(camera: FisheyeCamera, view: VirtualView,
         return exact[..., 0].copy(), exact[..., 1].copy()
     knots = knots_for_view(view, knot_step_deg)
     n = knots + 2
-    # Unnormalised rays suffice: the projection depends on direction only.
-    knot_rays = (knot_offsets(view.width_px, view.height_px, knots) / [view.focal_px, view.focal_px, 1.0]) @ view.R_cam_view.T
-    knot_px, _ = camera.project(knot_rays)
+    # Unnormalised rays suffice: the projection depends on direction only. The model is called
+    # bare (no validity mask): the valid-field test below is per pixel.
+    to_ray = view.R_cam_view * [1.0 / view.focal_px, 1.0 / view.focal_px, 1.0]
+    knot_rays = knot_offsets(view.width_px, view.height_px, knots) @ to_ray.T
+    knot_px, knot_theta = project_kannala_brandt(camera.K, camera.D, knot_rays)
     # float32 products are four times faster; centring the values keeps them exact to 1e-4 px.
-    centre = np.array([camera.width / 2.0, camera.height / 2.0])
-    knot_px = (knot_px - centre).astype(np.float32)
+    cx, cy = camera.width / 2.0, camera.height / 2.0
+    knot_x = (knot_px[..., 0] - cx).astype(np.float32)
+    knot_y = (knot_px[..., 1] - cy).astype(np.float32)
     Wx = catmull_rom_matrix(view.width_px, knots)
     Wy = catmull_rom_matrix(view.height_px, knots)
-    rows = Wy @ np.concatenate((knot_px[..., 0], knot_px[..., 1]), axis=1)  # (H, 2n)
+    rows = Wy @ np.concatenate((knot_x, knot_y), axis=1)  # (H, 2n)
     both = np.concatenate((rows[:, :n], rows[:, n:])) @ Wx.T  # (2H, W): x above y
     map_x, map_y = both[: view.height_px], both[view.height_px:]
-    map_x += np.float32(centre[0])
-    map_y += np.float32(centre[1])
+    map_x += np.float32(cx)
+    map_y += np.float32(cy)
 
-    # The valid-field test is per pixel, but only views that reach near the rim need it: no
-    # pixel lies more than a knot spacing's angle further out than its nearest knots.
-    cos_knots = knot_rays[..., 2] / np.linalg.norm(knot_rays, axis=-1)
-    if cos_knots.min() < math.cos(camera.theta_max_rad - 2.0 * math.radians(knot_step_deg)):
+    # Only views that reach near the rim need the per-pixel test: no pixel lies more than a
+    # knot spacing's angle further out than its nearest knots.
+    if knot_theta.max() > camera.theta_max_rad - 2.0 * math.radians(knot_step_deg):
         outside = view_cos_theta(view) < math.cos(camera.theta_max_rad)
         map_x[outside] = OUTSIDE_PX
         map_y[outside] = OUTSIDE_PX
