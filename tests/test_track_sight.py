@@ -17,7 +17,7 @@ from fvla.collect.synth import scaled_camera
 from fvla.errors import FvlaError
 from fvla.render.views import pixel_grid
 from fvla.tracking.jaw import JawViewConfig, jaw_view
-from fvla.tracking.sight import JawRays, box_entry, finger_sight, jaw_can_show
+from fvla.tracking.sight import JawRays, box_entry, finger_points_gripper, finger_sight, jaw_can_show
 
 CAM = scaled_camera(paper_camera(), 0.4)
 LEFT = box_tag_layout("left", 0)
@@ -137,3 +137,69 @@ def test_where_the_fingers_would_show_matches_ray_casting_the_synthetic_fingers(
             assert sees.sum() > 20 and predicted[sees].mean() > 0.8, (name, w)
             if name != "behind":  # from behind the synthetic gripper's rail hides the fingers' roots too
                 assert sees[predicted].mean() > 0.6, (name, w)
+
+
+HELD = HandheldGripper(LEFT, None)  # the synthetic hand around a pistol grip under the body
+
+
+def sight_by_ray_casting(actor: HandheldGripper, T_cam_gripper: np.ndarray, width_m: float) -> float:
+    """The share of :func:`finger_sight`'s sample points that nothing of the synthetic gripper,
+    hand and forearm hides, by casting rays at all its shapes."""
+    points_g = finger_points_gripper(actor.gripper.jaw, width_m)
+    points_cam = points_g @ T_cam_gripper[:3, :3].T + T_cam_gripper[:3, 3]
+    depth = np.linalg.norm(points_cam, axis=1)
+    t = np.stack([s.hit(points_cam / depth[:, None]) for s in actor.shapes(T_cam_gripper, width_m)[0]])
+    seen = (t.min(axis=0) >= depth - 1e-4) | np.isin(np.argmin(t, axis=0), [2, 3])  # 2, 3: the fingers
+    return float(np.mean(seen & CAM.project(points_cam)[1]))
+
+
+def test_declared_occluders_round_trip_and_refuse_a_bad_box(tmp_path):
+    g = HELD.declared_gripper()
+    assert len(g.occluders) == 2 and HandheldGripper(LEFT, None, held_by_hand=False).declared_gripper().occluders == ()
+    grip, hand = g.occluders
+    assert grip.hi_gripper[1] <= LEFT.body.lo_gripper[1] + 1e-12  # the grip hangs under the body
+    g.save(tmp_path / "g.json")
+    back = load_gripper(tmp_path / "g.json")
+    np.testing.assert_allclose(back.occluders[1].lo_gripper, hand.lo_gripper)
+    assert len(back.blocking_boxes()) == 3
+    data = json.loads((tmp_path / "g.json").read_text())
+    data["occluders"][1]["max_m"][2] = data["occluders"][1]["min_m"][2] - 0.01
+    (tmp_path / "bad.json").write_text(json.dumps(data))
+    with pytest.raises(FvlaError, match=r"occluders\[1\]: 'min_m' and 'max_m'"):
+        load_gripper(tmp_path / "bad.json")
+
+
+def test_the_hand_hides_the_closed_fingers_from_below_and_the_jaw_view_drops_it():
+    declared = HELD.declared_gripper()
+    closed = LEFT.jaw.closed_width_m
+    below = looking_at(np.array([0.0, -0.27, -0.42]), [0.0, 0.0, -0.05])  # below and behind: the hand is in the way
+    assert sight_by_ray_casting(HELD, below, closed) == 0.0
+    assert finger_sight(CAM, LEFT, below, closed) > 0.5  # the body alone does not explain it
+    assert finger_sight(CAM, declared, below, closed) == 0.0
+    # In a jaw view, pixels that see the hand in front of the fingers' sweep are dropped, those
+    # that see the fingers kept.
+    config = JawViewConfig()
+    uv = (pixel_grid(config.size_px, config.size_px) + 0.5) * config.supersample - 0.5
+    T = looking_at(np.array([0.23, -0.39, -0.22]), [0.0, 0.0, -0.05])
+    rays = jaw_view(T, LEFT.jaw, config).view.rays_cam(uv).reshape(-1, 3)
+    t = np.stack([s.hit(rays) for s in HELD.shapes(T, closed)[0]])
+    nearest, sees = np.argmin(t, axis=0), np.isfinite(t.min(axis=0))
+    hand, fingers = sees & np.isin(nearest, [4, 5]), sees & np.isin(nearest, [2, 3])  # 4, 5: grip, hand
+    assert hand.sum() > 100 and fingers.sum() > 100
+    assert JawRays.cast(rays, LEFT, T).in_sight(config.mask_region_m)[hand].sum() > 100  # undeclared: kept
+    kept = JawRays.cast(rays, declared, T).in_sight(config.mask_region_m)
+    assert not kept[hand].any() and kept[fingers].mean() > 0.9
+
+
+def test_over_random_viewpoints_the_declared_hand_makes_the_sight_test_agree_with_ray_casting_more_often():
+    rng = np.random.default_rng(1)
+    declared = HELD.declared_gripper()
+    wrong = {"body only": 0, "body and hand": 0}
+    for _ in range(300):
+        eye = se3.normalize(rng.normal(size=3)) * rng.uniform(0.3, 0.8)
+        T = looking_at(eye, np.array([0.0, 0.0, -0.05]) + rng.normal(size=3) * 0.02)
+        for w in (LEFT.jaw.closed_width_m, LEFT.jaw.open_width_m):
+            seen = sight_by_ray_casting(HELD, T, w) >= 0.5
+            wrong["body only"] += (finger_sight(CAM, LEFT, T, w) >= 0.5) != seen
+            wrong["body and hand"] += (finger_sight(CAM, declared, T, w) >= 0.5) != seen
+    assert wrong["body and hand"] < 0.7 * wrong["body only"], wrong

@@ -7,6 +7,8 @@ Tags on the body (``tags``) give the gripper's pose; tags on the moving fingers
 (``finger_tags``, optional) give the jaw's opening, measured along each finger's travel once the
 body's pose is known (as UMI measures its gripper's width). The body's box (``body``, optional)
 says what hides the fingers from the camera; without it the box spanning the body's tags stands in.
+Other boxes that ride with the gripper and hide the fingers too (``occluders``, optional: the
+handle and the hand that holds it) are declared the same way.
 """
 
 from __future__ import annotations
@@ -98,14 +100,15 @@ class BodyBounds:
 
     lo_gripper: np.ndarray
     hi_gripper: np.ndarray
+    where: str = "body"  # the entry of gripper.json it came from, for errors
 
     def __post_init__(self) -> None:
         if self.lo_gripper.shape != (3,) or self.hi_gripper.shape != (3,) or not np.all(self.hi_gripper > self.lo_gripper):
-            raise FvlaError("body: 'min_m' and 'max_m' must be [x, y, z] with every max above its min")
+            raise FvlaError(f"{self.where}: 'min_m' and 'max_m' must be [x, y, z] with every max above its min")
 
     @classmethod
-    def from_dict(cls, data: Any) -> BodyBounds:
-        return cls(np.array([float(v) for v in data["min_m"]]), np.array([float(v) for v in data["max_m"]]))
+    def from_dict(cls, data: Any, where: str = "body") -> BodyBounds:
+        return cls(np.array([float(v) for v in data["min_m"]]), np.array([float(v) for v in data["max_m"]]), where)
 
     def to_dict(self) -> dict[str, Any]:
         return {"min_m": [round(float(v), 9) for v in self.lo_gripper],
@@ -116,7 +119,8 @@ class BodyBounds:
 class Gripper:
     """A gripper of ``gripper.json``. ``T_gripper_tag[i]`` (4x4) is the pose of body tag
     ``tag_ids[i]``; ``finger_tags`` ride on the fingers and measure the opening; ``body``, when
-    declared, is the body's box (see :meth:`body_bounds`)."""
+    declared, is the body's box (see :meth:`body_bounds`), and ``occluders`` the other boxes
+    that move with the gripper and can hide its fingers (its handle, the hand holding it)."""
 
     name: str
     tag_family: str
@@ -126,6 +130,7 @@ class Gripper:
     jaw: Jaw
     finger_tags: tuple[FingerTag, ...] = ()
     body: BodyBounds | None = None
+    occluders: tuple[BodyBounds, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.tag_ids:
@@ -153,6 +158,11 @@ class Gripper:
         thin = hi - lo < 1e-3  # one flat face of tags: a body at least a millimetre deep
         return BodyBounds(np.where(thin, lo - 5e-4, lo), np.where(thin, hi + 5e-4, hi))
 
+    def blocking_boxes(self) -> tuple[BodyBounds, ...]:
+        """Everything that can stand between the camera and the fingers: the body, then the
+        declared occluders."""
+        return (self.body_bounds(), *self.occluders)
+
     def tag_corners_gripper(self) -> dict[int, np.ndarray]:
         """Each tag's four corners (4, 3) in the gripper frame, pupil-apriltags' order."""
         c = tag_corners_tag(self.tag_size_m)
@@ -168,8 +178,10 @@ class Gripper:
             size = float(data["tag_size_m"])
             fingers = tuple(FingerTag.from_dict(f, size) for f in data.get("finger_tags", []))
             body = BodyBounds.from_dict(data["body"]) if "body" in data else None
+            occluders = tuple(BodyBounds.from_dict(o, f"occluders[{k}]") for k, o in enumerate(data.get("occluders", [])))
             return cls(name=str(data["name"]), tag_family=str(data.get("tag_family", "tag36h11")),
-                       tag_size_m=size, tag_ids=ids, T_gripper_tag=poses, jaw=jaw, finger_tags=fingers, body=body)
+                       tag_size_m=size, tag_ids=ids, T_gripper_tag=poses, jaw=jaw, finger_tags=fingers, body=body,
+                       occluders=occluders)
         except FvlaError as exc:
             raise FvlaError(f"{source}: {exc}") from None
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -188,6 +200,8 @@ class Gripper:
             out["finger_tags"] = [f.to_dict() for f in self.finger_tags]
         if self.body is not None:
             out["body"] = self.body.to_dict()
+        if self.occluders:
+            out["occluders"] = [o.to_dict() for o in self.occluders]
         return out
 
     def save(self, path: str | Path) -> None:

@@ -3,14 +3,18 @@ forearm; the objects it picks and places; occluders that cross the line of sight
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from fvla.calibrate import se3
-from fvla.calibrate.gripper import BoxBody, Gripper
+from fvla.calibrate.gripper import BodyBounds, BoxBody, Gripper
 from fvla.collect.primitives import Box, Capsule, Ellipsoid, Quad, Shape
 from fvla.collect.textures import tag_albedo
+
+# The pistol grip and the hand around it, half extents (m) in the gripper frame.
+GRIP_HALF_M = np.array([0.014, 0.045, 0.02])
+HAND_HALF_M = np.array([0.042, 0.05, 0.046])
 
 
 @dataclass(frozen=True)
@@ -83,16 +87,41 @@ class HandheldGripper:
                               (th / 2, 0.01, (-(front + 0.012)) / 2), self.finger_rgb))
         if not self.held_by_hand:
             return shapes + plates, plates
-        grip_top = centre + np.array([0.0, -half[1], 0.0])
-        grip_len = 0.09
-        grip_centre = grip_top + np.array([0.0, -grip_len / 2, 0.0])
-        shapes.append(Box(at(grip_centre), (0.014, grip_len / 2, 0.02), self.body_rgb))
-        hand = grip_centre + np.asarray(self.grip_offset_m)
-        shapes.append(Ellipsoid(at(hand), (0.042, 0.05, 0.046), self.skin_rgb))
-        wrist = grip_top + np.array([0.0, -grip_len, 0.0])
+        grip_centre, hand = self._grip_centre_gripper(), self._hand_centre_gripper()
+        shapes.append(Box(at(grip_centre), tuple(GRIP_HALF_M), self.body_rgb))
+        shapes.append(Ellipsoid(at(hand), tuple(HAND_HALF_M), self.skin_rgb))
+        wrist = grip_centre - np.array([0.0, GRIP_HALF_M[1], 0.0])
         elbow = wrist + se3.normalize(np.asarray(self.forearm_dir_gripper)) * self.forearm_length_m
         shapes.append(Capsule(point(wrist), point(elbow), 0.033, self.sleeve_rgb))
         return shapes + plates, plates
+
+    def _grip_centre_gripper(self) -> np.ndarray:
+        centre, half = self.body_box_gripper()
+        return centre - np.array([0.0, half[1] + GRIP_HALF_M[1], 0.0])  # under the body's -y face
+
+    def _hand_centre_gripper(self) -> np.ndarray:
+        return self._grip_centre_gripper() + np.asarray(self.grip_offset_m)
+
+    def hand_occluders(self) -> tuple[BodyBounds, ...]:
+        """The grip and the hand holding it, as ``gripper.json``'s ``occluders`` would declare
+        them (none for a robot's gripper). The hand's box is its bulk, three quarters of the
+        ellipsoid's semi-axes: the box around it would also hide the fingers from rays that
+        pass its rounded edges (over random viewpoints that errs more than the bulk does). The
+        forearm is left out: it leaves away from the fingers, and the box around its slanted
+        capsule would cover far more than it."""
+        if not self.held_by_hand:
+            return ()
+        grip, hand = self._grip_centre_gripper(), self._hand_centre_gripper()
+        bulk = 0.75 * HAND_HALF_M
+        return (BodyBounds(grip - GRIP_HALF_M, grip + GRIP_HALF_M, "occluders[0]"),
+                BodyBounds(hand - bulk, hand + bulk, "occluders[1]"))
+
+    def declared_gripper(self) -> Gripper:
+        """The gripper.json a user of this gripper would write: the given one, with the grip and
+        the hand declared as occluders unless it declares its own."""
+        if self.gripper.occluders or not self.held_by_hand:
+            return self.gripper
+        return replace(self.gripper, occluders=self.hand_occluders())
 
 
 @dataclass(frozen=True)

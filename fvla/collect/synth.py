@@ -85,6 +85,7 @@ class SynthConfig:
     jaw_closed_width_m: float = 0.012
     finger_length_m: float = 0.085
     finger_tag_size_m: float = 0.0  # > 0: the default grippers carry a tag this big on each finger
+    declare_hand: bool = True  # the handheld gripper.json files declare the grip and hand as occluders
     # > 0: each hand carries a small light (a sphere this big, a little in front of its tool point)
     # whose colour tells which way the tool point will have moved cue_lead_s later: a world where
     # only the hand's neighbourhood carries the detail a policy needs (the placement diagnostic's)
@@ -576,7 +577,7 @@ def record_handheld(world: World, config: SynthConfig, top: Tabletop, grippers: 
                     body: BoxBody | None, folder: Path, log: Callable[[str], None]) -> int:
     """Handheld episodes: a person's hands holding the grippers. Returns the frames written."""
     actors = [HandheldGripper(g, body) for g in grippers]
-    write_rig(folder, world.camera, grippers)
+    write_rig(folder, world.camera, [a.declared_gripper() if config.declare_hand else g for a, g in zip(actors, grippers)])
     index, frames, t0_ns = [], 0, EPOCH_NS
     for e in range(config.episodes):
         rng = np.random.default_rng([config.seed, 1, e])

@@ -2,7 +2,7 @@
 
 A jaw view shows the state only where the fingers are in sight: inside the lens's valid field
 and not behind the gripper's own body (``gripper.json``'s ``body`` box, else the box its tags
-span). The closed jaw of a gripper seen from behind usually sits behind its body while the open
+span) or its declared ``occluders`` (the handle, the hand holding it). The closed jaw of a gripper seen from behind usually sits behind its body while the open
 one reaches past it, so a view counts as informative when the fingers would be in sight at
 either end of the travel: then what it shows (fingers, or none where open ones would be) tells
 the state. Where neither could be seen the classifier would only guess, so the frame gets no
@@ -60,6 +60,15 @@ def box_entry(origin: np.ndarray, directions: np.ndarray, box: BodyBounds) -> np
     return _slab_entry(origin, _inverse(directions), box)
 
 
+def _blocked_entry(origin: np.ndarray, inv: np.ndarray, gripper: Gripper) -> np.ndarray:
+    """(N,) where each ray first meets the body or an occluder (inf: none)."""
+    boxes = gripper.blocking_boxes()
+    t = _slab_entry(origin, inv, boxes[0])
+    for box in boxes[1:]:
+        np.minimum(t, _slab_entry(origin, inv, box), out=t)
+    return t
+
+
 def jaw_box_gripper(jaw: Jaw, region_m: float) -> BodyBounds:
     """The space the fingers sweep, in the gripper frame: from the TCP back along the fingers,
     as wide as the open jaw, ``region_m`` beyond the fingers' inner faces to either side
@@ -74,7 +83,7 @@ def finger_sight(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndar
     points_g = finger_points_gripper(gripper.jaw, width_m)
     camera_g = -T[:3, :3].T @ T[:3, 3]
     _, in_field = camera.project(points_g @ T[:3, :3].T + T[:3, 3])
-    hidden = box_entry(camera_g, points_g - camera_g, gripper.body_bounds()) < 1.0
+    hidden = _blocked_entry(camera_g, _inverse(points_g - camera_g), gripper) < 1.0
     return float(np.mean(in_field & ~hidden))
 
 
@@ -114,15 +123,16 @@ class JawRays:
         return cls(gripper, -T[:3, :3].T @ T[:3, 3], _inverse(np.asarray(rays_cam).reshape(-1, 3) @ T[:3, :3]))
 
     @cached_property
-    def _body_t(self) -> np.ndarray:
-        return _slab_entry(self.origin_g, self.inv_g, self.gripper.body_bounds())
+    def _blocked_t(self) -> np.ndarray:
+        return _blocked_entry(self.origin_g, self.inv_g, self.gripper)
 
     def _before_body(self, t: np.ndarray) -> np.ndarray:
-        return np.isfinite(t) & (t <= self._body_t)
+        """The rays that reach ``t`` before the body or an occluder."""
+        return np.isfinite(t) & (t <= self._blocked_t)
 
     def in_sight(self, region_m: float) -> np.ndarray:
-        """(N,) bool: the ray reaches the jaw's box (:func:`jaw_box_gripper`) before the body's,
-        so that what it sees can show the state."""
+        """(N,) bool: the ray reaches the jaw's box (:func:`jaw_box_gripper`) before the body's
+        or an occluder's, so that what it sees can show the state."""
         return self._before_body(_slab_entry(self.origin_g, self.inv_g, jaw_box_gripper(self.gripper.jaw, region_m)))
 
     def fingers(self, width_m: float, thickness_m: float) -> np.ndarray:
