@@ -6,13 +6,16 @@ each state, ``label_gap`` frames around every change left unlabelled, as a perso
 by eye would); each gripper's classifier is trained on it twice, on pose-normalised jaw views
 (ours) and on plain fixed-size crops around the projected TCP (the baseline: the same network,
 training and decoding; the crop's side is the clip's median jaw extent). Both are tested on the
-other episodes, tracked by ``fvla-track run``. The ``finger-tags`` jaw also carries a tag on each
+other episodes, tracked by ``fvla-track run``. Two variants of ours change the gripper.json:
+``ours_tag_box`` declares no body (its tags' box stands in), ``ours_body_only`` no occluders
+(the grip and the hand, which the synthetic session's files declare). The ``finger-tags`` jaw also carries a tag on each
 finger (a fin above the body, facing back): there "ours" uses the opening they measure where they
 are seen and the jaw classifier elsewhere, and the bench adds the two parts alone (``fingers_only``,
 ``jaw_only``) and the measured opening's error against the true one.
 
 Reported per method: frame accuracy of the decoded state on tracked frames (a pose in
-track.csv) and on every frame; the classifier's own accuracy per classified frame (before the
+track.csv) and on every frame; the tracked frames and their errors by the state's source
+(``image``, ``hidden``, ``fingers``, ``decoded``); the classifier's own accuracy per classified frame (before the
 HMM); the same on frames where the jaw can be seen at all (its fingers not hidden behind the
 body or the hand, by ray casting the synthetic gripper at its true pose: from straight behind, no
 image shows the opening); every true transition's error in frames (matched to the nearest
@@ -118,6 +121,7 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
              config: StateConfig, visible: dict) -> dict:
     timer = ViewTimer()
     tracked, every, raw, seen_ok, seen_raw, errors, width_mm = [], [], [], [], [], [], []
+    by_source: dict[str, list[int]] = {}  # source -> [tracked frames, errors among them]
     misses = spurious = 0
     for ep in episodes:
         truth = truth_states(folder, ep)
@@ -137,6 +141,9 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
                 every.append(bool(ok[k]))
                 if status[(name, int(f))] != "lost":
                     tracked.append(bool(ok[k]))
+                    counts = by_source.setdefault(str(s.source[k]), [0, 0])
+                    counts[0] += 1
+                    counts[1] += int(not ok[k])
                     if visible[(ep, name, int(f))]:
                         seen_ok.append(bool(ok[k]))
                 if classified[k]:
@@ -155,6 +162,7 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
 
     return {"accuracy_tracked": _rate(tracked), "accuracy_all_frames": _rate(every), "frames_tracked": len(tracked),
             "frame_errors_tracked": int(len(tracked) - sum(tracked)),
+            "frames_and_errors_by_source": {k: by_source[k] for k in sorted(by_source)},
             "classifier_accuracy": _rate(raw), "accuracy_jaw_visible": _rate(seen_ok),
             "classifier_accuracy_jaw_visible": _rate(seen_raw), "frames_jaw_visible": len(seen_ok),
             "transitions": len(errors) + misses, "transition_errors_frames": sorted(errors, key=abs),
@@ -177,8 +185,12 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
     if not tests:
         raise FvlaError("bench-state needs at least two episodes: one clip and one to test on")
     clip_truth = truth_states(d.folder, clip)
-    # ours_tag_box: a gripper.json that declares no body, whose tags' box stands in for it
-    methods = {"ours": "jaw", "baseline": "crop", "ours_tag_box": "jaw"}
+    # ours_tag_box: a gripper.json that declares no body, whose tags' box stands in for it;
+    # ours_body_only: one that declares no occluders (the grip, the hand), where the session's do
+    variants = {"ours_tag_box": lambda g: replace(g, body=None)}
+    if any(g.occluders for g in d.grippers):
+        variants["ours_body_only"] = lambda g: replace(g, occluders=())
+    methods = {"ours": "jaw", "baseline": "crop", **{name: "jaw" for name in variants}}
     models: dict[str, dict] = {m: {} for m in methods}
     training = {}
     for g in d.grippers:
@@ -187,7 +199,7 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
         labels = clip_labels(clip_truth[g.name], label_gap)
         for method, kind in methods.items():
             started = time.perf_counter()
-            gripper = replace(g, body=None) if method == "ours_tag_box" else g
+            gripper = variants[method](g) if method in variants else g
             try:
                 models[method][g.name] = train_state_model(d.work, clip, d.camera, gripper, labels, config, kind=kind)
             except FvlaError as exc:  # a gripper the clip shows in one state only
@@ -205,7 +217,7 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
               "test_episodes": tests, "jaw_visible_fraction": _rate(list(visible.values())), "training": training}
     bare = [replace(g, finger_tags=()) for g in d.grippers]  # what the classifiers see alone
     runs = {"ours": (d.grippers, models["ours"]), "baseline": (bare, models["baseline"]),
-            "ours_tag_box": ([replace(g, body=None) for g in d.grippers], models["ours_tag_box"])}
+            **{name: ([vary(g) for g in d.grippers], models[name]) for name, vary in variants.items()}}
     if any(g.finger_tags for g in d.grippers):
         runs.update({"fingers_only": (d.grippers, {}), "jaw_only": (bare, models["ours"])})
     for method, (grippers, chosen) in runs.items():
