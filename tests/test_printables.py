@@ -144,6 +144,21 @@ def test_the_layout_command_writes_a_nominal_gripper_and_refuses_what_does_not_f
     assert "unknown paper" in capsys.readouterr().err
 
 
+def test_the_layout_command_declares_occluders_and_refuses_a_bad_box(tmp_path, capsys):
+    out = tmp_path / "g.json"
+    base = ["layout", "--body", "0.10,0.06,0.07", "--tag-size", "0.03", "--name", "left", "--out", str(out)]
+    assert main([*base, "--occluder=-0.014,-0.12,-0.14,0.014,-0.03,-0.1", "--occluder=-0.03,-0.11,-0.15,0.03,-0.04,-0.09"]) == 0
+    made = load_gripper(out)
+    assert len(made.occluders) == 2
+    np.testing.assert_allclose(made.occluders[0].lo_gripper, [-0.014, -0.12, -0.14])
+    np.testing.assert_allclose(made.occluders[1].hi_gripper, [0.03, -0.04, -0.09])
+    capsys.readouterr()
+    assert main([*base, "--occluder=0,0,0,0.1,0.1"]) == 2
+    assert "give six numbers" in capsys.readouterr().err
+    assert main([*base, "--occluder=0,0,0,0.1,-0.1,0.1"]) == 2
+    assert "every max above its min" in capsys.readouterr().err
+
+
 def test_finger_tags_are_laid_out_and_printed_at_their_own_size(tmp_path, capsys):
     out = tmp_path / "g.json"
     assert main(["layout", "--body", "0.10,0.06,0.07", "--tag-size", "0.03", "--name", "left", "--out", str(out),

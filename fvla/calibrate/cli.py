@@ -9,7 +9,7 @@
     fvla-calibrate print target target.json --out target.pdf [--paper a4] [--landscape]
     fvla-calibrate print tags gripper.json --out tags.pdf [--paper a4]
     fvla-calibrate layout --body X,Y,Z --tag-size S --name NAME --out gripper.json [--faces -z:2,+y:2,+x:1,-x:1]
-                          [--finger-tags SIZE[:FACE]]
+                          [--finger-tags SIZE[:FACE]] [--occluder X0,Y0,Z0,X1,Y1,Z1 ...]
     fvla-calibrate bench [--synthetic-frames N] [--gripper-frames N] [--arm-poses N]
 
 ``camera`` fits the fisheye's intrinsics to a video (a well-spread subset of frames is chosen)
@@ -27,12 +27,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 from fvla.calibrate.arms import ArmsConfig
 from fvla.calibrate.calibrate_arms import calibrate_arms
 from fvla.calibrate.calibrate_camera import CameraCalibrationConfig, calibrate_camera
 from fvla.calibrate.calibrate_gripper import calibrate_gripper
+from fvla.calibrate.gripper import BodyBounds
 from fvla.calibrate.layout import LayoutConfig
 from fvla.config import add_config_arguments, load_config
 from fvla.errors import FvlaError, run_command
@@ -89,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     lay.add_argument("--finger-tags", default="",
                      help="a tag on each finger, SIZE (metres) or SIZE:FACE (-z: a fin above the body facing back, "
                           "the default; +y: on the finger's top), ids after the body's")
+    lay.add_argument("--occluder", action="append", default=[], metavar="X0,Y0,Z0,X1,Y1,Z1",
+                     help="a box from corner (X0,Y0,Z0) to (X1,Y1,Z1), metres in the gripper frame, that moves "
+                          "with the gripper and can hide its fingers (the handle, the hand holding it); repeatable")
     lay.add_argument("--out", type=Path, required=True)
     b = sub.add_parser("bench", help="compare with cv2.fisheye.calibrate; prints JSON")
     b.add_argument("--synthetic-frames", type=int, default=240,
@@ -127,6 +134,8 @@ def run(args: argparse.Namespace) -> None:
             size, _, face = args.finger_tags.partition(":")
             gripper = finger_tag_layout(gripper, max(gripper.tag_ids) + 1, _numbers(size, 1, "--finger-tags")[0],
                                         face or "-z", BoxBody(*body))
+        if args.occluder:
+            gripper = replace(gripper, occluders=tuple(_box(text) for text in args.occluder))
         gripper.save(args.out)
         ids = gripper.all_tag_ids()
         print(f"{PROG}: wrote {args.out}: {len(ids)} tags ({len(gripper.finger_tags)} on the fingers), "
@@ -163,6 +172,16 @@ def _numbers(text: str, n: int, option: str) -> list[float]:
     if len(values) != n or min(values) <= 0:
         raise FvlaError(f"{option} {text!r}: give {n} positive numbers in metres, comma-separated")
     return values
+
+
+def _box(text: str) -> BodyBounds:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 6:
+        raise FvlaError(f"--occluder {text!r}: give six numbers in metres, X0,Y0,Z0,X1,Y1,Z1 (two opposite corners)")
+    return BodyBounds(np.array(values[:3]), np.array(values[3:]), f"--occluder {text!r}")
 
 
 def main(argv: list[str] | None = None) -> int:
