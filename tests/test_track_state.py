@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -14,7 +15,7 @@ import pytest
 from fvla.calibrate import se3
 from fvla.calibrate.camera import paper_camera
 from fvla.calibrate.cli import main as calibrate_main
-from fvla.calibrate.gripper import BoxBody, Jaw, box_tag_layout
+from fvla.calibrate.gripper import BodyBounds, BoxBody, Jaw, box_tag_layout
 from fvla.collect.actors import HandheldGripper
 from fvla.collect.synth import SynthConfig, scaled_camera, synth
 from fvla.collect.world import World
@@ -175,6 +176,9 @@ def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
     back.check_gripper(LEFT)
     with pytest.raises(FvlaError, match="trained for gripper 'left'.*not for 'right'"):
         back.check_gripper(RIGHT)
+    hand = BodyBounds(np.array([-0.03, -0.11, -0.15]), np.array([0.03, -0.04, -0.09]))
+    with pytest.raises(FvlaError, match="body or occluders .* differ .* recalibrate"):
+        back.check_gripper(replace(LEFT, occluders=(hand,)))  # the views would be masked otherwise
     (tmp_path / "junk.state").write_bytes(b"not a model")
     with pytest.raises(FvlaError, match="not a state model"):
         load_state_model(tmp_path / "junk.state")

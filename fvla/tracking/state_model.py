@@ -3,6 +3,7 @@ settings it was trained with, and the gripper it belongs to.
 
 ``G.state`` is a torch file holding only tensors and plain values (it loads with
 ``weights_only=True``): the format and version, the gripper's name, tag ids and jaw, the
+boxes (body, occluders) its views were masked with, the
 :class:`~fvla.tracking.jaw.JawViewConfig`, the network's weights and the training summary.
 """
 
@@ -62,10 +63,13 @@ class StateModel:
     view: JawViewConfig
     net: JawNet = field(repr=False)
     summary: dict = field(default_factory=dict)
+    # The body's and the occluders' boxes the views were masked with, [[lo, hi], ...] in metres
+    # (None: a model saved before they were recorded).
+    blocking_m: list | None = None
 
     @classmethod
     def for_gripper(cls, gripper: Gripper, view: JawViewConfig, net: JawNet, summary: dict) -> StateModel:
-        return cls(gripper.name, tuple(gripper.tag_ids), asdict(gripper.jaw), view, net, summary)
+        return cls(gripper.name, tuple(gripper.tag_ids), asdict(gripper.jaw), view, net, summary, _blocking_m(gripper))
 
     def check_gripper(self, gripper: Gripper, source: str = "the state model") -> None:
         """A clear error unless this model was trained for ``gripper``."""
@@ -76,6 +80,12 @@ class StateModel:
         if asdict(gripper.jaw) != self.jaw:
             raise FvlaError(f"{source}: gripper {gripper.name!r}'s jaw in its gripper.json ({asdict(gripper.jaw)}) "
                             f"differs from the one the model was trained with ({self.jaw}); recalibrate the state model")
+        blocking = _blocking_m(gripper)
+        if self.blocking_m is not None and (len(blocking) != len(self.blocking_m)
+                                            or not np.allclose(blocking, self.blocking_m, rtol=0.0, atol=1e-9)):
+            raise FvlaError(f"{source}: gripper {gripper.name!r}'s body or occluders in its gripper.json differ from "
+                            "those the model was trained with, and the jaw views are masked by them; recalibrate the "
+                            "state model")
 
     def predict(self, views: np.ndarray, batch: int = 256) -> np.ndarray:
         """P(open) of each of the (N, C, S, S) views."""
@@ -90,7 +100,7 @@ class StateModel:
         buf = io.BytesIO()
         torch.save({"format": FORMAT, "version": VERSION, "gripper": self.gripper, "tag_ids": list(self.tag_ids),
                     "jaw": self.jaw, "view": asdict(self.view), "weights": self.net.state_dict(),
-                    "summary": self.summary}, buf)
+                    "summary": self.summary, "blocking_m": self.blocking_m}, buf)
         write_bytes_atomic(path, buf.getvalue())
 
 
@@ -113,7 +123,11 @@ def load_state_model(path: str | Path) -> StateModel:
     except (RuntimeError, TypeError, ValueError, KeyError) as exc:
         raise FvlaError(f"{path}: a damaged state model ({exc}); recalibrate it") from None
     return StateModel(str(data["gripper"]), tuple(int(i) for i in data["tag_ids"]), dict(data["jaw"]), view, net,
-                      dict(data.get("summary", {})))
+                      dict(data.get("summary", {})), data.get("blocking_m"))
+
+
+def _blocking_m(gripper: Gripper) -> list:
+    return [[[float(v) for v in box.lo_gripper], [float(v) for v in box.hi_gripper]] for box in gripper.blocking_boxes()]
 
 
 def _augment(views: torch.Tensor, config: StateConfig, generator: torch.Generator) -> torch.Tensor:
