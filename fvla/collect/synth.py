@@ -577,7 +577,8 @@ def record_handheld(world: World, config: SynthConfig, top: Tabletop, grippers: 
                     body: BoxBody | None, folder: Path, log: Callable[[str], None]) -> int:
     """Handheld episodes: a person's hands holding the grippers. Returns the frames written."""
     actors = [HandheldGripper(g, body) for g in grippers]
-    write_rig(folder, world.camera, [a.declared_gripper() if config.declare_hand else g for a, g in zip(actors, grippers)])
+    declared = [a.declared_gripper() if config.declare_hand else a.gripper for a in actors]
+    write_rig(folder, world.camera, declared)
     index, frames, t0_ns = [], 0, EPOCH_NS
     for e in range(config.episodes):
         rng = np.random.default_rng([config.seed, 1, e])

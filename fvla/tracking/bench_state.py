@@ -7,21 +7,22 @@ by eye would); each gripper's classifier is trained on it twice, on pose-normali
 (ours) and on plain fixed-size crops around the projected TCP (the baseline: the same network,
 training and decoding; the crop's side is the clip's median jaw extent). Both are tested on the
 other episodes, tracked by ``fvla-track run``. Two variants of ours change the gripper.json:
-``ours_tag_box`` declares no body (its tags' box stands in), ``ours_body_only`` no occluders
-(the grip and the hand, which the synthetic session's files declare). The ``finger-tags`` jaw also carries a tag on each
-finger (a fin above the body, facing back): there "ours" uses the opening they measure where they
-are seen and the jaw classifier elsewhere, and the bench adds the two parts alone (``fingers_only``,
-``jaw_only``) and the measured opening's error against the true one.
+``ours_tag_box`` declares no body (its tags' box stands in), ``ours_body_only`` no occluders (the
+grip and the hand, which the synthetic session's files declare). The ``finger-tags`` jaw also
+carries a tag on each finger (a fin above the body, facing back): there "ours" uses the opening
+they measure where they are seen and the jaw classifier elsewhere, and the bench adds the two
+parts alone (``fingers_only``, ``jaw_only``) and the measured opening's error against the true
+one.
 
-Reported per method: frame accuracy of the decoded state on tracked frames (a pose in
-track.csv) and on every frame; the tracked frames and their errors by the state's source
-(``image``, ``hidden``, ``fingers``, ``decoded``); the classifier's own accuracy per classified frame (before the
-HMM); the same on frames where the jaw can be seen at all (its fingers not hidden behind the
+Reported per method: frame accuracy of the decoded state on tracked frames (a pose in track.csv)
+and on every frame; the tracked frames and their errors by the state's source (``image``,
+``hidden``, ``fingers``, ``decoded``); the classifier's own accuracy per classified frame (before
+the HMM); the same on frames where the jaw can be seen at all (its fingers not hidden behind the
 body or the hand, by ray casting the synthetic gripper at its true pose: from straight behind, no
-image shows the opening); every true transition's error in frames (matched to the nearest
-decoded change of the same direction within ``match_frames``), misses and spurious changes; and
-the time per classified frame (rendering, network; the rendering thread's CPU time, and its wall
-time, which the reader decoding the next frames on the same cores inflates). Prints one JSON line.
+image shows the opening); every true transition's error in frames (matched to the nearest decoded
+change of the same direction within ``match_frames``), misses and spurious changes; and the time
+per classified frame (rendering, network; the rendering thread's CPU time, and its wall time,
+which the reader decoding the next frames on the same cores inflates). Prints one JSON line.
 """
 
 from __future__ import annotations
