@@ -87,7 +87,7 @@ class HandheldGripper:
                               (th / 2, 0.01, (-(front + 0.012)) / 2), self.finger_rgb))
         if not self.held_by_hand:
             return shapes + plates, plates
-        grip_centre, hand = self._grip_centre_gripper(), self._hand_centre_gripper()
+        grip_centre, hand = self._grip_and_hand_gripper(centre, half)
         shapes.append(Box(at(grip_centre), tuple(GRIP_HALF_M), self.body_rgb))
         shapes.append(Ellipsoid(at(hand), tuple(HAND_HALF_M), self.skin_rgb))
         wrist = grip_centre - np.array([0.0, GRIP_HALF_M[1], 0.0])
@@ -95,12 +95,10 @@ class HandheldGripper:
         shapes.append(Capsule(point(wrist), point(elbow), 0.033, self.sleeve_rgb))
         return shapes + plates, plates
 
-    def _grip_centre_gripper(self) -> np.ndarray:
-        centre, half = self.body_box_gripper()
-        return centre - np.array([0.0, half[1] + GRIP_HALF_M[1], 0.0])  # under the body's -y face
-
-    def _hand_centre_gripper(self) -> np.ndarray:
-        return self._grip_centre_gripper() + np.asarray(self.grip_offset_m)
+    def _grip_and_hand_gripper(self, body_centre: np.ndarray, body_half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The centres of the grip (under the body's -y face) and of the hand on it."""
+        grip = body_centre - np.array([0.0, body_half[1] + GRIP_HALF_M[1], 0.0])
+        return grip, grip + np.asarray(self.grip_offset_m)
 
     def hand_occluders(self) -> tuple[BodyBounds, ...]:
         """The grip and the hand holding it, as ``gripper.json``'s ``occluders`` would declare
@@ -111,7 +109,7 @@ class HandheldGripper:
         capsule would cover far more than it."""
         if not self.held_by_hand:
             return ()
-        grip, hand = self._grip_centre_gripper(), self._hand_centre_gripper()
+        grip, hand = self._grip_and_hand_gripper(*self.body_box_gripper())
         bulk = 0.75 * HAND_HALF_M
         return (BodyBounds(grip - GRIP_HALF_M, grip + GRIP_HALF_M, "occluders[0]"),
                 BodyBounds(hand - bulk, hand + bulk, "occluders[1]"))

@@ -127,18 +127,18 @@ class JawRays:
     def _blocked_t(self) -> np.ndarray:
         return _blocked_entry(self.origin_g, self.inv_g, self.gripper)
 
-    def _before_body(self, t: np.ndarray) -> np.ndarray:
+    def _unblocked_before(self, t: np.ndarray) -> np.ndarray:
         """The rays that reach ``t`` before the body or an occluder."""
         return np.isfinite(t) & (t <= self._blocked_t)
 
     def in_sight(self, region_m: float) -> np.ndarray:
         """(N,) bool: the ray reaches the jaw's box (:func:`jaw_box_gripper`) before the body's
         or an occluder's, so that what it sees can show the state."""
-        return self._before_body(_slab_entry(self.origin_g, self.inv_g, jaw_box_gripper(self.gripper.jaw, region_m)))
+        return self._unblocked_before(_slab_entry(self.origin_g, self.inv_g, jaw_box_gripper(self.gripper.jaw, region_m)))
 
     def fingers(self, width_m: float, thickness_m: float) -> np.ndarray:
         """(N,) bool: the ray would meet a finger of the jaw open to ``width_m`` before the body
         (:func:`finger_boxes_gripper`: where the fingers would show in the image)."""
         right, left = finger_boxes_gripper(self.gripper.jaw, width_m, thickness_m)
-        return self._before_body(np.minimum(_slab_entry(self.origin_g, self.inv_g, right),
+        return self._unblocked_before(np.minimum(_slab_entry(self.origin_g, self.inv_g, right),
                                             _slab_entry(self.origin_g, self.inv_g, left)))
