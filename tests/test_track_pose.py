@@ -112,6 +112,40 @@ def test_single_tag_flip_is_settled_by_the_prediction():
     assert flipped_with <= flipped_without / 2
 
 
+def test_an_older_pose_settles_a_flip_only_when_one_lies_within_the_turn_since():
+    """A gripper lost for half a second and seen again by one tag: it can have turned 15° (30°/s)
+    since its last pose. The flip is settled, and never wrongly, where the two planar solutions
+    lie over three times that apart; a last pose halfway between them settles nothing."""
+    cam = paper_camera()
+    gripper = nominal_gripper("left", 0)
+    obj = gripper.tag_corners_gripper()
+    rng = np.random.default_rng(4)
+    bound = np.radians(15.0)
+    far = settled_far = wrong = ambiguous = halfway_settled = 0
+    for k in range(80):
+        T = looking_at_camera(0.7 * direction(rng.uniform(0, 80), rng.uniform(0, 360)),
+                              roll_deg=rng.uniform(-40, 40), tilt_deg=rng.uniform(0, 50))
+        tag = facing_tags(gripper, T, cam)[0]
+        corners = observed_corners(cam, gripper, T, rng, noise_px=0.25, only={tag})
+        if fit_gripper_pose(cam, gripper, corners, None, CONFIG).ambiguity != "unresolved":
+            continue
+        ambiguous += 1
+        flip = max(pnp_on_rays(cam.unproject(corners[tag])[0], obj[tag]), key=lambda P: errors(P, T)[1])
+        turned = se3.rotation_from_rotvec(se3.normalize(rng.normal(size=3)) * rng.uniform(0.3, 0.95) * bound)
+        old = se3.transform(turned @ T[:3, :3], T[:3, 3] + rng.normal(0, 0.02, 3))
+        fit = fit_gripper_pose(cam, gripper, corners, old, CONFIG, prior_turn_rad=bound)
+        wrong += fit.ambiguity == "resolved" and errors(fit.T_cam_gripper, T)[1] > errors(fit.T_cam_gripper, flip)[1]
+        if np.radians(errors(flip, T)[1]) > 3.2 * bound:
+            far += 1
+            settled_far += fit.ambiguity == "resolved"
+        half = T[:3, :3] @ se3.rotation_from_rotvec(se3.rotvec_from_rotation(T[:3, :3].T @ flip[:3, :3]) / 2)
+        middle = fit_gripper_pose(cam, gripper, corners, se3.transform(half, T[:3, 3]), CONFIG, prior_turn_rad=bound)
+        halfway_settled += middle.ambiguity == "resolved"
+    assert ambiguous >= 10 and far >= 5, (ambiguous, far)
+    assert wrong == 0 and settled_far == far
+    assert halfway_settled <= 0.1 * ambiguous
+
+
 def test_a_tag_inconsistent_with_the_body_is_dropped():
     cam = paper_camera()
     gripper = nominal_gripper("left", 0)

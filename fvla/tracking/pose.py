@@ -116,9 +116,13 @@ def _rotation_gap(A: np.ndarray, B: np.ndarray) -> float:
 
 
 def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[int, np.ndarray],
-                     prior: np.ndarray | None, config: DetectConfig) -> PoseFit | None:
+                     prior: np.ndarray | None, config: DetectConfig,
+                     prior_turn_rad: float | None = None) -> PoseFit | None:
     """The gripper's pose from its tags' corners (fisheye pixels, pupil's order); ``prior``, the
-    predicted pose, settles planar flips. None when no pose explains the corners."""
+    predicted pose, settles planar flips: the flip nearest to it in rotation wins. An older prior
+    (the gripper was lost a while) comes with ``prior_turn_rad``, how far the gripper can have
+    turned since: it settles a flip only when one candidate lies that near and the others over
+    twice as far. None when no pose explains the corners."""
     obj = gripper.tag_corners_gripper()
     frames = dict(zip(gripper.tag_ids, gripper.T_gripper_tag))
     uv, rays = {}, {}
@@ -164,9 +168,16 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
     T, inliers, err = refined[0]
     flips = [s for s in refined[1:] if _rotation_gap(s[0], T) > np.radians(10.0)
              and s[2] < config.ambiguity_ratio * err + config.ambiguity_px]
-    ambiguity = ("resolved" if prior is not None else "unresolved") if flips else ""
-    if flips and prior is not None:
-        T, inliers, err = min([refined[0], *flips], key=lambda s: _rotation_gap(s[0], prior))
+    ambiguity = ""
+    if flips:
+        ranked = sorted([refined[0], *flips], key=lambda s: _rotation_gap(s[0], prior)) if prior is not None else []
+        # An older prior: the true pose lies within the turn of it, and its flip, to be told
+        # apart despite the tag's own noise, beyond twice that.
+        settled = bool(ranked) and (prior_turn_rad is None or (_rotation_gap(ranked[0][0], prior) <= prior_turn_rad
+                                                              and _rotation_gap(ranked[1][0], prior) > 2 * prior_turn_rad))
+        ambiguity = "resolved" if settled else "unresolved"
+        if settled:
+            T, inliers, err = ranked[0]
 
     # Tags that still disagree with the body once it is fitted: dropped, the rest refitted.
     sub = corners.subset(inliers)

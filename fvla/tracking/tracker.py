@@ -146,9 +146,17 @@ class GripperTracker:
             return None
         return predict_pose(track.history, t_ns, self.config.max_prediction_s)
 
-    def _fresh(self, track: _Track, t_ns: int) -> bool:
-        """Whether the gripper's prediction is recent enough to settle a planar flip."""
-        return track.unseen_s(t_ns) <= self.config.max_prediction_s
+    def _flip_prior(self, track: _Track, t_ns: int, prediction: np.ndarray | None
+                    ) -> tuple[np.ndarray | None, float | None]:
+        """The pose that may settle a planar flip, and (for an older one) how far the gripper
+        can have turned since: a gripper lost for a moment has turned little, so its last pose
+        still tells the true pose from a flip that lies further away than that."""
+        unseen = track.unseen_s(t_ns)
+        if unseen <= self.config.max_prediction_s:
+            return prediction, None
+        if unseen <= self.config.reacquire_s:
+            return track.history[-1][1], math.radians(self.config.lost_turn_deg_per_s * unseen)
+        return None, None
 
     def _pad_rad(self, track: _Track, t_ns: int) -> float:
         """Extra half-angle for a gripper not seen for a while: it may have moved anywhere within
@@ -208,8 +216,8 @@ class GripperTracker:
         tags = [s for s in seen if s.tag_id in body]
         finger = [s for s in seen if s.tag_id not in body]
         good = {s.tag_id: s.corners_px for s in tags if not s.rejected}
-        prior = prediction if self._fresh(track, t_ns) else None
-        fit = fit_gripper_pose(self.camera, track.gripper, good, prior, self.config) if good else None
+        prior, turn = self._flip_prior(track, t_ns, prediction)
+        fit = fit_gripper_pose(self.camera, track.gripper, good, prior, self.config, turn) if good else None
         if fit is not None and fit.ambiguity == "unresolved":
             tags = [s if s.rejected else _mark(s, "ambiguous") for s in tags]
             fit = None  # a planar flip nothing can settle: no pose beats a wrong one
