@@ -56,6 +56,27 @@ def test_fit_recovers_a_220_degree_camera_from_corners_past_90_degrees():
     assert calib.std["fx"] < 0.1
 
 
+def test_synthetic_boards_stay_on_a_sensor_that_crops_the_image_circle():
+    """A full-frame fisheye (1920x1080, 200°: the sensor cuts the circle above and below): the
+    synthetic world's calibration boards land on the sensor, a checkerboard wholly inside the
+    field (it is found only whole), and they still spread over the image."""
+    cam = FisheyeCamera(width=1920, height=1080, K=[[560.0, 0, 958.2], [0, 561.0, 541.7], [0, 0, 1]],
+                        D=[0.04, -0.01, 0.002, -0.0003], max_fov_deg=200.0)
+    assert not cam.field_inside_image()
+    rng = np.random.default_rng(5)
+    for board in (AprilGrid(), Checkerboard(rows=6, cols=8, square_m=0.04)):
+        w, h = board.size_m()
+        outline = np.array([[x * w, y * h, 0.0] for x in np.linspace(0, 1, 9) for y in np.linspace(0, 1, 9)])
+        centres = []
+        for T in board_poses(cam, board, 24, rng):
+            uv, valid = cam.project(outline @ T[:3, :3].T + T[:3, 3])
+            assert cam.in_image(uv[valid]).all()
+            assert valid.all() or isinstance(board, AprilGrid)
+            centres.append(uv[valid].mean(axis=0))
+        c = np.array(centres)
+        assert np.ptp(c[:, 0]) > 0.6 * cam.width and np.ptp(c[:, 1]) > 0.5 * cam.height
+
+
 def test_outlier_corners_and_a_wrong_view_are_rejected_and_reported():
     truth = scaled_camera(paper_camera(), 0.5)
     views = projected_views(truth, Checkerboard(rows=6, cols=8, square_m=0.04), 16, noise_px=0.1, seed=3)

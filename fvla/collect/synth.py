@@ -430,23 +430,37 @@ def board_quad(target: Target, px_per_m: float) -> tuple[np.ndarray, np.ndarray,
     return image, T_target_quad, w / 2 + margin, h / 2 + margin
 
 
-def board_poses(camera: FisheyeCamera, target: Target, n_key: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """Key poses T_cam_target that together cover the field: directions spread by solid angle
+def board_poses(camera: FisheyeCamera, target: Target, n_key: int, rng: np.random.Generator,
+                attempts: int = 200) -> list[np.ndarray]:
+    """Key poses T_cam_target that together cover the image: directions spread by solid angle
     out to 95% of the rim, distances where the board spans a fair part of the view, tilts up
-    to 50° so that the focal length and distortion separate."""
+    to 50° so that the focal length and distortion separate. No part of a board inside the valid
+    field falls off the sensor (a sensor that crops the image circle, as a full-frame fisheye
+    does, loses the directions off its edges), and a checkerboard, which is found only whole,
+    lies wholly inside the field; a stratum with no such pose gives way to any direction."""
+    whole = isinstance(target, Checkerboard)
     w, h = target.size_m()
+    # a grid over the board: the fisheye bends its edges, so the corners alone do not bound it
+    grid_target = np.array([[x * w, y * h, 0.0] for x in np.linspace(0, 1, 9) for y in np.linspace(0, 1, 9)])
+    cos_max = np.cos(0.95 * camera.theta_max_rad)
     poses = []
     for k in range(n_key):
-        cos_max = np.cos(0.95 * camera.theta_max_rad)
-        u = (k + rng.uniform()) / n_key  # stratified in cos θ: even cover of the image circle
-        theta = np.arccos(1 - u * (1 - cos_max))
-        phi = rng.uniform(0, 2 * np.pi)
-        d = np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
-        dist = rng.uniform(1.3, 2.2) * max(w, h)
-        z = se3.normalize(d + se3.normalize(rng.normal(size=3)) * np.tan(np.radians(rng.uniform(0, 50))))
-        R = se3.rotation_between([0.0, 0.0, 1.0], z) @ se3.rotation_about_z(rng.uniform(0, 2 * np.pi))
-        centre = d * dist
-        poses.append(se3.transform(R, centre - R @ np.array([w / 2, h / 2, 0.0])))
+        for attempt in range(attempts):
+            stratum = (k + rng.uniform()) / n_key if attempt < attempts // 2 else rng.uniform()
+            theta = np.arccos(1 - stratum * (1 - cos_max))  # stratified in cos θ: even cover
+            phi = rng.uniform(0, 2 * np.pi)
+            d = np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+            dist = rng.uniform(1.3, 2.2) * max(w, h)
+            z = se3.normalize(d + se3.normalize(rng.normal(size=3)) * np.tan(np.radians(rng.uniform(0, 50))))
+            R = se3.rotation_between([0.0, 0.0, 1.0], z) @ se3.rotation_about_z(rng.uniform(0, 2 * np.pi))
+            T = se3.transform(R, d * dist - R @ np.array([w / 2, h / 2, 0.0]))
+            uv, valid = camera.project(grid_target @ R.T + T[:3, 3])
+            if camera.in_image(uv[valid]).all() and (valid.all() or not whole):
+                break
+        else:
+            raise FvlaError(f"synth: found no pose of the {type(target).__name__} that this camera sees "
+                            f"on its {camera.width}x{camera.height} sensor; use a smaller target or a wider image")
+        poses.append(T)
     return poses
 
 
