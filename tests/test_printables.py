@@ -93,17 +93,18 @@ def test_a_target_too_big_for_the_paper_is_warned_about_and_not_cut(tmp_path):
     assert len(TagDetector().detect(grey)) == 64  # every tag on the (larger) page
 
 
-def test_a_grippers_tags_print_at_true_size_with_their_ids_upright(tmp_path):
-    gripper = box_tag_layout("left", 12, 0.025)
+@pytest.mark.parametrize("family, modules", [("tag36h11", 8), ("tag25h9", 7)])
+def test_a_grippers_tags_print_at_true_size_with_their_ids_upright(tmp_path, family, modules):
+    gripper = box_tag_layout("left", 12, 0.025, family=family)
     printed = tags_pdf(gripper, tmp_path / "tags.pdf", "a4")
     # 600 dpi: the rasteriser fattens every fill by about a third of a pixel per edge, 0.1 % of a
     # 25 mm tag here (a ruler on paper sees the ink, not this)
     grey = raster(printed.path, 2 * DPI)
     px_per_mm = 2 * DPI / 25.4
-    found = {d.tag_id: d.corners_px for d in TagDetector().detect(grey)}
+    found = {d.tag_id: d.corners_px for d in TagDetector(family).detect(grey)}
     assert set(found) == set(gripper.tag_ids)
     model = tag_corners_tag(gripper.tag_size_m)[:, :2] * 1000
-    module_px = 25 / 8 * px_per_mm
+    module_px = 25 / modules * px_per_mm
     for tag_id, image in found.items():
         _, rotation, residual = fit_similarity(model, image)
         assert abs(rotation) < 0.1 and residual.max() < 1.0  # upright: the tag frame's -y is the page's up
@@ -114,11 +115,12 @@ def test_a_grippers_tags_print_at_true_size_with_their_ids_upright(tmp_path):
         column = grey[int(y0 - module_px):int(y1 + module_px), int(x0 + module_px / 2)]
         for profile in (row, column):
             length_mm = float((255.0 - profile).sum() / 255.0) / px_per_mm
-            assert abs(length_mm / 25.0 - 1) < 0.002, (tag_id, length_mm)  # 25 mm, within 0.2 %
+            # 25 mm within 0.3 %: 0.1 % of ink spread and one raster pixel (0.042 mm)
+            assert abs(length_mm / 25.0 - 1) < 0.003, (tag_id, length_mm)
         np.testing.assert_allclose(image.min(axis=0) / px_per_mm, printed.placed_mm[tag_id], atol=0.15)
         # the quiet zone: two modules of white around the black square
-        x0, y0 = (image.min(axis=0) - 2 * 25 / 8 * px_per_mm * 0.9).astype(int)
-        x1, y1 = (image.max(axis=0) + 2 * 25 / 8 * px_per_mm * 0.9).astype(int)
+        x0, y0 = (image.min(axis=0) - 2 * module_px * 0.9).astype(int)
+        x1, y1 = (image.max(axis=0) + 2 * module_px * 0.9).astype(int)
         ring = grey[y0:y1, x0:x1].copy()
         inner = (image.min(axis=0) - [x0, y0] - 2).astype(int), (image.max(axis=0) - [x0, y0] + 2).astype(int)
         ring[inner[0][1]:inner[1][1], inner[0][0]:inner[1][0]] = 255

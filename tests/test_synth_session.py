@@ -234,11 +234,11 @@ def test_robot_session_logs_end_effector_poses_that_match_the_truth(tmp_path):
 
 
 def test_a_users_own_gripper_layout_is_drawn_where_its_truth_says(tmp_path):
-    """A gripper.json that is not the nominal layout (smaller tags, other ids, a body fitted
-    around them) renders, and its tags land where the truth projects them."""
+    """A gripper.json that is not the nominal layout (smaller tags of another family, other
+    ids, a body fitted around them) renders, and its tags land where the truth projects them."""
     from fvla.calibrate.gripper import BoxBody, Jaw, box_tag_layout
-    mine = box_tag_layout("mine", 40, tag_size_m=0.028, body=BoxBody(0.09, 0.05, 0.06),
-                          jaw=Jaw(0.07, 0.01, 0.06))
+    mine = box_tag_layout("mine", 20, tag_size_m=0.028, body=BoxBody(0.09, 0.05, 0.06),
+                          jaw=Jaw(0.07, 0.01, 0.06), family="tag25h9")
     mine.save(tmp_path / "mine.json")
     out = tmp_path / "s"
     assert main(["synth", "--out", str(out), "--episodes", "1", "--seconds", "0.2",
@@ -248,13 +248,13 @@ def test_a_users_own_gripper_layout_is_drawn_where_its_truth_says(tmp_path):
     assert {r["gripper"] for r in truth} == {"mine"}
     camera = load_camera(out / "handheld" / "camera.json")
     frame = next(read_frames(out / "handheld" / "ep000.mp4"))
-    found = {d.tag_id: d for d in TagDetector().detect(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY))}
+    found = {d.tag_id: d for d in TagDetector("tag25h9").detect(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY))}
     T = se3.matrix_from_pose7([float(truth[0][c]) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
     corners = mine.tag_corners_gripper()
     checked = 0
     for tag_id in (int(i) for i in truth[0]["visible_ids"].split(";") if i):
         if tag_id in found:
             uv, _ = camera.project(corners[tag_id] @ T[:3, :3].T + T[:3, 3])
-            assert np.median(np.linalg.norm(found[tag_id].corners_px - uv, axis=1)) < 0.3
+            assert np.median(np.linalg.norm(found[tag_id].corners_px - uv, axis=1)) < 0.2
             checked += 1
-    assert checked >= 1 and set(found) <= set(range(40, 46))
+    assert checked >= 1 and set(found) <= set(range(20, 26))

@@ -86,6 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     lay.add_argument("--body", required=True, help="the body's size in metres: X,Y,Z (jaw-opening, up, depth)")
     lay.add_argument("--faces", default="-z:2,+y:2,+x:1,-x:1", help="tags per face, as FACE:COUNT items")
     lay.add_argument("--tag-size", type=float, required=True, help="the tags' black square, metres")
+    lay.add_argument("--family", default="tag36h11", help="the AprilTag family (tag36h11, tag25h9, tag16h5)")
     lay.add_argument("--first-id", type=int, default=0)
     lay.add_argument("--name", required=True, help="the gripper's name (the arm slot it fills)")
     lay.add_argument("--jaw", default="0.084,0.012,0.085",
@@ -129,7 +130,8 @@ def run(args: argparse.Namespace) -> None:
         from fvla.calibrate.gripper import BoxBody, Jaw, box_tag_layout, finger_tag_layout
 
         body, jaw = (_numbers(v, 3, option) for v, option in ((args.body, "--body"), (args.jaw, "--jaw")))
-        gripper = box_tag_layout(args.name, args.first_id, args.tag_size, BoxBody(*body), Jaw(*jaw), faces=args.faces)
+        gripper = box_tag_layout(args.name, args.first_id, args.tag_size, BoxBody(*body), Jaw(*jaw), faces=args.faces,
+                                 family=args.family)
         if args.finger_tags:
             size, _, face = args.finger_tags.partition(":")
             gripper = finger_tag_layout(gripper, max(gripper.tag_ids) + 1, _numbers(size, 1, "--finger-tags")[0],

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from fvla.calibrate import se3
+from fvla.calibrate.tags import black_square_modules
 from fvla.errors import FvlaError
 from fvla.files import read_json, write_text_atomic
 
@@ -268,15 +269,16 @@ def parse_faces(spec: str) -> list[tuple[np.ndarray, int]]:
 
 def box_tag_layout(name: str, first_id: int, tag_size_m: float = 0.03,
                    body: BoxBody = BoxBody(), jaw: Jaw = Jaw(), proud_m: float = 0.0005,
-                   faces: str = GN01_FACES) -> Gripper:
+                   faces: str = GN01_FACES, family: str = "tag36h11") -> Gripper:
     """A nominal layout of tags on a box body (by default the GN01-like one, six tags: the body is
     held by a pistol grip under its -y face), glued ``proud_m`` off their faces, ids from
     ``first_id`` in the order of ``faces``. The tags of one face sit side by side along its
     longer edge, each centred in an equal share of it; a tag with its white border (10/8 of its
-    size) must fit its share."""
+    size for tag36h11) must fit its share."""
     half = body.half_extents_m()
     centre = body.centre_gripper(jaw)
-    quiet = tag_size_m * 10 / 8  # the tag with its one-module white border
+    modules = black_square_modules(family)
+    quiet = tag_size_m * (modules + 2) / modules  # the tag with its one-module white border
     poses = []
     for normal, count in parse_faces(faces):
         axis = int(np.argmax(np.abs(normal)))
@@ -292,7 +294,7 @@ def box_tag_layout(name: str, first_id: int, tag_size_m: float = 0.03,
             offset[along] = ((i + 0.5) / count - 0.5) * 2 * half[along]
             t = centre + offset + normal * (half[axis] + proud_m)
             poses.append(se3.transform(_face_tag_rotation(normal), t))
-    return Gripper(name=name, tag_family="tag36h11", tag_size_m=tag_size_m,
+    return Gripper(name=name, tag_family=family, tag_size_m=tag_size_m,
                    tag_ids=tuple(range(first_id, first_id + len(poses))), T_gripper_tag=tuple(poses), jaw=jaw,
                    body=body.bounds(jaw))
 
@@ -311,7 +313,8 @@ def finger_tag_layout(gripper: Gripper, first_id: int, size_m: float, face: str 
 
     ``inset_m`` keeps the plate that far from the finger's root (a fin) or tip (on top).
     """
-    quiet = size_m * 10 / 8  # the tag with its white border
+    modules = black_square_modules(gripper.tag_family)
+    quiet = size_m * (modules + 2) / modules  # the tag with its white border
     jaw = gripper.jaw
     if face == "-z":
         centre = [quiet / 2, body.size_y_m / 2 + fin_clearance_m + quiet / 2, -jaw.finger_length_m + inset_m]

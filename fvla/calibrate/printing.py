@@ -2,7 +2,8 @@
 the tags of a ``gripper.json``, each page carrying what is needed to check the print.
 
 Sizes are what the software assumes: an AprilTag's size is the edge of its black square (its
-modules are that over 8 for tag36h11's 6x6 data plus border), a checkerboard's square its edge.
+modules are that over 8 for tag36h11's 6x6 data plus border, over 7 for tag25h9, over 6 for
+tag16h5), a checkerboard's square its edge.
 Every page has a 100 mm scale bar to measure with a ruler, and the parameters printed in its
 margin; print at "actual size" (no fit-to-page). Tags are drawn from the AprilTag family's own
 codes in the AprilTag project's orientation (:mod:`fvla.calibrate.tags`). The PDFs are
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from fvla.calibrate.gripper import Gripper
-from fvla.calibrate.tags import tag_cells
+from fvla.calibrate.tags import black_square_modules, tag_cells
 from fvla.calibrate.target import AprilGrid, Checkerboard, Target
 from fvla.errors import FvlaError
 from fvla.files import write_bytes_atomic
@@ -106,9 +107,7 @@ def target_pdf(target: Target, out: str | Path, paper: str = "a4", landscape: bo
     is put on a page just big enough, with a warning that names a paper that fits."""
     out = Path(out)
     if isinstance(target, AprilGrid):
-        if target.tag_family != "tag36h11":
-            raise FvlaError(f"printing supports tag36h11 AprilGrids (DESIGN.md's target), not {target.tag_family}")
-        module = target.tag_size_m * 1000 / 8
+        module = target.tag_size_m * 1000 / black_square_modules(target.tag_family)
         quiet = max(target.tag_spacing * target.tag_size_m * 1000, module)  # white around the grid, as a tag needs
         w_mm, h_mm = (v * 1000 for v in target.size_m())
         params = (f"AprilGrid {target.tag_family}: {target.rows} x {target.cols} tags, ids {target.first_id}.."
@@ -167,8 +166,7 @@ def tags_pdf(gripper: Gripper, out: str | Path, paper: str = "a4", margin_mm: fl
     zone of two modules with cut marks at its corners, its id and face (or finger), and an arrow
     to the tag frame's up (-y): glue it so."""
     out = Path(out)
-    if gripper.tag_family != "tag36h11":
-        raise FvlaError(f"printing supports tag36h11 grippers, not {gripper.tag_family}")
+    modules = black_square_modules(gripper.tag_family)  # also: a family this project cannot draw is an error
     items = [(tag_id, gripper.tag_size_m * 1000, f"face {_face(T)}") for tag_id, T in zip(gripper.tag_ids, gripper.T_gripper_tag)]
     items += [(f.tag_id, f.size_m * 1000, f"finger, {_face(f.T_gripper_tag_shut)} side") for f in gripper.finger_tags]
     largest = max(size for _, size, _ in items)
@@ -183,7 +181,7 @@ def tags_pdf(gripper: Gripper, out: str | Path, paper: str = "a4", margin_mm: fl
     pdf = _Page(page, out.stem)
     placed = {}
     for k, (tag_id, size, where) in enumerate(items):
-        module = size / 8
+        module = size / modules
         quiet = 2 * module
         r, c = divmod(k, cols)
         qx = margin_mm + c * cell_w + 4.0

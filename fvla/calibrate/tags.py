@@ -33,3 +33,9 @@ def tag_cells(family: str, tag_id: int) -> np.ndarray:
     n = dictionary.markerSize + 2
     cells = cv2.aruco.generateImageMarker(dictionary, int(tag_id), n) > 127
     return np.pad(np.rot90(cells, 2), 1, constant_values=True).astype(np.uint8)
+
+
+def black_square_modules(family: str) -> int:
+    """Modules across the tag's black square, the side ``tag_size_m`` measures (8 for tag36h11,
+    7 for tag25h9, 6 for tag16h5): one module is ``tag_size_m`` divided by this."""
+    return int(tag_cells(family, 0).shape[0]) - 2

@@ -72,10 +72,12 @@ class HandheldGripper:
             return T[:3, :3] @ np.asarray(p_g) + T[:3, 3]
 
         centre, half = self.body_box_gripper()
-        plates = [Quad(T @ T_tag, g.tag_size_m * 10 / 16, g.tag_size_m * 10 / 16, img)
+        # A plate is the black square and its one-module quiet zone: (modules + 2) / modules as wide.
+        scale = (self._plates[0].shape[0] / (self._plates[0].shape[0] - 2)) / 2
+        plates = [Quad(T @ T_tag, g.tag_size_m * scale, g.tag_size_m * scale, img)
                   for T_tag, img in zip(g.T_gripper_tag, self._plates)]
         if fingers:
-            plates += [Quad(T @ f.T_gripper_tag(gap_m), f.size_m * 10 / 16, f.size_m * 10 / 16, img)
+            plates += [Quad(T @ f.T_gripper_tag(gap_m), f.size_m * scale, f.size_m * scale, img)
                        for f, img in zip(g.finger_tags, self._plates[len(g.tag_ids):])]
         th = self.finger_thickness_m
         front = centre[2] + half[2]  # the body's face toward the fingers

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fvla.calibrate.tags import tag_cells
+from fvla.calibrate.tags import black_square_modules, tag_cells
 from fvla.calibrate.target import AprilGrid, Checkerboard
 
 BLACK, WHITE = 0.04, 0.92  # printed ink and paper albedo
@@ -18,7 +18,7 @@ def tag_albedo(family: str, tag_id: int) -> np.ndarray:
 def aprilgrid_image(grid: AprilGrid, px_per_m: float) -> tuple[np.ndarray, float]:
     """The printed AprilGrid (white margin of one spacing around it) as an albedo image, and
     the margin in metres: the target frame's origin lies ``margin`` in from the top-left."""
-    module = grid.tag_size_m / 8
+    module = grid.tag_size_m / black_square_modules(grid.tag_family)
     margin = max(grid.tag_spacing * grid.tag_size_m, module)
     width, height = grid.size_m()
     px = int(np.ceil(max(px_per_m, 8 / module)))  # at least 8 texels per module
