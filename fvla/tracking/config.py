@@ -20,10 +20,10 @@ class DetectConfig:
     track_pad_deg: float = 1.5  # ... plus this, for the prediction's error
     track_max_px: int = 480  # larger views are rendered at a lower zoom
     track_min_px: int = 96
-    max_prediction_s: float = 0.25  # extrapolate a pose at most this far past its last measurement;
-    # a prediction this recent settles a single tag's planar flip; an older pose (up to
-    # reacquire_s) settles one only when a single flip lies within what the gripper can have
-    lost_turn_deg_per_s: float = 45.0  # turned since, at this rate
+    max_prediction_s: float = 0.25  # extrapolate a pose at most this far past its last
+    # measurement; a prediction this recent settles a single tag's planar flip
+    lost_turn_deg_per_s: float = 45.0  # an older pose (up to reacquire_s) settles one only where
+    # one flip lies within what the gripper can have turned since, at this rate, the other beyond twice that
     reacquire_s: float = 1.0  # a lost gripper is looked for around its last pose this long
 
     # -- the search: crops tiling the fisheye's image circle ------------------------------------

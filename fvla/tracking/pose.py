@@ -170,14 +170,15 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
              and s[2] < config.ambiguity_ratio * err + config.ambiguity_px]
     ambiguity = ""
     if flips:
-        ranked = sorted([refined[0], *flips], key=lambda s: _rotation_gap(s[0], prior)) if prior is not None else []
-        # An older prior: the true pose lies within the turn of it, and its flip, to be told
-        # apart despite the tag's own noise, beyond twice that.
-        settled = bool(ranked) and (prior_turn_rad is None or (_rotation_gap(ranked[0][0], prior) <= prior_turn_rad
-                                                              and _rotation_gap(ranked[1][0], prior) > 2 * prior_turn_rad))
-        ambiguity = "resolved" if settled else "unresolved"
-        if settled:
-            T, inliers, err = ranked[0]
+        ambiguity = "unresolved"
+        if prior is not None:
+            ranked = sorted([refined[0], *flips], key=lambda s: _rotation_gap(s[0], prior))
+            near, rival = (_rotation_gap(s[0], prior) for s in ranked[:2])
+            # An older prior: the true pose lies within the turn of it, and a flip that can be
+            # told from it despite the tag's own noise lies beyond twice that.
+            if prior_turn_rad is None or (near <= prior_turn_rad and rival > 2 * prior_turn_rad):
+                T, inliers, err = ranked[0]
+                ambiguity = "resolved"
 
     # Tags that still disagree with the body once it is fitted: dropped, the rest refitted.
     sub = corners.subset(inliers)
