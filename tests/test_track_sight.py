@@ -4,6 +4,8 @@ from in front and from behind, and the jaw view's mask against the synthetic wor
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import json
 
 import numpy as np
@@ -154,14 +156,19 @@ def sight_by_ray_casting(actor: HandheldGripper, T_cam_gripper: np.ndarray, widt
 
 
 def test_declared_occluders_round_trip_and_refuse_a_bad_box(tmp_path):
-    g = HELD.declared_gripper()
-    assert len(g.occluders) == 2 and HandheldGripper(LEFT, None, held_by_hand=False).declared_gripper().occluders == ()
-    grip, hand = g.occluders
+    g = HELD.declared_gripper(rail=True)
+    assert len(g.occluders) == 3
+    for a, b in zip(HELD.declared_gripper().occluders, g.occluders[1:]):  # the grip and the hand
+        np.testing.assert_allclose(a.lo_gripper, b.lo_gripper)
+    robot = HandheldGripper(LEFT, None, held_by_hand=False)
+    assert robot.declared_gripper().occluders == () and len(robot.declared_gripper(rail=True).occluders) == 1
+    rail, grip, hand = g.occluders
+    assert rail.lo_gripper[2] == pytest.approx(LEFT.body.hi_gripper[2])  # the rail stands in front of the body
     assert grip.hi_gripper[1] <= LEFT.body.lo_gripper[1] + 1e-12  # the grip hangs under the body
     g.save(tmp_path / "g.json")
     back = load_gripper(tmp_path / "g.json")
-    np.testing.assert_allclose(back.occluders[1].lo_gripper, hand.lo_gripper)
-    assert len(back.blocking_boxes()) == 3
+    np.testing.assert_allclose(back.occluders[2].lo_gripper, hand.lo_gripper)
+    assert len(back.blocking_boxes()) == 4
     data = json.loads((tmp_path / "g.json").read_text())
     data["occluders"][1]["max_m"][2] = data["occluders"][1]["min_m"][2] - 0.01
     (tmp_path / "bad.json").write_text(json.dumps(data))
@@ -191,15 +198,17 @@ def test_the_hand_hides_the_closed_fingers_from_below_and_the_jaw_view_drops_it(
     assert not kept[hand].any() and kept[fingers].mean() > 0.9
 
 
-def test_over_random_viewpoints_the_declared_hand_makes_the_sight_test_agree_with_ray_casting_more_often():
+def test_over_random_viewpoints_each_declared_occluder_makes_the_sight_test_agree_with_ray_casting_more_often():
     rng = np.random.default_rng(1)
-    declared = HELD.declared_gripper()
-    wrong = {"body only": 0, "body and hand": 0}
+    variants = {"body only": LEFT, "body and hand": HELD.declared_gripper(),
+                "body, rail and hand": HELD.declared_gripper(rail=True)}
+    wrong = dict.fromkeys(variants, 0)
     for _ in range(300):
         eye = se3.normalize(rng.normal(size=3)) * rng.uniform(0.3, 0.8)
         T = looking_at(eye, np.array([0.0, 0.0, -0.05]) + rng.normal(size=3) * 0.02)
         for w in (LEFT.jaw.closed_width_m, LEFT.jaw.open_width_m):
             seen = sight_by_ray_casting(HELD, T, w) >= 0.5
-            wrong["body only"] += (finger_sight(CAM, LEFT, T, w) >= 0.5) != seen
-            wrong["body and hand"] += (finger_sight(CAM, declared, T, w) >= 0.5) != seen
+            for name, g in variants.items():
+                wrong[name] += (finger_sight(CAM, g, T, w) >= 0.5) != seen
     assert wrong["body and hand"] < 0.7 * wrong["body only"], wrong
+    assert wrong["body, rail and hand"] < 0.5 * wrong["body and hand"], wrong

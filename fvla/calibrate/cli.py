@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "the default; +y: on the finger's top), ids after the body's")
     lay.add_argument("--occluder", action="append", default=[], metavar="X0,Y0,Z0,X1,Y1,Z1",
                      help="a box from corner (X0,Y0,Z0) to (X1,Y1,Z1), metres in the gripper frame, that moves "
-                          "with the gripper and can hide its fingers (the handle, the hand holding it); repeatable")
+                          "with the gripper and can hide its fingers (the rail they slide on, the handle, the hand holding it); repeatable")
     lay.add_argument("--out", type=Path, required=True)
     b = sub.add_parser("bench", help="compare with cv2.fisheye.calibrate; prints JSON")
     b.add_argument("--synthetic-frames", type=int, default=240,

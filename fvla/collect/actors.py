@@ -82,8 +82,8 @@ class HandheldGripper:
         th = self.finger_thickness_m
         front = centre[2] + half[2]  # the body's face toward the fingers
         shapes: list[Shape] = [Box(at(centre), half, self.body_rgb)]
-        rail_half = (g.jaw.open_width_m / 2 + th, 0.011, 0.006)
-        shapes.append(Box(at([0.0, 0.0, front + 0.006]), rail_half, self.finger_rgb))
+        rail_centre, rail_half = self._rail_gripper(front)
+        shapes.append(Box(at(rail_centre), tuple(rail_half), self.finger_rgb))
         for side in (-1.0, 1.0) if fingers else ():
             shapes.append(Box(at([side * (gap_m / 2 + th / 2), 0.0, (front + 0.012) / 2]),
                               (th / 2, 0.01, (-(front + 0.012)) / 2), self.finger_rgb))
@@ -97,31 +97,44 @@ class HandheldGripper:
         shapes.append(Capsule(point(wrist), point(elbow), 0.033, self.sleeve_rgb))
         return shapes + plates, plates
 
+    def _rail_gripper(self, body_front_z: float) -> tuple[np.ndarray, np.ndarray]:
+        """(centre, half extents) of the rail the fingers slide on, in front of the body and as
+        wide as the open jaw with its fingers."""
+        half = np.array([self.gripper.jaw.open_width_m / 2 + self.finger_thickness_m, 0.011, 0.006])
+        return np.array([0.0, 0.0, body_front_z + half[2]]), half
+
     def _grip_and_hand_gripper(self, body_centre: np.ndarray, body_half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The centres of the grip (under the body's -y face) and of the hand on it."""
         grip = body_centre - np.array([0.0, body_half[1] + GRIP_HALF_M[1], 0.0])
         return grip, grip + np.asarray(self.grip_offset_m)
 
-    def hand_occluders(self) -> tuple[BodyBounds, ...]:
-        """The grip and the hand holding it, as ``gripper.json``'s ``occluders`` would declare
-        them (none for a robot's gripper). The hand's box is its bulk, three quarters of the
-        ellipsoid's semi-axes: the box around it would also hide the fingers from rays that
-        pass its rounded edges (over random viewpoints that errs more than the bulk does). The
-        forearm is left out: it leaves away from the fingers, and the box around its slanted
-        capsule would cover far more than it."""
-        if not self.held_by_hand:
-            return ()
-        grip, hand = self._grip_and_hand_gripper(*self.body_box_gripper())
-        bulk = 0.75 * HAND_HALF_M
-        return (BodyBounds(grip - GRIP_HALF_M, grip + GRIP_HALF_M, "occluders[0]"),
-                BodyBounds(hand - bulk, hand + bulk, "occluders[1]"))
+    def declared_occluders(self, hand: bool = True, rail: bool = False) -> tuple[BodyBounds, ...]:
+        """What rides with the gripper and can stand in front of its fingers, as
+        ``gripper.json``'s ``occluders`` would declare it: with ``rail`` the rail the fingers
+        slide on (seen from behind, it covers where the open fingers would be), with ``hand``
+        the grip and the hand holding a hand-held gripper. The hand's box is its bulk, three
+        quarters of the ellipsoid's semi-axes: the box around it would also hide the fingers from
+        rays that pass its rounded edges (over random viewpoints that errs more than the bulk
+        does). The forearm is left out: it leaves away from the fingers, and the box around its
+        slanted capsule would cover far more than it."""
+        centre, half = self.body_box_gripper()
+        boxes = []
+        if rail:
+            rail_centre, rail_half = self._rail_gripper(centre[2] + half[2])
+            boxes.append(BodyBounds(rail_centre - rail_half, rail_centre + rail_half))
+        if hand and self.held_by_hand:
+            grip_centre, hand_centre = self._grip_and_hand_gripper(centre, half)
+            bulk = 0.75 * HAND_HALF_M
+            boxes += [BodyBounds(grip_centre - GRIP_HALF_M, grip_centre + GRIP_HALF_M),
+                      BodyBounds(hand_centre - bulk, hand_centre + bulk)]
+        return tuple(replace(b, where=f"occluders[{k}]") for k, b in enumerate(boxes))
 
-    def declared_gripper(self) -> Gripper:
-        """The gripper.json a user of this gripper would write: the given one, with the grip and
-        the hand declared as occluders unless it declares its own."""
-        if self.gripper.occluders or not self.held_by_hand:
+    def declared_gripper(self, hand: bool = True, rail: bool = False) -> Gripper:
+        """The gripper.json a user of this gripper would write: the given one, with its
+        :meth:`declared_occluders` unless it declares its own."""
+        if self.gripper.occluders:
             return self.gripper
-        return replace(self.gripper, occluders=self.hand_occluders())
+        return replace(self.gripper, occluders=self.declared_occluders(hand, rail))
 
 
 @dataclass(frozen=True)

@@ -85,7 +85,8 @@ class SynthConfig:
     jaw_closed_width_m: float = 0.012
     finger_length_m: float = 0.085
     finger_tag_size_m: float = 0.0  # > 0: the default grippers carry a tag this big on each finger
-    declare_hand: bool = True  # the handheld gripper.json files declare the grip and hand as occluders
+    declare_hand: bool = True  # the handheld gripper.json files declare the grip and hand as occluders ...
+    declare_rail: bool = False  # ... and (every gripper.json) the rail the fingers slide on
     # > 0: each hand carries a small light (a sphere this big, a little in front of its tool point)
     # whose colour tells which way the tool point will have moved cue_lead_s later: a world where
     # only the hand's neighbourhood carries the detail a policy needs (the placement diagnostic's)
@@ -591,7 +592,7 @@ def record_handheld(world: World, config: SynthConfig, top: Tabletop, grippers: 
                     body: BoxBody | None, folder: Path, log: Callable[[str], None]) -> int:
     """Handheld episodes: a person's hands holding the grippers. Returns the frames written."""
     actors = [HandheldGripper(g, body) for g in grippers]
-    declared = [a.declared_gripper() if config.declare_hand else a.gripper for a in actors]
+    declared = [a.declared_gripper(config.declare_hand, config.declare_rail) for a in actors]
     write_rig(folder, world.camera, declared)
     index, frames, t0_ns = [], 0, EPOCH_NS
     for e in range(config.episodes):
@@ -636,8 +637,9 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
     sides = arm_bases(top, np.random.default_rng([config.seed, 3]))
     bases = {g.name: sides[side] for g, side in zip(grippers, ("left", "right"))}
     actors = [HandheldGripper(g, body, held_by_hand=False) for g in grippers]
+    declared = [a.declared_gripper(hand=False, rail=config.declare_rail) for a in actors]
     robot_config = replace(config, hands=config.hands or 2, leave_field_prob=0.0)
-    write_rig(folder, cam, grippers)
+    write_rig(folder, cam, declared)
     save_arms(folder / "truth" / "arms.json", {name: ArmMount(name, T, T_EE_GRIPPER) for name, T in bases.items()})
     index, frames, t0_ns = [], 0, EPOCH_NS + 10**12
     plans = [(f"ep{e:03d}", np.random.default_rng([config.seed, 4, e])) for e in range(config.robot_episodes)]

@@ -8,7 +8,7 @@ by eye would); each gripper's classifier is trained on it twice, on pose-normali
 training and decoding; the crop's side is the clip's median jaw extent). Both are tested on the
 other episodes, tracked by ``fvla-track run``. Two variants of ours change the gripper.json:
 ``ours_tag_box`` declares no body (its tags' box stands in), ``ours_body_only`` no occluders (the
-grip and the hand, which the synthetic session's files declare). The ``finger-tags`` jaw also
+rail, the grip and the hand, which the synthetic session's files declare). The ``finger-tags`` jaw also
 carries a tag on each finger (a fin above the body, facing back): there "ours" uses the opening
 they measure where they are seen and the jaw classifier elsewhere, and the bench adds the two
 parts alone (``fingers_only``, ``jaw_only``) and the measured opening's error against the true

@@ -2,12 +2,12 @@
 
 A jaw view shows the state only where the fingers are in sight: inside the lens's valid field and
 not behind the gripper's own body (``gripper.json``'s ``body`` box, else the box its tags span) or
-its declared ``occluders`` (the handle, the hand holding it). The closed jaw of a gripper seen
-from behind usually sits behind its body while the open one reaches past it, so a view counts as
-informative when the fingers would be in sight at either end of the travel: then what it shows
-(fingers, or none where open ones would be) tells the state. Where neither could be seen the
-classifier would only guess, so the frame gets no evidence and the temporal decoding carries the
-state across it.
+its declared ``occluders`` (the rail the fingers slide on, the handle, the hand holding it). The
+closed jaw of a gripper seen from behind usually sits behind its body while the open one reaches
+past it, so a view counts as informative when the fingers would be in sight at either end of
+the travel: then what it shows (fingers, or none where open ones would be) tells the state.
+Where neither could be seen the classifier would only guess, so the frame gets no evidence and
+the temporal decoding carries the state across it.
 
 Within a view, only the pixels whose rays reach the jaw's box (the space the fingers sweep)
 before the body's show the state; the rest show the body's tags, the hand or the room, which
