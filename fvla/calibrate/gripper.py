@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from fvla.calibrate import se3
-from fvla.calibrate.tags import black_square_modules
+from fvla.calibrate.tags import bordered_size_m
 from fvla.errors import FvlaError
 from fvla.files import read_json, write_text_atomic
 
@@ -277,8 +277,7 @@ def box_tag_layout(name: str, first_id: int, tag_size_m: float = 0.03,
     size for tag36h11) must fit its share."""
     half = body.half_extents_m()
     centre = body.centre_gripper(jaw)
-    modules = black_square_modules(family)
-    quiet = tag_size_m * (modules + 2) / modules  # the tag with its one-module white border
+    quiet = bordered_size_m(family, tag_size_m)
     poses = []
     for normal, count in parse_faces(faces):
         axis = int(np.argmax(np.abs(normal)))
@@ -313,8 +312,7 @@ def finger_tag_layout(gripper: Gripper, first_id: int, size_m: float, face: str 
 
     ``inset_m`` keeps the plate that far from the finger's root (a fin) or tip (on top).
     """
-    modules = black_square_modules(gripper.tag_family)
-    quiet = size_m * (modules + 2) / modules  # the tag with its white border
+    quiet = bordered_size_m(gripper.tag_family, size_m)
     jaw = gripper.jaw
     if face == "-z":
         centre = [quiet / 2, body.size_y_m / 2 + fin_clearance_m + quiet / 2, -jaw.finger_length_m + inset_m]

@@ -39,3 +39,10 @@ def black_square_modules(family: str) -> int:
     """Modules across the tag's black square, the side ``tag_size_m`` measures (8 for tag36h11,
     7 for tag25h9, 6 for tag16h5): one module is ``tag_size_m`` divided by this."""
     return int(tag_cells(family, 0).shape[0]) - 2
+
+
+def bordered_size_m(family: str, size_m: float) -> float:
+    """The side of a tag of ``size_m`` (its black square) with its one-module white border:
+    10/8 of it for tag36h11."""
+    modules = black_square_modules(family)
+    return size_m * (modules + 2) / modules

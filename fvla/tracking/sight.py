@@ -141,4 +141,4 @@ class JawRays:
         (:func:`finger_boxes_gripper`: where the fingers would show in the image)."""
         right, left = finger_boxes_gripper(self.gripper.jaw, width_m, thickness_m)
         return self._unblocked_before(np.minimum(_slab_entry(self.origin_g, self.inv_g, right),
-                                            _slab_entry(self.origin_g, self.inv_g, left)))
+                                                 _slab_entry(self.origin_g, self.inv_g, left)))
