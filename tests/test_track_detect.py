@@ -13,11 +13,13 @@ import pytest
 from conftest import small_camera
 from fvla.calibrate import se3
 from fvla.calibrate.gripper import box_tag_layout
+from fvla.calibrate.tags import tag_cells
 from fvla.collect.actors import HandheldGripper
 from fvla.collect.synth import SynthConfig, synth
 from fvla.collect.world import World
 from fvla.errors import FvlaError
 from fvla.trackfile import read_track, row_pose
+from fvla.tracking.apriltag import TagDetector
 from fvla.tracking.cli import main
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.detect import detect, track_frames
@@ -26,6 +28,24 @@ from fvla.tracking.tracker import GripperTracker
 from fvla.tracking.views import facing_tags
 
 LEFT = box_tag_layout("left", 0)
+
+
+def test_the_quad_threshold_reaches_pupils_detector_and_drops_only_faint_outlines():
+    """``min_white_black_diff`` has no pupil-apriltags argument and is set on its C struct: a
+    tag printed 10 grey levels deep is found at the library's 5 and not at 15, while a printed
+    one under sensor noise is found at both with the same corners."""
+    cells = np.kron(tag_cells("tag36h11", 3), np.ones((14, 14)))
+    faint = np.pad(120 + 10 * cells, 30, constant_values=130).astype(np.uint8)
+    rng = np.random.default_rng(0)
+    printed = np.pad(30 + 190 * cells, 30, constant_values=220) + rng.normal(0, 3, (200, 200))
+    printed = np.clip(printed, 0, 255).astype(np.uint8)
+    library, ours = TagDetector(min_white_black_diff=5), TagDetector(min_white_black_diff=DetectConfig().min_white_black_diff)
+    assert [d.tag_id for d in library.detect(faint)] == [3] and ours.detect(faint) == []
+    a, b = library.detect(printed), ours.detect(printed)
+    assert [d.tag_id for d in a] == [d.tag_id for d in b] == [3]
+    assert np.abs(a[0].corners_px - b[0].corners_px).max() < 0.05
+    with pytest.raises(FvlaError, match="min_white_black_diff"):
+        TagDetector(min_white_black_diff=300)
 
 
 def pose_at(theta_deg: float, phi_deg: float, distance_m: float) -> np.ndarray:

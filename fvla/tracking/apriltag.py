@@ -3,13 +3,15 @@
 - Corners come back in OpenCV's pixel convention (pupil-apriltags' (0.5, 0.5) is the centre of
   the top-left pixel; here it is (0, 0)), in pupil's order: bottom-left, bottom-right,
   top-right, top-left of the upright tag (DESIGN.md gives their tag-frame coordinates).
-- ``decode_sharpening`` is set on the C struct (the constructor truncates it to an integer).
+- ``decode_sharpening`` is set on the C struct (the constructor truncates it to an integer), and
+  so is the quad threshold's ``min_white_black_diff``, which pupil-apriltags does not expose.
 - The detector is freed before its tag families (pupil-apriltags frees the families first and
   the C library then reads them: heap corruption at exit, pupil-labs/apriltags#39, #65).
 """
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +21,24 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
 from fvla.render.renderer import Renderer
 from fvla.render.views import view_around
+
+
+class _QuadThreshParams(ctypes.Structure):
+    """apriltag.h's ``apriltag_quad_thresh_params``."""
+
+    _fields_ = [("min_cluster_pixels", ctypes.c_int), ("max_nmaxima", ctypes.c_int),
+                ("critical_rad", ctypes.c_float), ("cos_critical_rad", ctypes.c_float),
+                ("max_line_fit_mse", ctypes.c_float), ("min_white_black_diff", ctypes.c_int),
+                ("deglitch", ctypes.c_int)]
+
+
+class _DetectorStruct(ctypes.Structure):
+    """The head of apriltag.h's ``apriltag_detector``, as far as its quad threshold parameters
+    (pupil-apriltags' own ctypes view stops before them)."""
+
+    _fields_ = [("nthreads", ctypes.c_int), ("quad_decimate", ctypes.c_float), ("quad_sigma", ctypes.c_float),
+                ("refine_edges", ctypes.c_int), ("decode_sharpening", ctypes.c_double), ("debug", ctypes.c_int),
+                ("qtp", _QuadThreshParams)]
 
 
 class _Detector(pupil_apriltags.Detector):
@@ -44,16 +64,26 @@ class TagDetection:
 
 
 class TagDetector:
-    """One tag family's detector: ``detect(gray) -> list[TagDetection]``."""
+    """One tag family's detector: ``detect(gray) -> list[TagDetection]``.
+
+    ``min_white_black_diff``: the grey levels by which the brightest and darkest pixels around a
+    pixel (about 12 px) must differ for it to take part in finding quads; the AprilTag library's
+    default, 5, lets sensor noise in flat regions form thousands of candidate outlines.
+    """
 
     def __init__(self, family: str = "tag36h11", quad_decimate: float = 1.0,
-                 decode_sharpening: float = 0.25, refine_edges: bool = True, threads: int = 1):
+                 decode_sharpening: float = 0.25, refine_edges: bool = True, threads: int = 1,
+                 min_white_black_diff: int = 5):
         try:
             self._detector = _Detector(families=family, nthreads=threads, quad_decimate=quad_decimate,
                                        refine_edges=int(refine_edges))
         except Exception as exc:  # pupil raises bare exceptions for unknown families
             raise FvlaError(f"cannot make an AprilTag detector for {family!r}: {exc}") from None
-        self._detector.tag_detector_ptr.contents.decode_sharpening = float(decode_sharpening)
+        if not 0 <= min_white_black_diff <= 255:
+            raise FvlaError(f"min_white_black_diff must lie in 0..255 grey levels, not {min_white_black_diff}")
+        struct = ctypes.cast(self._detector.tag_detector_ptr, ctypes.POINTER(_DetectorStruct)).contents
+        struct.decode_sharpening = float(decode_sharpening)
+        struct.qtp.min_white_black_diff = int(min_white_black_diff)
         self.family = family
 
     def detect(self, gray: np.ndarray) -> list[TagDetection]:

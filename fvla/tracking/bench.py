@@ -19,7 +19,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import cv2
@@ -134,11 +134,12 @@ def naive_poses(video: Path, camera: FisheyeCamera, grippers: list[Gripper], eve
     return out, frames, len(frames) / (time.perf_counter() - started)
 
 
-def tracking_only_fps(video: Path, camera: FisheyeCamera, grippers: list[Gripper], frames: int = 120) -> float:
+def tracking_only_fps(video: Path, camera: FisheyeCamera, grippers: list[Gripper], config: DetectConfig,
+                      frames: int = 120) -> float:
     """The tracker alone, on frames decoded beforehand (what decoding leaves it)."""
     with FrameReader(video, "grey") as reader:
         decoded = [(f.t_ns, f.image) for f, _ in zip(reader, range(frames))]
-    tracker = GripperTracker(camera, grippers, DetectConfig())
+    tracker = GripperTracker(camera, grippers, config)
     started = time.perf_counter()
     for t_ns, image in decoded:
         tracker.process(t_ns, image)
@@ -165,7 +166,7 @@ class Detected:
 
 
 def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, work_name: str,
-                     **synth_settings) -> Detected:
+                     config: DetectConfig = DetectConfig(), **synth_settings) -> Detected:
     folder = bench_session(cache / setup.name, setup, episodes, seconds, **synth_settings)
     camera = load_camera(folder / "camera.json")
     grippers = [load_gripper(p) for p in sorted(folder.glob("*.gripper.json"))]
@@ -173,12 +174,13 @@ def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, w
     shutil.rmtree(work, ignore_errors=True)
     ingest(folder, work, camera)
     started = time.perf_counter()
-    summary = detect(work, camera, grippers, DetectConfig())
+    summary = detect(work, camera, grippers, config)
     return Detected(folder, work, camera, grippers, summary, time.perf_counter() - started)
 
 
-def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int, cache: Path) -> dict:
-    d = detected_session(cache, setup, episodes, seconds, "work")
+def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int, cache: Path,
+                config: DetectConfig) -> dict:
+    d = detected_session(cache, setup, episodes, seconds, "work", config)
     folder, work, camera, grippers, summary, ours_s = d.folder, d.work, d.camera, d.grippers, d.summary, d.seconds
     ours, base, truth, base_frames = {}, {}, {}, set()
     base_s = decode_s = 0.0
@@ -196,7 +198,7 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
         base_s += len(frames) / fps
         decode_s += record.frames / decode_fps(folder / record.source)
         n_frames += record.frames
-    track_fps = tracking_only_fps(folder / records[0].source, camera, grippers)
+    track_fps = tracking_only_fps(folder / records[0].source, camera, grippers, config)
     on_base = {k: v for k, v in truth.items() if k[:2] in base_frames}
     base_acc, ours_on_base = accuracy(base, on_base), accuracy(ours, on_base)
     ours_fps, base_fps = n_frames / ours_s, len(base_frames) / base_s
@@ -217,14 +219,19 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
     }
 
 
-def main_bench(episodes: int, seconds: float, baseline_every: int, cache: Path, setups: str = "all") -> dict:
+def main_bench(episodes: int, seconds: float, baseline_every: int, cache: Path, setups: str = "all",
+               config: DetectConfig = DetectConfig()) -> dict:
+    """Every setup (or those named in ``setups``); ``config`` is ours (the settings it changes
+    from the defaults are printed with the figures)."""
     chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
     if not chosen:
         raise FvlaError(f"no bench setup named {setups!r}; choose from {', '.join(s.name for s in SETUPS)}")
     result = {"bench": "track-detect", "cpu_cores": os.cpu_count(),
               "targets": {"posed_fraction": 0.995, "p95_mm_ratio": 3.0, "median_mm_ratio": 1.0,
                           "fps_1944": 60.0, "fps_ratio": 3.0},
-              **{s.name: bench_setup(s, episodes, seconds, baseline_every, cache) for s in chosen}}
+              "settings": {f.name: getattr(config, f.name) for f in fields(config)
+                           if getattr(config, f.name) != getattr(DetectConfig(), f.name)},
+              **{s.name: bench_setup(s, episodes, seconds, baseline_every, cache, config) for s in chosen}}
     print(json.dumps(result), flush=True)
     return result
 

@@ -3,7 +3,7 @@
     fvla-track detect|smooth|run RAW --camera camera.json --gripper G.json [--gripper G2.json] --out WORK
                       [--state-model G.state ...] [--episodes PATTERN] [--config F] [--set name=value ...]
     fvla-track state RAW --camera camera.json --gripper G.json [...] --out WORK [--state-model G.state ...]
-    fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K]
+    fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K] [--config F] [--set name=value ...]
     fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
     fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES]
     fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--config F] [--set name=value ...]
@@ -63,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the (slow) baseline on every k-th frame only")
     b.add_argument("--cache", type=Path, default=Path("out/bench-track"),
                    help="where the synthetic episodes are kept between runs")
+    add_config_arguments(b, "DetectConfig (ours)")
     v = sub.add_parser("view", help="an episode's tracking in Rerun (a .rrd file or a live viewer)")
     v.add_argument("episode", type=Path, help="the episode's folder, WORK/<episode>")
     v.add_argument("--camera", type=Path, required=True, help="the calibrated camera.json")
@@ -120,9 +121,12 @@ def run_stages(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> None:
     if args.command == "bench":
+        from fvla.config import load_config
         from fvla.tracking.bench import main_bench
+        from fvla.tracking.config import DetectConfig
 
-        main_bench(args.episodes, args.seconds, args.baseline_every, args.cache, args.setups)
+        main_bench(args.episodes, args.seconds, args.baseline_every, args.cache, args.setups,
+                   load_config(DetectConfig, args.config, args.set))
     elif args.command == "view":
         from fvla.calibrate.camera import load_camera
         from fvla.config import load_config

@@ -11,6 +11,8 @@ class DetectConfig:
     min_decision_margin: float = 20.0  # pupil-apriltags' decision margin; below: rejected
     max_hamming: int = 1  # bit errors corrected; 36h11 allows 2, which admits more false ids
     decode_sharpening: float = 0.25
+    min_white_black_diff: int = 15  # grey levels of local contrast a pixel needs to be part of a
+    # quad: the library's 5 lets sensor noise in flat regions make most of the detector's work
     detector_threads: int = 1  # per view; views are small, and the decoder holds the other core
 
     # -- the tracking view: one magnified view around each gripper's predicted pose -------------
@@ -47,6 +49,8 @@ class DetectConfig:
     def __post_init__(self) -> None:
         if self.min_decision_margin < 0 or self.max_hamming not in (0, 1, 2):
             raise ValueError("min_decision_margin must be >= 0 and max_hamming 0, 1 or 2")
+        if not 0 <= self.min_white_black_diff <= 255:
+            raise ValueError("min_white_black_diff must lie in 0..255 grey levels")
         if not (self.target_tag_px > 0 and self.max_zoom >= 1.0 and self.track_margin >= 1.0):
             raise ValueError("target_tag_px must be positive, max_zoom and track_margin >= 1")
         if not 0 < self.track_min_px <= self.track_max_px:

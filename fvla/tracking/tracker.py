@@ -92,7 +92,8 @@ class GripperTracker:
         self.config = config
         self.renderer = renderer or Renderer(camera)
         self.detector = TagDetector(grippers[0].tag_family, decode_sharpening=config.decode_sharpening,
-                                    threads=config.detector_threads)
+                                    threads=config.detector_threads,
+                                    min_white_black_diff=config.min_white_black_diff)
         self.tracks = [_Track(g) for g in grippers]
         self.owner = {i: t for t in self.tracks for i in t.gripper.all_tag_ids()}
         self.tiles = search_tiles(camera, config.search_tile_px, config.search_overlap_px)
