@@ -68,7 +68,7 @@ class TagDetector:
 
     ``min_white_black_diff``: the grey levels by which the brightest and darkest pixels around a
     pixel (about 12 px) must differ for it to take part in finding quads; the AprilTag library's
-    default, 5, lets sensor noise in flat regions form thousands of candidate outlines.
+    default, 5, lets sensor noise in flat regions form most of the outlines it then examines.
     """
 
     def __init__(self, family: str = "tag36h11", quad_decimate: float = 1.0,
