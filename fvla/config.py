@@ -101,6 +101,14 @@ def load_configs(classes: tuple[type, ...], path: str | Path | None = None,
                  for cls in classes)
 
 
+def changed_settings(config: Any) -> dict[str, Any]:
+    """The settings of a config dataclass that differ from its defaults (what a benchmark prints
+    beside its figures)."""
+    default = type(config)()
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+            if getattr(config, f.name) != getattr(default, f.name)}
+
+
 def add_config_arguments(parser: argparse.ArgumentParser, settings: str) -> None:
     """The ``--config FILE`` and ``--set name=value`` options every stage's commands take."""
     parser.add_argument("--config", type=Path, help=f"JSON file of {settings} settings")

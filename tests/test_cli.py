@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import FISHEYE1
-from fvla.config import load_config
+from fvla.config import changed_settings, load_config
 from fvla.errors import FvlaError
 from fvla.render import RenderConfig
 from fvla.render.cli import main
@@ -60,6 +60,8 @@ def test_config_file_then_overrides(tmp_path):
     config = load_config(RenderConfig, path, ["beta=0.25", "view_size_px=448"])
     assert (config.tau_s, config.beta, config.global_filter, config.view_size_px) == (0.3, 0.25, "area", 448)
     assert load_config(RenderConfig) == RenderConfig()
+    assert changed_settings(config) == {"tau_s": 0.3, "beta": 0.25, "global_filter": "area", "view_size_px": 448}
+    assert changed_settings(RenderConfig()) == {}
     with pytest.raises(FvlaError, match="must be a number"):
         load_config(RenderConfig, None, ["tau_s=soon"])
     with pytest.raises(FvlaError, match="global_filter"):

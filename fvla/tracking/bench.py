@@ -19,7 +19,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -31,6 +31,7 @@ from fvla.calibrate.gripper import Gripper, load_gripper
 from fvla.collect.ingest import ingest, read_index
 from fvla.collect.reader import FrameReader
 from fvla.collect.synth import SynthConfig, scaled_camera, synth
+from fvla.config import changed_settings
 from fvla.trackfile import read_track, row_pose
 from fvla.tracking.apriltag import TagDetector
 from fvla.tracking.config import DetectConfig
@@ -229,8 +230,7 @@ def main_bench(episodes: int, seconds: float, baseline_every: int, cache: Path, 
     result = {"bench": "track-detect", "cpu_cores": os.cpu_count(),
               "targets": {"posed_fraction": 0.995, "p95_mm_ratio": 3.0, "median_mm_ratio": 1.0,
                           "fps_1944": 60.0, "fps_ratio": 3.0},
-              "settings": {f.name: getattr(config, f.name) for f in fields(config)
-                           if getattr(config, f.name) != getattr(DetectConfig(), f.name)},
+              "settings": changed_settings(config),
               **{s.name: bench_setup(s, episodes, seconds, baseline_every, cache, config) for s in chosen}}
     print(json.dumps(result), flush=True)
     return result

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from filterpy.kalman import KalmanFilter
 
 from fvla.calibrate import se3
 from fvla.collect.ingest import read_index
+from fvla.config import changed_settings
 from fvla.tracking.bench import SETUPS, Setup, _truth, accuracy, detected_session, pose_errors
 from fvla.tracking.smooth import episode_inputs
 from fvla.tracking.smoother import SmoothConfig, segments_of, smooth_gripper, track_gripper_fixed_lag
@@ -101,11 +103,11 @@ def gap_windows(frames: list[int], stamps_ns: np.ndarray, rng: np.random.Generat
         t_next = t[window[-1]] + 1.0
 
 
-def bench_smooth_setup(setup: Setup, episodes: int, seconds: float, cache: Path) -> dict:
+def bench_smooth_setup(setup: Setup, episodes: int, seconds: float, cache: Path, settings: SmoothConfig) -> dict:
     d = detected_session(cache, setup, episodes, seconds, "work-smooth")
     folder, work, camera, grippers, detect_s = d.folder, d.work, d.camera, d.grippers, d.seconds
-    config = SmoothConfig()
-    gap_config = SmoothConfig(max_gap_s=max(GAPS_S) + 0.1)  # a 1 s window leaves 1 s + a frame between detections
+    config = replace(settings, mode="batch")
+    gap_config = replace(config, max_gap_s=max(GAPS_S) + 0.1)  # a 1 s window leaves 1 s + a frame between detections
     rng = np.random.default_rng(0)
     est = {"per_frame": {}, "kalman_rts": {}, "gtsam": {}, "gtsam_untrusted_too": {}, "gtsam_fixed_lag": {}}
     gap_err = {m: {g: [] for g in GAPS_S} for m in ("kalman_rts", "gtsam")}
@@ -126,7 +128,7 @@ def bench_smooth_setup(setup: Setup, episodes: int, seconds: float, cache: Path)
                     if f.trusted:
                         est["gtsam"][(ep, f.frame, g.name)] = f.T_cam_gripper
             for f in track_gripper_fixed_lag(camera, g, stamps, corners[g.name], seeds[g.name],
-                                             SmoothConfig(mode="fixed_lag")).frames:
+                                             replace(config, mode="fixed_lag")).frames:
                 if f.T_cam_gripper is not None and f.trusted:
                     est["gtsam_fixed_lag"][(ep, f.frame, g.name)] = f.T_cam_gripper
             for k, T in seeds[g.name].items():
@@ -163,11 +165,15 @@ def bench_smooth_setup(setup: Setup, episodes: int, seconds: float, cache: Path)
     }
 
 
-def main_bench_smooth(episodes: int, seconds: float, cache: Path, setups: str = "all") -> dict:
+def main_bench_smooth(episodes: int, seconds: float, cache: Path, setups: str = "all",
+                      config: SmoothConfig = SmoothConfig()) -> dict:
+    """Every setup (or those named in ``setups``); ``config`` is the smoother's (its batch and
+    fixed-lag modes both run; the settings it changes from the defaults are printed)."""
     chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
     result = {"bench": "track-smooth", "cpu_cores": os.cpu_count(),
               "targets": {"median_mm": 0.5, "p95_mm": 2.0, "median_deg": 0.2, "gap_0.5_median_mm": 5.0,
                           "smooth_vs_detect_time": 0.2},
-              **{s.name: bench_smooth_setup(s, episodes, seconds, cache) for s in chosen}}
+              "settings": changed_settings(config),
+              **{s.name: bench_smooth_setup(s, episodes, seconds, cache, config) for s in chosen}}
     print(json.dumps(result), flush=True)
     return result

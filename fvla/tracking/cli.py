@@ -5,7 +5,7 @@
     fvla-track state RAW --camera camera.json --gripper G.json [...] --out WORK [--state-model G.state ...]
     fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K] [--config F] [--set name=value ...]
     fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
-    fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES]
+    fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES] [--config F] [--set name=value ...]
     fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--config F] [--set name=value ...]
 
 ``detect`` ingests RAW into WORK on the way (only what changed), then finds every gripper's tags
@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--setups", default="all", help="comma-separated setup names (default: all)")
     s.add_argument("--cache", type=Path, default=Path("out/bench-track"),
                    help="where the synthetic episodes are kept between runs")
+    add_config_arguments(s, "SmoothConfig")
     t = sub.add_parser("bench-state", help="the open/closed state against plain crops; prints JSON")
     t.add_argument("--episodes", type=int, default=4, help="synthetic two-handed episodes (the first is the clip)")
     t.add_argument("--setups", default="1944px-220deg-30mm", help="comma-separated camera setups, or all")
@@ -138,9 +139,12 @@ def run(args: argparse.Namespace) -> None:
                           load_config(ViewConfig, args.config, args.set), spawn=args.spawn)
         print(f"{PROG}: wrote {path} (open it with: rerun {path})" if path else f"{PROG}: streamed to the viewer")
     elif args.command == "bench-smooth":
+        from fvla.config import load_config
         from fvla.tracking.bench_smooth import main_bench_smooth
+        from fvla.tracking.smoother import SmoothConfig
 
-        main_bench_smooth(args.episodes, args.seconds, args.cache, args.setups)
+        main_bench_smooth(args.episodes, args.seconds, args.cache, args.setups,
+                          load_config(SmoothConfig, args.config, args.set))
     elif args.command == "bench-state":
         from fvla.config import load_config
         from fvla.tracking.bench_state import main_bench_state
