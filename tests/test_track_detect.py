@@ -48,6 +48,21 @@ def test_the_quad_threshold_reaches_pupils_detector_and_drops_only_faint_outline
         TagDetector(min_white_black_diff=300)
 
 
+def test_a_detector_laid_out_otherwise_is_refused_before_anything_is_written(monkeypatch):
+    """The C struct is written through a ctypes view of apriltag.h: a library whose struct had
+    one more field in front would be corrupted, so the view is checked against what was set."""
+    import ctypes
+
+    from fvla.tracking import apriltag
+
+    class Shifted(ctypes.Structure):
+        _fields_ = [("extra", ctypes.c_int), *apriltag._DetectorStruct._fields_]
+
+    monkeypatch.setattr(apriltag, "_DetectorStruct", Shifted)
+    with pytest.raises(FvlaError, match="lays out its detector unlike"):
+        TagDetector(threads=1, quad_decimate=2.0)
+
+
 def pose_at(theta_deg: float, phi_deg: float, distance_m: float) -> np.ndarray:
     """T_cam_gripper at a direction, its back turned toward the lens."""
     t, p = np.radians(theta_deg), np.radians(phi_deg)

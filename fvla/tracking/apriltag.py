@@ -82,6 +82,12 @@ class TagDetector:
         if not 0 <= min_white_black_diff <= 255:
             raise FvlaError(f"min_white_black_diff must lie in 0..255 grey levels, not {min_white_black_diff}")
         struct = ctypes.cast(self._detector.tag_detector_ptr, ctypes.POINTER(_DetectorStruct)).contents
+        # Writing through a view of another layout would corrupt the detector: check that it
+        # reads back what was set and the library's own defaults first.
+        if (struct.nthreads, struct.refine_edges, struct.qtp.max_nmaxima) != (threads, int(refine_edges), 10) \
+                or abs(struct.quad_decimate - quad_decimate) > 1e-6 or abs(struct.qtp.max_line_fit_mse - 10.0) > 1e-6:
+            raise FvlaError("this pupil-apriltags lays out its detector unlike AprilTag 3's apriltag.h; "
+                            "install the tested one: pip install 'pupil-apriltags==1.0.4.post11'")
         struct.decode_sharpening = float(decode_sharpening)
         struct.qtp.min_white_black_diff = int(min_white_black_diff)
         self.family = family
