@@ -3,6 +3,8 @@ orientation (what the synthetic world paints and the printables print)."""
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 
@@ -35,6 +37,7 @@ def tag_cells(family: str, tag_id: int) -> np.ndarray:
     return np.pad(np.rot90(cells, 2), 1, constant_values=True).astype(np.uint8)
 
 
+@lru_cache(maxsize=None)
 def black_square_modules(family: str) -> int:
     """Modules across the tag's black square, the side ``tag_size_m`` measures (8 for tag36h11,
     7 for tag25h9, 6 for tag16h5): one module is ``tag_size_m`` divided by this."""

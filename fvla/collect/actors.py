@@ -9,6 +9,7 @@ import numpy as np
 
 from fvla.calibrate import se3
 from fvla.calibrate.gripper import BodyBounds, BoxBody, Gripper
+from fvla.calibrate.tags import bordered_size_m
 from fvla.collect.primitives import Box, Capsule, Ellipsoid, Quad, Shape
 from fvla.collect.textures import tag_albedo
 
@@ -72,13 +73,13 @@ class HandheldGripper:
             return T[:3, :3] @ np.asarray(p_g) + T[:3, 3]
 
         centre, half = self.body_box_gripper()
-        # A plate is the black square and its one-module quiet zone: (modules + 2) / modules as wide.
-        scale = (self._plates[0].shape[0] / (self._plates[0].shape[0] - 2)) / 2
-        plates = [Quad(T @ T_tag, g.tag_size_m * scale, g.tag_size_m * scale, img)
-                  for T_tag, img in zip(g.T_gripper_tag, self._plates)]
+        # A plate is the black square and its one-module quiet zone.
+        plate_half = bordered_size_m(g.tag_family, g.tag_size_m) / 2
+        plates = [Quad(T @ T_tag, plate_half, plate_half, img) for T_tag, img in zip(g.T_gripper_tag, self._plates)]
         if fingers:
-            plates += [Quad(T @ f.T_gripper_tag(gap_m), f.size_m * scale, f.size_m * scale, img)
-                       for f, img in zip(g.finger_tags, self._plates[len(g.tag_ids):])]
+            for f, img in zip(g.finger_tags, self._plates[len(g.tag_ids):]):
+                f_half = bordered_size_m(g.tag_family, f.size_m) / 2
+                plates.append(Quad(T @ f.T_gripper_tag(gap_m), f_half, f_half, img))
         th = self.finger_thickness_m
         front = centre[2] + half[2]  # the body's face toward the fingers
         shapes: list[Shape] = [Box(at(centre), half, self.body_rgb)]
