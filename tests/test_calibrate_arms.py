@@ -38,10 +38,11 @@ def test_a_wrist_that_never_turns_is_refused():
 
 
 def test_cli_recovers_both_arms_from_a_synthetic_calibration_motion(tmp_path, capsys):
-    """Half-size images (972²) at 15 frames a second; the robot takes each gripper through ten wrist poses in view,
-    its recording reports the flange 19 cm behind the gripper frame."""
+    """Half-size images (972²) at 7.5 frames a second (the bench records 30; this keeps the test
+    short); the robot takes each gripper through ten wrist poses in view, its recording reports
+    the flange 19 cm behind the gripper frame."""
     synth(tmp_path / "s", SynthConfig(episodes=0, robot_episodes=0, calibration_frames=0, scale=0.5,
-                                      arm_calibration_poses=10, fps=15.0), log=lambda m: None)
+                                      arm_calibration_poses=10, fps=7.5), log=lambda m: None)
     robot = tmp_path / "s" / "robot"
     out = tmp_path / "arms.json"
     assert main(["arms", str(robot), "--out", str(out)]) == 0

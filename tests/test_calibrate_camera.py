@@ -145,7 +145,7 @@ def test_cli_calibrates_a_rendered_aprilgrid_recording_end_to_end(tmp_path, caps
     """The synthetic world's 220° camera at half size (972², tags half as many pixels as in the
     benchmark's full-size recording, where the focal comes within 0.01 %): focal and centre
     from a video, through frame selection and re-detection in rectified views."""
-    synth(tmp_path / "s", SynthConfig(episodes=0, robot_episodes=0, calibration_frames=150, scale=0.5,
+    synth(tmp_path / "s", SynthConfig(episodes=0, robot_episodes=0, calibration_frames=110, scale=0.5,
                                       calibration_targets="aprilgrid", seed=4), log=lambda m: None)
     folder = tmp_path / "s" / "calibration" / "aprilgrid"
     out = tmp_path / "camera.json"

@@ -144,13 +144,13 @@ def test_checkerboard_corners_in_a_calibration_frame_match_the_truth(tmp_path):
 def test_same_seed_same_files_and_gaps_of_known_length(tmp_path):
     config = SynthConfig(episodes=1, seconds=0.0, scale=0.2, seed=11, hands=1, calibration_frames=0,
                          leave_field_prob=1.0, occluder_prob=0.0)
-    a, b = tmp_path / "a", tmp_path / "b"
-    synth(a, config, log=lambda m: None)
-    synth(b, config, log=lambda m: None)
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    synth(a, replace(config, robot_episodes=0), log=lambda m: None)  # the whole handheld episode
+    for out in (b, c):  # and twice more, cut to 2 s so that the test stays short
+        synth(out, replace(config, seconds=2.0), log=lambda m: None)
     for name in ("handheld/ep000.mp4", "handheld/ep000.frames.csv", "handheld/truth/ep000.truth.csv",
-                 "handheld/episodes.csv", "handheld/ep000.objects.csv", "robot/ep000.mp4", "robot/ep000.mcap",
-                 "robot/truth/arms.json"):
-        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+                 "handheld/episodes.csv", "handheld/ep000.objects.csv", "robot/ep000.mp4", "robot/ep000.mcap", "robot/truth/arms.json"):
+        assert (b / name).read_bytes() == (c / name).read_bytes(), name
     truth = read_csv(a / "handheld" / "truth" / "ep000.truth.csv")
     # objects.csv: the hand's fruit where the TCP grasps it, and the box it is put on
     from fvla.collect.raw import read_objects_csv

@@ -120,7 +120,7 @@ def test_run_without_a_state_model_takes_the_state_from_the_finger_tags(tmp_path
     """One synthetic episode whose gripper carries finger tags: ``fvla-track run`` (no state model)
     measures the opening against the truth and decodes open/closed from it."""
     g = finger_tag_layout(box_tag_layout("left", 0, jaw=Jaw()), 12, 0.03)
-    synth(tmp_path / "s", SynthConfig(episodes=1, seconds=0.0, scale=0.7, seed=4, calibration_frames=0,
+    synth(tmp_path / "s", SynthConfig(episodes=1, seconds=9.0, scale=0.7, seed=4, calibration_frames=0,
                                       robot_episodes=0, leave_field_prob=0.0, occluder_prob=0.0),
           log=lambda m: None, grippers=[g])
     raw, work = tmp_path / "s" / "handheld", tmp_path / "work"

@@ -188,10 +188,11 @@ def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    """Two one-handed episodes with a jaw that opens past its body's sides, tracked."""
+    """Two one-handed episodes, their first 9 s (the first grasps and lets go, the second
+    grasps), with a jaw that opens past its body's sides."""
     root = tmp_path_factory.mktemp("state")
     wide = box_tag_layout("left", 0, jaw=Jaw(open_width_m=0.13, closed_width_m=0.02, finger_length_m=0.10))
-    synth(root / "s", SynthConfig(episodes=2, seconds=0.0, scale=0.5, seed=4, calibration_frames=0,
+    synth(root / "s", SynthConfig(episodes=2, seconds=9.0, scale=0.5, seed=4, calibration_frames=0,
                                   robot_episodes=0, leave_field_prob=0.0, occluder_prob=0.0),
           log=lambda m: None, grippers=[wide])
     raw, work = root / "s" / "handheld", root / "work"

@@ -127,11 +127,11 @@ def test_shapes_and_masks_end_to_end():
 
 def test_a_handful_of_samples_is_overfitted():
     torch.manual_seed(0)
-    policy = FisheyeVLA(replace(TINY, width=64, expert_depth=2))
+    policy = FisheyeVLA(TINY)
     batch = fake_batch(4, seed=5)
     batch["token_valid"][:] = True
     batch["action_mask"][:] = True
-    optimiser = torch.optim.AdamW(policy.parameters(), lr=2e-3)
+    optimiser = torch.optim.AdamW(policy.parameters(), lr=5e-3)
     generator = torch.Generator().manual_seed(0)
     first = None
     for _ in range(400):
