@@ -146,6 +146,28 @@ def test_an_older_pose_settles_a_flip_only_when_one_lies_within_the_turn_since()
     assert halfway_settled <= 0.1 * ambiguous
 
 
+def test_a_prediction_every_tag_agrees_with_is_refined_alone_to_the_full_fits_pose():
+    """A recent prediction that explains every tag is refined without PnP, to the pose the full
+    candidate search finds; one that a tag contradicts goes through the search."""
+    cam = paper_camera()
+    gripper = nominal_gripper("left", 0)
+    rng = np.random.default_rng(6)
+    for k in range(20):
+        T = looking_at_camera(0.6 * direction(rng.uniform(0, 100), rng.uniform(0, 360)),
+                              roll_deg=rng.uniform(-40, 40), tilt_deg=rng.uniform(0, 50))
+        corners = observed_corners(cam, gripper, T, rng, noise_px=0.2)
+        near = se3.transform(se3.rotation_from_rotvec(np.radians(rng.normal(0, 0.15, 3))) @ T[:3, :3],
+                             T[:3, 3] + rng.normal(0, 0.0005, 3))
+        fast = fit_gripper_pose(cam, gripper, corners, near, CONFIG)
+        full = fit_gripper_pose(cam, gripper, corners, near, CONFIG, prior_turn_rad=np.radians(5.0))
+        assert fast.ambiguity == "predicted" and full.ambiguity != "predicted"
+        assert fast.tag_ids == full.tag_ids
+        assert errors(fast.T_cam_gripper, full.T_cam_gripper)[0] < 0.1  # mm: where LM stops
+        assert abs(fast.reproj_px - full.reproj_px) < 1e-3
+        far = se3.transform(T[:3, :3], T[:3, 3] + [0.03, 0.0, 0.0])  # 3 cm off: no tag agrees
+        assert fit_gripper_pose(cam, gripper, corners, far, CONFIG).ambiguity != "predicted"
+
+
 def test_a_tag_inconsistent_with_the_body_is_dropped():
     cam = paper_camera()
     gripper = nominal_gripper("left", 0)

@@ -108,6 +108,8 @@ def summarise(results: list[list[GripperFrame]], grippers: list[Gripper]) -> dic
             "tags_rejected": dict(sorted(rejected.items())),
             "mean_tags": round(float(np.mean([len(f.tag_ids) for f in fits])), 2) if fits else 0.0,
             "median_reproj_px": round(float(np.median([f.reproj_px for f in fits])), 3) if fits else None,
+            # fits the prediction alone explained (PnP skipped), and planar flips it settled
+            "poses_from_prediction": sum(f.ambiguity == "predicted" for f in fits),
             "flips_settled_by_prediction": sum(f.ambiguity == "resolved" for f in fits),
         }
     return out

@@ -8,11 +8,14 @@ each tag alone (IPPE's two), and from the previous frame's prediction; the one m
 with is refined by Levenberg-Marquardt on the corners' reprojection error in fisheye pixels
 (Huber-weighted), tags that still disagree with the body are dropped, and a planar flip whose
 error is as small as the chosen pose's is settled by the prediction (without one, the fit says
-so, and the tracker does not trust it).
+so, and the tracker does not trust it). A recent prediction that every tag agrees with and that
+refines to within the corners' noise is taken without PnP: no other candidate could win then,
+and most frames of a tracked gripper are such frames.
 """
 
 from __future__ import annotations
 
+import statistics
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +34,8 @@ class PoseFit:
     tag_ids: tuple[int, ...]  # the tags the pose rests on
     rejected_ids: tuple[int, ...]  # tags whose corners disagree with the body
     reproj_px: float  # RMS corner error of the kept tags, fisheye pixels
-    ambiguity: str = ""  # a planar flip fits as well: "resolved" by the prediction, or "unresolved"
+    ambiguity: str = ""  # a planar flip fits as well: "resolved" by the prediction, or "unresolved";
+    # "predicted": the prediction alone explained every tag, so no flip was looked for
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,18 +127,76 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
     (the gripper was lost a while) comes with ``prior_turn_rad``, how far the gripper can have
     turned since: it settles a flip only when one candidate lies that near and the others over
     twice as far. None when no pose explains the corners."""
+    corners, rays = _stacked_corners(camera, gripper, corners_px)
+    if corners is None:
+        return None
+    chosen = _refined_prediction(camera, corners, prior, config) if prior_turn_rad is None else None
+    if chosen is None:
+        chosen = _best_candidate(camera, gripper, corners, rays, prior, prior_turn_rad, config)
+    if chosen is None:
+        return None
+    T, inliers, ambiguity = chosen
+
+    # Tags that still disagree with the body once it is fitted: dropped, the rest refitted.
+    sub = corners.subset(inliers)
+    tag_rms = _tag_rms(camera, T[None], sub)[0]
+    if len(inliers) > 1:
+        errs = tag_rms.tolist()  # a handful of tags: Python's median costs less than numpy's
+        keep = tuple(i for k, i in enumerate(inliers)
+                     if errs[k] <= max(config.max_tag_reproj_px,
+                                       config.reject_ratio * statistics.median(errs[:k] + errs[k + 1:])))
+        if keep and keep != inliers:
+            inliers, sub = keep, corners.subset(keep)
+            T = refine_pose(camera, T, sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations)
+            tag_rms = _tag_rms(camera, T[None], sub)[0]
+    if not np.isfinite(tag_rms).all():
+        return None
+    rejected = tuple(i for i in corners.ids if i not in inliers)
+    return PoseFit(T, inliers, rejected, float(np.sqrt(np.mean(tag_rms ** 2))), ambiguity)
+
+
+def _stacked_corners(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[int, np.ndarray]
+                     ) -> tuple[_Corners | None, dict[int, np.ndarray]]:
+    """The body's tags among ``corners_px`` whose corners all lie in the valid field, stacked,
+    and each one's corner rays."""
     obj = gripper.tag_corners_gripper()
     frames = dict(zip(gripper.tag_ids, gripper.T_gripper_tag))
-    uv, rays = {}, {}
-    for tag_id, c in corners_px.items():
-        r, valid = camera.unproject(np.asarray(c, dtype=np.float64))
-        if tag_id in obj and valid.all():
-            uv[tag_id], rays[tag_id] = np.asarray(c, dtype=np.float64), r
-    ids = tuple(sorted(uv))
+    ids = tuple(sorted(i for i in corners_px if i in obj))
     if not ids:
-        return None
-    corners = _Corners(ids, np.concatenate([obj[i] for i in ids]), np.concatenate([uv[i] for i in ids]),
+        return None, {}
+    uv = np.array([corners_px[i] for i in ids], dtype=np.float64).reshape(len(ids), 4, 2)
+    rays, valid = camera.unproject(uv)  # one call for all tags: the model's cost is per call
+    keep = valid.all(axis=1)
+    if not keep.any():
+        return None, {}
+    ids = tuple(i for i, ok in zip(ids, keep) if ok)
+    uv, rays = uv[keep], rays[keep]
+    corners = _Corners(ids, np.concatenate([obj[i] for i in ids]), uv.reshape(-1, 2),
                        np.array([frames[i][:3, 3] for i in ids]), np.array([-frames[i][:3, 2] for i in ids]))
+    return corners, dict(zip(ids, rays))
+
+
+def _refined_prediction(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray | None,
+                        config: DetectConfig) -> tuple[np.ndarray, tuple[int, ...], str] | None:
+    """A recent prediction that every tag agrees with, refined on all of them, when its error
+    ends below the corners' noise (``ambiguity_px``): no other candidate could then be chosen
+    (any flip fits worse than that plus the noise, or is settled by this same prediction), so
+    PnP is not run. None otherwise."""
+    if prior is None or not (_tag_rms(camera, prior[None], corners)[0] < config.inlier_px).all():
+        return None
+    T = refine_pose(camera, prior, corners.points_gripper, corners.uv_px, config.huber_px, config.refine_iterations)
+    err = float(np.sqrt(np.mean(_tag_rms(camera, T[None], corners) ** 2)))
+    return (T, corners.ids, "predicted") if err < config.ambiguity_px else None
+
+
+def _best_candidate(camera: FisheyeCamera, gripper: Gripper, corners: _Corners, rays: dict[int, np.ndarray],
+                    prior: np.ndarray | None, prior_turn_rad: float | None, config: DetectConfig
+                    ) -> tuple[np.ndarray, tuple[int, ...], str] | None:
+    """The pose most tags agree with among the candidates (the prior, PnP on all corners, and
+    each tag's own PnP when neither explains every tag), refined, with its planar flips settled
+    by the prior where it can: (T, the tags it rests on, ambiguity)."""
+    ids = corners.ids
+    obj = gripper.tag_corners_gripper()
     # Candidates: the prediction and PnP on all corners; each tag's own solutions as well when
     # neither explains every tag (one of them may be a wrong detection).
     candidates = [prior] if prior is not None else []
@@ -179,19 +241,4 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
             if prior_turn_rad is None or (near <= prior_turn_rad and rival > 2 * prior_turn_rad):
                 T, inliers, err = ranked[0]
                 ambiguity = "resolved"
-
-    # Tags that still disagree with the body once it is fitted: dropped, the rest refitted.
-    sub = corners.subset(inliers)
-    tag_rms = _tag_rms(camera, T[None], sub)[0]
-    if len(inliers) > 1:
-        keep = tuple(i for k, i in enumerate(inliers)
-                     if tag_rms[k] <= max(config.max_tag_reproj_px,
-                                          config.reject_ratio * float(np.median(np.delete(tag_rms, k)))))
-        if keep and keep != inliers:
-            inliers, sub = keep, corners.subset(keep)
-            T = refine_pose(camera, T, sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations)
-            tag_rms = _tag_rms(camera, T[None], sub)[0]
-    if not np.isfinite(tag_rms).all():
-        return None
-    rejected = tuple(i for i in ids if i not in inliers)
-    return PoseFit(T, inliers, rejected, float(np.sqrt(np.mean(tag_rms ** 2))), ambiguity)
+    return T, inliers, ambiguity
