@@ -561,17 +561,25 @@ def test_the_lerobot_export_follows_both_layouts_and_loads_in_lerobot(built, tmp
         "action": samples[i]["actions"][0].tolist(), "rays_head": samples[i]["rays"].reshape(-1)[:6].tolist(),
         "task": samples[i]["meta"]["instruction"]} for i in picks}}
     (tmp_path / "expected.json").write_text(json.dumps(expected))
+    # Both lerobot releases load at once (each import is one core's work for several seconds).
+    loads = {version: subprocess.Popen([str(python), str(Path(__file__).parent / "lerobot" / "load_export.py"),
+                                        str(out / version), str(tmp_path / "expected.json")],
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                       env={"HF_HOME": str(tmp_path / f"hf-{version}"), "PATH": "/usr/bin:/bin"})
+             for version in ("v2.1", "v3.0")
+             if (python := LEROBOT_VENVS / version / "bin" / "python").exists()}  # tests/lerobot/setup.sh makes them
     ran = []
-    for version in ("v2.1", "v3.0"):
-        python = LEROBOT_VENVS / version / "bin" / "python"
-        if not python.exists():
-            continue  # tests/lerobot/setup.sh makes them; .ci/run does
-        done = subprocess.run([str(python), str(Path(__file__).parent / "lerobot" / "load_export.py"),
-                               str(out / version), str(tmp_path / "expected.json")],
-                              capture_output=True, text=True, timeout=300,
-                              env={"HF_HOME": str(tmp_path / "hf"), "PATH": "/usr/bin:/bin"})
-        assert done.returncode == 0, done.stderr[-2000:]
-        report = json.loads(done.stdout.strip().splitlines()[-1])
+    outputs = {}
+    try:
+        for version, load in loads.items():
+            outputs[version] = load.communicate(timeout=300)
+    finally:
+        for load in loads.values():
+            load.kill()  # a no-op for those that finished
+    for version, load in loads.items():
+        stdout, stderr = outputs[version]
+        assert load.returncode == 0, stderr[-2000:]
+        report = json.loads(stdout.strip().splitlines()[-1])
         assert report["frames"] == len(samples) and report["episodes"] == summary[version]["episodes"]
         assert report["chunk_shape"] == [H, 14]
         for check in report["checks"]:
