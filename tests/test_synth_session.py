@@ -145,7 +145,8 @@ def test_same_seed_same_files_and_gaps_of_known_length(tmp_path):
     config = SynthConfig(episodes=1, seconds=0.0, scale=0.2, seed=11, hands=1, calibration_frames=0,
                          leave_field_prob=1.0, occluder_prob=0.0)
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    synth(a, replace(config, robot_episodes=0), log=lambda m: None)  # the whole handheld episode
+    # its first 13 s, no robot: the grasp, the put-down and 0.8 s outside the field
+    synth(a, replace(config, seconds=13.0, robot_episodes=0), log=lambda m: None)
     for out in (b, c):  # and twice more, cut to 2 s so that the test stays short
         synth(out, replace(config, seconds=2.0), log=lambda m: None)
     for name in ("handheld/ep000.mp4", "handheld/ep000.frames.csv", "handheld/truth/ep000.truth.csv",
