@@ -150,7 +150,8 @@ def test_same_seed_same_files_and_gaps_of_known_length(tmp_path):
     for out in (b, c):  # and twice more, cut to 2 s so that the test stays short
         synth(out, replace(config, seconds=2.0), log=lambda m: None)
     for name in ("handheld/ep000.mp4", "handheld/ep000.frames.csv", "handheld/truth/ep000.truth.csv",
-                 "handheld/episodes.csv", "handheld/ep000.objects.csv", "robot/ep000.mp4", "robot/ep000.mcap", "robot/truth/arms.json"):
+                 "handheld/episodes.csv", "handheld/ep000.objects.csv", "robot/ep000.mp4", "robot/ep000.mcap",
+                 "robot/truth/arms.json"):
         assert (b / name).read_bytes() == (c / name).read_bytes(), name
     truth = read_csv(a / "handheld" / "truth" / "ep000.truth.csv")
     # objects.csv: the hand's fruit where the TCP grasps it, and the box it is put on

@@ -45,14 +45,15 @@ class _Corners:
     ids: tuple[int, ...]
     points_gripper: np.ndarray  # (4n, 3)
     uv_px: np.ndarray  # (4n, 2)
+    rays_cam: np.ndarray  # (4n, 3) the corners' unit rays
     centres_gripper: np.ndarray  # (n, 3)
     normals_gripper: np.ndarray  # (n, 3) outward: toward whoever sees the tag's front
 
     def subset(self, ids: tuple[int, ...]) -> _Corners:
         k = [self.ids.index(i) for i in ids]
         c = np.concatenate([np.arange(4 * j, 4 * j + 4) for j in k])
-        return _Corners(ids, self.points_gripper[c], self.uv_px[c], self.centres_gripper[k],
-                        self.normals_gripper[k])
+        return _Corners(ids, self.points_gripper[c], self.uv_px[c], self.rays_cam[c],
+                        self.centres_gripper[k], self.normals_gripper[k])
 
 
 def _tag_rms(camera: FisheyeCamera, poses: np.ndarray, corners: _Corners) -> np.ndarray:
@@ -127,12 +128,12 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
     (the gripper was lost a while) comes with ``prior_turn_rad``, how far the gripper can have
     turned since: it settles a flip only when one candidate lies that near and the others over
     twice as far. None when no pose explains the corners."""
-    corners, rays = _stacked_corners(camera, gripper, corners_px)
+    corners = _stacked_corners(camera, gripper, corners_px)
     if corners is None:
         return None
     chosen = _refined_prediction(camera, corners, prior, config) if prior_turn_rad is None else None
     if chosen is None:
-        chosen = _best_candidate(camera, gripper, corners, rays, prior, prior_turn_rad, config)
+        chosen = _best_candidate(camera, corners, prior, prior_turn_rad, config)
     if chosen is None:
         return None
     T, inliers, ambiguity = chosen
@@ -156,24 +157,23 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
 
 
 def _stacked_corners(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[int, np.ndarray]
-                     ) -> tuple[_Corners | None, dict[int, np.ndarray]]:
-    """The body's tags among ``corners_px`` whose corners all lie in the valid field, stacked,
-    and each one's corner rays."""
+                     ) -> _Corners | None:
+    """The body's tags among ``corners_px`` whose corners all lie in the valid field, stacked
+    with their rays."""
     obj = gripper.tag_corners_gripper()
     frames = dict(zip(gripper.tag_ids, gripper.T_gripper_tag))
     ids = tuple(sorted(i for i in corners_px if i in obj))
     if not ids:
-        return None, {}
+        return None
     uv = np.array([corners_px[i] for i in ids], dtype=np.float64).reshape(len(ids), 4, 2)
     rays, valid = camera.unproject(uv)  # one call for all tags: the model's cost is per call
     keep = valid.all(axis=1)
     if not keep.any():
-        return None, {}
+        return None
     ids = tuple(i for i, ok in zip(ids, keep) if ok)
     uv, rays = uv[keep], rays[keep]
-    corners = _Corners(ids, np.concatenate([obj[i] for i in ids]), uv.reshape(-1, 2),
-                       np.array([frames[i][:3, 3] for i in ids]), np.array([-frames[i][:3, 2] for i in ids]))
-    return corners, dict(zip(ids, rays))
+    return _Corners(ids, np.concatenate([obj[i] for i in ids]), uv.reshape(-1, 2), rays.reshape(-1, 3),
+                    np.array([frames[i][:3, 3] for i in ids]), np.array([-frames[i][:3, 2] for i in ids]))
 
 
 def _refined_prediction(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray | None,
@@ -189,22 +189,22 @@ def _refined_prediction(camera: FisheyeCamera, corners: _Corners, prior: np.ndar
     return (T, corners.ids, "predicted") if err < config.ambiguity_px else None
 
 
-def _best_candidate(camera: FisheyeCamera, gripper: Gripper, corners: _Corners, rays: dict[int, np.ndarray],
-                    prior: np.ndarray | None, prior_turn_rad: float | None, config: DetectConfig
+def _best_candidate(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray | None,
+                    prior_turn_rad: float | None, config: DetectConfig
                     ) -> tuple[np.ndarray, tuple[int, ...], str] | None:
     """The pose most tags agree with among the candidates (the prior, PnP on all corners, and
     each tag's own PnP when neither explains every tag), refined, with its planar flips settled
     by the prior where it can: (T, the tags it rests on, ambiguity)."""
     ids = corners.ids
-    obj = gripper.tag_corners_gripper()
     # Candidates: the prediction and PnP on all corners; each tag's own solutions as well when
     # neither explains every tag (one of them may be a wrong detection).
     candidates = [prior] if prior is not None else []
-    candidates += pnp_on_rays(np.concatenate([rays[i] for i in ids]), corners.points_gripper)
+    candidates += pnp_on_rays(corners.rays_cam, corners.points_gripper)
     if len(ids) > 1 and not (candidates and
                              (_tag_rms(camera, np.stack(candidates), corners) < config.inlier_px).all(axis=1).any()):
         for tag_id in ids:
-            candidates += pnp_on_rays(rays[tag_id], obj[tag_id])
+            tag = corners.subset((tag_id,))
+            candidates += pnp_on_rays(tag.rays_cam, tag.points_gripper)
     if not candidates:
         return None
 
