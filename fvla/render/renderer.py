@@ -8,6 +8,7 @@ token of every view, so that the ray encoding can tell where each token looks.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -15,7 +16,6 @@ import cv2
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
-from fvla.calibrate.se3 import angle_from_axis
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
 from fvla.render.views import GlobalLayout, VirtualView, token_centres_px
@@ -47,6 +47,7 @@ class Renderer:
         self.global_token_rays_cam = rays
         self.global_token_valid = valid & self.global_layout.shows(centres) & camera.in_image(sources)
         self._field_inside_image = camera.field_inside_image()
+        self._cos_theta_max = math.cos(camera.theta_max_rad)
 
     # -- the global view -------------------------------------------------------------------
 
@@ -88,7 +89,7 @@ class Renderer:
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
         rays = view.rays_cam(token_centres_px(view.width_px, view.height_px, self.config.patch_px))
-        valid = angle_from_axis(rays) <= self.camera.theta_max_rad
+        valid = rays[:, 2] >= self._cos_theta_max  # unit rays: z = cos θ
         if not self._field_inside_image:  # the sensor crops the image circle: rays off it see nothing
             valid &= self.camera.in_image(self.camera.project(rays)[0])
         return rays, valid

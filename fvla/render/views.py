@@ -74,8 +74,10 @@ class VirtualView:
         """Unit rays (..., 3) in the fisheye camera frame for view pixels (..., 2)."""
         uv = np.asarray(uv_px, dtype=np.float64)
         xy = (uv - [(self.width_px - 1) / 2.0, (self.height_px - 1) / 2.0]) / self.focal_px
-        rays_view = np.concatenate((xy, np.ones(xy.shape[:-1] + (1,))), axis=-1)
-        return normalize(rays_view @ self.R_cam_view.T)
+        # U (x, y, 1) keeps the length of (x, y, 1), so the norm needs no second pass.
+        inv_norm = 1.0 / np.sqrt(1.0 + np.einsum("...i,...i->...", xy, xy))
+        U = self.R_cam_view
+        return (xy @ U[:, :2].T + U[:, 2]) * inv_norm[..., None]
 
     def pixel_rays_cam(self) -> np.ndarray:
         """Rays (H, W, 3) of every output pixel."""

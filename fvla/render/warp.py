@@ -97,17 +97,14 @@ def source_map(camera: FisheyeCamera, view: VirtualView,
     to_ray = view.R_cam_view * [1.0 / view.focal_px, 1.0 / view.focal_px, 1.0]
     knot_rays = knot_offsets(view.width_px, view.height_px, knots) @ to_ray.T
     knot_px, knot_theta = project_kannala_brandt(camera.K, camera.D, knot_rays)
-    # float32 products are four times faster; centring the values keeps them exact to 1e-4 px.
-    cx, cy = camera.width / 2.0, camera.height / 2.0
-    knot_x = (knot_px[..., 0] - cx).astype(np.float32)
-    knot_y = (knot_px[..., 1] - cy).astype(np.float32)
+    # float32 products are four times faster, and exact to about 5e-4 px on a 2000 px frame,
+    # well inside the 1/32 px of cv2.remap's interpolation table.
+    knot_xy = knot_px.astype(np.float32)
     Wx = catmull_rom_matrix(view.width_px, knots)
     Wy = catmull_rom_matrix(view.height_px, knots)
-    rows = Wy @ np.concatenate((knot_x, knot_y), axis=1)  # (H, 2n)
+    rows = Wy @ np.concatenate((knot_xy[..., 0], knot_xy[..., 1]), axis=1)  # (H, 2n)
     both = np.concatenate((rows[:, :n], rows[:, n:])) @ Wx.T  # (2H, W): x above y
     map_x, map_y = both[: view.height_px], both[view.height_px:]
-    map_x += np.float32(cx)
-    map_y += np.float32(cy)
 
     # Only views that reach near the rim need the per-pixel test: no pixel lies more than a
     # knot spacing's angle further out than its nearest knots.
