@@ -3,6 +3,8 @@ by the prediction, a wrong tag dropped, and the search tiles covering the whole 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -244,3 +246,31 @@ def test_grippers_sharing_a_tag_id_are_refused():
     a, b = nominal_gripper("left", 0), nominal_gripper("right", 3)  # ids 0-5 and 3-8
     with pytest.raises(FvlaError, match="tag id 3 is on both"):
         check_disjoint([a, b])
+
+
+def test_blurred_corners_weighted_along_their_motion_give_the_depth_back():
+    # Motion blur smears tags along their motion, and the detected quads shrink along it (the
+    # bench measures 0.1-0.3 px at 6-16 px a frame): the pose then lies too far along the ray.
+    cam, gripper = paper_camera(), nominal_gripper("g", 0, 0.026)
+    T = looking_at_camera(np.array([0.15, -0.1, 0.8]), turn_deg=30.0)
+    rng = np.random.default_rng(3)
+    exact = observed_corners(cam, gripper, T, rng, noise_px=0.0)
+    motion_dir = se3.normalize(np.array([1.0, 0.3, 0.0]))[:2]
+    blurred, motion = {}, {}
+    for tag_id, uv in exact.items():
+        inward = (uv.mean(axis=0) - uv) @ motion_dir
+        blurred[tag_id] = uv + 0.3 * np.sign(inward)[:, None] * motion_dir + rng.normal(0.0, 0.03, uv.shape)
+        motion[tag_id] = np.tile(12.0 * motion_dir, (4, 1))
+    los = T[:3, 3] / np.linalg.norm(T[:3, 3])
+
+    def depth_error_mm(config, motion_px):
+        fit = fit_gripper_pose(cam, gripper, blurred, T, config, motion_px=motion_px)
+        return abs((fit.T_cam_gripper[:3, 3] - T[:3, 3]) @ los) * 1000
+
+    plain = depth_error_mm(CONFIG, None)
+    weighted = depth_error_mm(CONFIG, motion)
+    assert plain > 1.0  # the shrunk quads push the pose away
+    assert weighted < 0.6 * plain
+    # Off (blur_ref_px = 0), or without motion, the fit is the plain one.
+    assert depth_error_mm(replace(CONFIG, blur_ref_px=0.0), motion) == pytest.approx(plain)
+    assert depth_error_mm(CONFIG, {i: np.zeros((4, 2)) for i in motion}) == pytest.approx(plain)

@@ -44,6 +44,8 @@ class DetectConfig:
     ambiguity_px: float = 0.5  # this, the corners' noise) of the best is ambiguous: the
     # previous pose decides, and without a recent one the frame gets no pose
     huber_px: float = 1.0  # robust loss on corner residuals in the refinement
+    blur_ref_px: float = 5.0  # a corner predicted to move m px a frame has its error along that
+    # motion weighted by 1 / sqrt(1 + (m / this)²): blur shrinks quads along it (0: off)
     refine_iterations: int = 8
 
     def __post_init__(self) -> None:
@@ -60,7 +62,8 @@ class DetectConfig:
         if min(self.search_tiles_per_frame, self.idle_search_tiles_per_frame) < 1 or self.idle_after_s < 0:
             raise ValueError("search_tiles_per_frame and idle_search_tiles_per_frame must be >= 1, "
                              "idle_after_s >= 0")
-        if min(self.inlier_px, self.max_tag_reproj_px, self.huber_px, self.reject_ratio) <= 0 or self.ambiguity_px < 0:
+        if min(self.inlier_px, self.max_tag_reproj_px, self.huber_px, self.reject_ratio) <= 0 or \
+                min(self.ambiguity_px, self.blur_ref_px) < 0:
             raise ValueError("the pose thresholds must be positive")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")

@@ -48,12 +48,26 @@ class _Corners:
     rays_cam: np.ndarray  # (4n, 3) the corners' unit rays
     centres_gripper: np.ndarray  # (n, 3)
     normals_gripper: np.ndarray  # (n, 3) outward: toward whoever sees the tag's front
+    weights: np.ndarray | None = None  # (4n, 2, 2) each corner's residual weighting (blur)
 
     def subset(self, ids: tuple[int, ...]) -> _Corners:
         k = [self.ids.index(i) for i in ids]
         c = np.concatenate([np.arange(4 * j, 4 * j + 4) for j in k])
         return _Corners(ids, self.points_gripper[c], self.uv_px[c], self.rays_cam[c],
-                        self.centres_gripper[k], self.normals_gripper[k])
+                        self.centres_gripper[k], self.normals_gripper[k],
+                        None if self.weights is None else self.weights[c])
+
+
+def blur_weights(motion_px: np.ndarray, blur_ref_px: float) -> np.ndarray:
+    """(N, 2, 2) weights for the residuals of corners that move ``motion_px`` (N, 2) a frame.
+
+    Motion blur smears a tag along its motion, and pupil-apriltags' corners then sit inside the
+    true ones along it (the quad shrinks, and a pose from it lies too far): the error along the
+    motion counts 1 / sqrt(1 + (m / blur_ref_px)²) as much, the error across it in full."""
+    m = np.linalg.norm(motion_px, axis=1)
+    d = motion_px / np.maximum(m, 1e-12)[:, None]
+    k = 1.0 - 1.0 / np.sqrt(1.0 + (m / blur_ref_px) ** 2)
+    return np.eye(2) - k[:, None, None] * d[:, :, None] * d[:, None, :]
 
 
 def _tag_rms(camera: FisheyeCamera, poses: np.ndarray, corners: _Corners) -> np.ndarray:
@@ -73,15 +87,19 @@ def _tag_rms(camera: FisheyeCamera, poses: np.ndarray, corners: _Corners) -> np.
 
 
 def refine_pose(camera: FisheyeCamera, T: np.ndarray, points_obj: np.ndarray, uv_px: np.ndarray,
-                huber_px: float, iterations: int) -> np.ndarray:
+                huber_px: float, iterations: int, weights: np.ndarray | None = None) -> np.ndarray:
     """Levenberg-Marquardt on the fisheye reprojection error, the pose perturbed on the left
-    (``exp(δ) T``, δ = (ω, v) in the camera frame), Huber-weighted."""
+    (``exp(δ) T``, δ = (ω, v) in the camera frame), Huber-weighted; ``weights`` (N, 2, 2), if
+    given, multiply each corner's residual first (:func:`blur_weights`)."""
     lam = 1e-3
 
     def residuals(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = points_obj @ T[:3, :3].T + T[:3, 3]
         uv, J = project_jacobian(camera.K, camera.D, p)
-        return (uv - uv_px).ravel(), p, J
+        r = uv - uv_px
+        if weights is not None:
+            r, J = np.einsum("nij,nj->ni", weights, r), weights @ J
+        return r.ravel(), p, J
 
     def cost(r: np.ndarray) -> float:
         a = np.abs(r)
@@ -122,13 +140,17 @@ def _rotation_gap(A: np.ndarray, B: np.ndarray) -> float:
 
 def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[int, np.ndarray],
                      prior: np.ndarray | None, config: DetectConfig,
-                     prior_turn_rad: float | None = None) -> PoseFit | None:
+                     prior_turn_rad: float | None = None,
+                     motion_px: dict[int, np.ndarray] | None = None) -> PoseFit | None:
     """The gripper's pose from its tags' corners (fisheye pixels, pupil's order); ``prior``, the
     predicted pose, settles planar flips: the flip nearest to it in rotation wins. An older prior
     (the gripper was lost a while) comes with ``prior_turn_rad``, how far the gripper can have
     turned since: it settles a flip only when one candidate lies that near and the others over
-    twice as far. None when no pose explains the corners."""
-    corners = _stacked_corners(camera, gripper, corners_px)
+    twice as far. ``motion_px``: per tag, its corners' expected image motion a frame (4, 2),
+    which weights their errors down along it (``config.blur_ref_px``). None when no pose
+    explains the corners."""
+    corners = _stacked_corners(camera, gripper, corners_px, motion_px if config.blur_ref_px > 0 else None,
+                               config.blur_ref_px)
     if corners is None:
         return None
     chosen = _refined_prediction(camera, corners, prior, config) if prior_turn_rad is None else None
@@ -148,7 +170,8 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
                                        config.reject_ratio * statistics.median(errs[:k] + errs[k + 1:])))
         if keep and keep != inliers:
             inliers, sub = keep, corners.subset(keep)
-            T = refine_pose(camera, T, sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations)
+            T = refine_pose(camera, T, sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations,
+                            sub.weights)
             tag_rms = _tag_rms(camera, T[None], sub)[0]
     if not np.isfinite(tag_rms).all():
         return None
@@ -156,10 +179,11 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
     return PoseFit(T, inliers, rejected, float(np.sqrt(np.mean(tag_rms ** 2))), ambiguity)
 
 
-def _stacked_corners(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[int, np.ndarray]
+def _stacked_corners(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[int, np.ndarray],
+                     motion_px: dict[int, np.ndarray] | None = None, blur_ref_px: float = 0.0
                      ) -> _Corners | None:
     """The body's tags among ``corners_px`` whose corners all lie in the valid field, stacked
-    with their rays."""
+    with their rays (and their blur weights, for the tags ``motion_px`` has)."""
     obj = gripper.tag_corners_gripper()
     frames = dict(zip(gripper.tag_ids, gripper.T_gripper_tag))
     ids = tuple(sorted(i for i in corners_px if i in obj))
@@ -172,8 +196,13 @@ def _stacked_corners(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
         return None
     ids = tuple(i for i, ok in zip(ids, keep) if ok)
     uv, rays = uv[keep], rays[keep]
+    weights = None
+    if motion_px:
+        motion = np.concatenate([motion_px.get(i, np.zeros((4, 2))) for i in ids])
+        weights = blur_weights(motion, blur_ref_px)
     return _Corners(ids, np.concatenate([obj[i] for i in ids]), uv.reshape(-1, 2), rays.reshape(-1, 3),
-                    np.array([frames[i][:3, 3] for i in ids]), np.array([-frames[i][:3, 2] for i in ids]))
+                    np.array([frames[i][:3, 3] for i in ids]), np.array([-frames[i][:3, 2] for i in ids]),
+                    weights)
 
 
 def _refined_prediction(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray | None,
@@ -184,7 +213,8 @@ def _refined_prediction(camera: FisheyeCamera, corners: _Corners, prior: np.ndar
     PnP is not run. None otherwise."""
     if prior is None or not (_tag_rms(camera, prior[None], corners)[0] < config.inlier_px).all():
         return None
-    T = refine_pose(camera, prior, corners.points_gripper, corners.uv_px, config.huber_px, config.refine_iterations)
+    T = refine_pose(camera, prior, corners.points_gripper, corners.uv_px, config.huber_px, config.refine_iterations,
+                    corners.weights)
     err = float(np.sqrt(np.mean(_tag_rms(camera, T[None], corners) ** 2)))
     return (T, corners.ids, "predicted") if err < config.ambiguity_px else None
 
@@ -222,7 +252,8 @@ def _best_candidate(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray 
         if any(ins == inliers and _rotation_gap(poses[c], T) < np.radians(5.0) for T, ins, _ in refined):
             continue  # the same solution again
         sub = corners.subset(inliers)
-        T = refine_pose(camera, poses[c], sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations)
+        T = refine_pose(camera, poses[c], sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations,
+                        sub.weights)
         refined.append((T, inliers, float(np.sqrt(np.mean(_tag_rms(camera, T[None], sub) ** 2)))))
         if len(refined) == 3:
             break

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -99,11 +100,16 @@ class GripperTracker:
         self.tiles = search_tiles(camera, config.search_tile_px, config.search_overlap_px)
         self._next_tile = 0
         self._first = True
+        self._last_t_ns: int | None = None
+        self._frame_dt_ns: int | None = None  # the latest frame period
         self.unowned: Counter[int] = Counter()  # tag ids seen that no gripper owns, per frame seen
 
     # -- one frame ---------------------------------------------------------------------------
 
     def process(self, t_ns: int, grey: np.ndarray) -> list[GripperFrame]:
+        if self._last_t_ns is not None and t_ns > self._last_t_ns:
+            self._frame_dt_ns = t_ns - self._last_t_ns
+        self._last_t_ns = t_ns
         seen: dict[str, list[TagSeen]] = {t.gripper.name: [] for t in self.tracks}
         views: dict[str, list[str]] = {t.gripper.name: [] for t in self.tracks}
         predictions: dict[str, np.ndarray | None] = {}
@@ -218,7 +224,10 @@ class GripperTracker:
         finger = [s for s in seen if s.tag_id not in body]
         good = {s.tag_id: s.corners_px for s in tags if not s.rejected}
         prior, turn = self._flip_prior(track, t_ns, prediction)
-        fit = fit_gripper_pose(self.camera, track.gripper, good, prior, self.config, turn) if good else None
+        fit = None
+        if good:
+            motion = self._corner_motion(track, t_ns, prediction, good)
+            fit = fit_gripper_pose(self.camera, track.gripper, good, prior, self.config, turn, motion)
         if fit is not None and fit.ambiguity == "unresolved":
             tags = [s if s.rejected else _mark(s, "ambiguous") for s in tags]
             fit = None  # a planar flip nothing can settle: no pose beats a wrong one
@@ -233,6 +242,25 @@ class GripperTracker:
         else:
             reason = "not_in_view" if track.out_of_view else "nothing_found"
         return GripperFrame(name, reason, fit, (*tags, *finger), tuple(dict.fromkeys(views)))
+
+
+    def _corner_motion(self, track: _Track, t_ns: int, prediction: np.ndarray | None,
+                       tag_ids: Iterable[int]) -> dict[int, np.ndarray] | None:
+        """Each tag's corners' image motion over one frame period (4, 2), from the prediction's
+        velocity; None without a recent prediction."""
+        if (prediction is None or self._frame_dt_ns is None or not track.history
+                or track.unseen_s(t_ns) > self.config.max_prediction_s):
+            return None
+        t1, T1 = track.history[-1]
+        obj = track.gripper.tag_corners_gripper()
+        ids = [i for i in tag_ids if i in obj]
+        if t_ns <= t1 or not ids:
+            return None
+        points = np.concatenate([obj[i] for i in ids])
+        now, _ = self.camera.project(points @ prediction[:3, :3].T + prediction[:3, 3])
+        before, _ = self.camera.project(points @ T1[:3, :3].T + T1[:3, 3])
+        motion = (now - before) * (self._frame_dt_ns / (t_ns - t1))
+        return {i: motion[4 * k:4 * k + 4] for k, i in enumerate(ids)}
 
 
 def _usable(tags: list[TagSeen], gripper: Gripper) -> bool:
