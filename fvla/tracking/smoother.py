@@ -8,9 +8,10 @@ The graph, in the style of GTSAM's SFM examples:
   there by a tight prior;
 - per detected corner a ``BearingFactor3D`` from ``X(k)`` to ``L(c)``, measured as the corner's
   ray through the fisheye model (valid past 90°; a projection factor with ``Cal3Fisheye`` is
-  not), its noise the corner noise in pixels (grown with the tag's image motion: blur) over the
-  fisheye's resolution there, Cauchy-robust
-  so that a wrong detection cannot drag the track (its pull fades as it grows);
+  not), its noise the corner's pixel covariance (grown with the tag's image motion, more along
+  it than across: blur smears edges along the motion) carried into the ray's tangent plane by
+  the fisheye model's Jacobian there, Cauchy-robust so that a wrong detection cannot drag the
+  track (its pull fades as it grows);
 - between consecutive stamps a ``WnoaMotionFactorPose3``: white noise on acceleration, whose
   covariance follows from the time step (dropped frames and uneven stamps need nothing else).
 
@@ -33,9 +34,8 @@ import gtsam
 import numpy as np
 
 from fvla.calibrate import se3
-from fvla.calibrate.camera import FisheyeCamera
+from fvla.calibrate.camera import FisheyeCamera, project_jacobian
 from fvla.calibrate.gripper import Gripper
-from fvla.render.views import fisheye_resolution
 
 X = gtsam.symbol_shorthand.X
 V = gtsam.symbol_shorthand.V
@@ -48,8 +48,11 @@ ROBUST_LOSSES = {"cauchy": gtsam.noiseModel.mEstimator.Cauchy, "huber": gtsam.no
 @dataclass(frozen=True)
 class SmoothConfig:
     corner_sigma_px: float = 0.25  # a still corner's detection noise ...
-    motion_ref_px: float = 5.0  # ... grown by sqrt(1 + (m / this)²) for a tag that moves m px a
-    # frame: motion blur spreads its edges (0: off; for a short exposure, raise it)
+    motion_ref_px: float = 3.5  # ... grown along the motion by sqrt(1 + (m / this)²) for a tag
+    # that moves m px a frame: motion blur smears its edges along it (0: off; for a short
+    # exposure, raise it) ...
+    across_motion_ref_px: float = 5.0  # ... and across it by sqrt(1 + (m / this)²), less (equal
+    # to motion_ref_px: the same both ways)
     robust_loss: str = "cauchy"  # "cauchy" (a wrong detection's pull fades) or "huber" (bounded)
     robust_k: float = 2.0  # the loss's knee, in sigmas
     q_rot: float = 20.0  # white-noise power of angular acceleration, rad²/s³
@@ -62,8 +65,9 @@ class SmoothConfig:
     lag_s: float = 1.0  # the fixed-lag smoother's window
 
     def __post_init__(self) -> None:
-        if self.motion_ref_px < 0:
-            raise ValueError("motion_ref_px must be >= 0 (0: corner noise independent of motion)")
+        if self.motion_ref_px < 0 or self.across_motion_ref_px < 0:
+            raise ValueError("motion_ref_px and across_motion_ref_px must be >= 0 "
+                             "(0: corner noise independent of motion)")
         if min(self.corner_sigma_px, self.robust_k, self.q_rot, self.q_trans) <= 0:
             raise ValueError("corner_sigma_px, robust_k, q_rot and q_trans must be positive")
         if self.robust_loss not in ROBUST_LOSSES:
@@ -281,35 +285,55 @@ def _gtsam_error(exc: Exception) -> str:
     return " ".join(str(exc).split())[:160] or type(exc).__name__
 
 
-def tag_motion_px(corners: dict[int, FrameCorners], k: int, tag_id: int, causal: bool) -> float:
-    """How far a tag's centre moves in the image per frame about frame k (from the frame before
-    and, unless ``causal``, the frame after, where the tag was seen too): blur's yardstick."""
-    c = corners[k]
-    i = c.tag_ids.index(tag_id)
-    centre = c.uv_px[4 * i: 4 * i + 4].mean(axis=0)
-    steps = []
-    for j in ((k - 1,) if causal else (k - 1, k + 1)):
-        other = corners.get(j)
-        if other is not None and tag_id in other.tag_ids:
-            n = other.tag_ids.index(tag_id)
-            steps.append(float(np.linalg.norm(other.uv_px[4 * n: 4 * n + 4].mean(axis=0) - centre)))
-    return float(np.mean(steps)) if steps else 0.0
+def tag_motion_px(corners: dict[int, FrameCorners], k: int, tag_id: int, causal: bool) -> np.ndarray:
+    """How a tag's centre moves in the image per frame about frame k, (2,) px: the shorter of its
+    steps from the frame before and (unless ``causal``) to the frame after, where the tag was
+    seen too; zero where it was seen in neither. Blur's yardstick: a blurred tag moves both
+    ways, while a tag misread in a neighbouring frame jumps in one step only, and must not cost
+    this frame's good corners their weight."""
+    def centre(j: int) -> np.ndarray | None:
+        c = corners.get(j)
+        if c is None or tag_id not in c.tag_ids:
+            return None
+        i = c.tag_ids.index(tag_id)
+        return c.uv_px[4 * i: 4 * i + 4].mean(axis=0)
+
+    here = centre(k)
+    steps = [here - before for before in (centre(k - 1),) if before is not None]
+    if not causal:
+        steps += [after - here for after in (centre(k + 1),) if after is not None]
+    return min(steps, key=np.linalg.norm) if steps else np.zeros(2)
+
+
+def corner_covariance_px(motion_px: np.ndarray, config: SmoothConfig) -> np.ndarray:
+    """(2, 2) a corner's detection noise in pixels, for a tag that moves ``motion_px`` a frame:
+    ``corner_sigma_px`` when still, grown along the motion (``motion_ref_px``) and, less,
+    across it (``across_motion_ref_px``)."""
+    m = float(np.linalg.norm(motion_px))
+    if config.motion_ref_px <= 0 or m == 0.0:
+        return config.corner_sigma_px ** 2 * np.eye(2)
+    d = motion_px / m
+    along = 1.0 + (m / config.motion_ref_px) ** 2
+    across = 1.0 + (m / config.across_motion_ref_px) ** 2 if config.across_motion_ref_px > 0 else 1.0
+    return config.corner_sigma_px ** 2 * (across * np.eye(2) + (along - across) * np.outer(d, d))
 
 
 def _add_bearings(graph: gtsam.NonlinearFactorGraph, camera: FisheyeCamera, corners: dict[int, FrameCorners],
                   k: int, index: dict[int, int], config: SmoothConfig, pose_key: int, causal: bool) -> None:
+    """A bearing factor per corner of frame k, its noise the corner's pixel covariance carried
+    into the tangent plane of its measured ray (the bearing's error lives there)."""
     c = corners[k]
-    theta = se3.angle_from_axis(c.rays_cam)
+    _, J_px = project_jacobian(camera.K, camera.D, c.rays_cam)  # (4n, 2, 3) pixels per unit of ray
     loss = ROBUST_LOSSES[config.robust_loss].Create(config.robust_k)
     for i, tag_id in enumerate(c.tag_ids):
-        sigma_px = config.corner_sigma_px
-        if config.motion_ref_px > 0:
-            sigma_px *= math.sqrt(1.0 + (tag_motion_px(corners, k, tag_id, causal) / config.motion_ref_px) ** 2)
+        cov_px = corner_covariance_px(tag_motion_px(corners, k, tag_id, causal), config)
         for j in range(4):
             m = 4 * i + j
-            sigma = sigma_px / min(fisheye_resolution(camera, float(theta[m])))
-            noise = gtsam.noiseModel.Robust.Create(loss, gtsam.noiseModel.Isotropic.Sigma(2, sigma))
-            graph.add(gtsam.BearingFactor3D(pose_key, L(index[tag_id] + j), gtsam.Unit3(c.rays_cam[m]), noise))
+            bearing = gtsam.Unit3(c.rays_cam[m])
+            to_tangent = np.linalg.inv(J_px[m] @ bearing.basis())  # pixels to the bearing's 2 coordinates
+            noise = gtsam.noiseModel.Robust.Create(
+                loss, gtsam.noiseModel.Gaussian.Covariance(to_tangent @ cov_px @ to_tangent.T))
+            graph.add(gtsam.BearingFactor3D(pose_key, L(index[tag_id] + j), bearing, noise))
 
 
 def _sigmas(cov: np.ndarray, T_cam_gripper: np.ndarray) -> tuple[float, float]:

@@ -248,7 +248,7 @@ class GripperTracker:
                        tag_ids: Iterable[int]) -> dict[int, np.ndarray] | None:
         """Each tag's corners' image motion over one frame period (4, 2), from the prediction's
         velocity; None without a recent prediction."""
-        if (prediction is None or self._frame_dt_ns is None or not track.history
+        if (self.config.blur_ref_px <= 0 or prediction is None or self._frame_dt_ns is None or not track.history
                 or track.unseen_s(t_ns) > self.config.max_prediction_s):
             return None
         t1, T1 = track.history[-1]
