@@ -19,7 +19,8 @@ from fvla.errors import FvlaError
 from fvla.trackfile import TRACK_COLUMNS, read_track
 from fvla.tracking.cli import main
 from fvla.tracking.config import DetectConfig
-from fvla.tracking.smoother import FrameCorners, SmoothConfig, smooth_gripper, track_gripper_fixed_lag
+from fvla.tracking.smoother import (FrameCorners, SmoothConfig, corner_covariance_px, smooth_gripper, tag_motion_px,
+                                    track_gripper_fixed_lag)
 from fvla.tracking.views import facing_tags
 
 CAM = paper_camera()
@@ -253,3 +254,22 @@ def test_a_frame_that_pins_nothing_is_not_trusted():
         result = solve(CAM, GRIPPER, stamps, corners, seeds, SmoothConfig())
         assert not result.frames[59].trusted
         assert position_errors_mm(result, truth)[:30].max() < 0.1
+
+
+def test_corner_noise_grows_along_the_tags_motion_more_than_across_it():
+    config = SmoothConfig()
+    still = corner_covariance_px(np.zeros(2), config)
+    assert np.allclose(still, config.corner_sigma_px ** 2 * np.eye(2))
+    d = se3.normalize(np.array([3.0, 4.0, 0.0]))[:2]
+    cov = corner_covariance_px(10.0 * d, config)
+    along, across = d @ cov @ d, np.array([-d[1], d[0]]) @ cov @ np.array([-d[1], d[0]])
+    assert along == pytest.approx(config.corner_sigma_px ** 2 * (1 + (10 / config.motion_ref_px) ** 2))
+    assert across == pytest.approx(config.corner_sigma_px ** 2 * (1 + (10 / config.across_motion_ref_px) ** 2))
+    assert along > across
+    # A tag's motion is its shorter step: a misread neighbour (one long step) does not count.
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    frames = {k: FrameCorners(k, (0,), uv + shift, np.zeros((4, 3)))
+              for k, shift in ((0, [0.0, 0.0]), (1, [2.0, 0.0]), (2, [30.0, 9.0]))}
+    assert np.allclose(tag_motion_px(frames, 1, 0, causal=False), [2.0, 0.0])
+    assert np.allclose(tag_motion_px(frames, 2, 0, causal=True), [28.0, 9.0])
+    assert np.allclose(tag_motion_px(frames, 0, 0, causal=True), [0.0, 0.0])
