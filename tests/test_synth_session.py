@@ -23,6 +23,7 @@ from fvla.collect.textures import tag_albedo
 from fvla.collect.reader import read_frames
 from fvla.collect.video import VideoWriter
 from fvla.collect.world import World
+from fvla.errors import FvlaError
 from fvla.render import Renderer, RenderConfig
 from fvla.render.views import VirtualView
 from fvla.tracking.apriltag import TagDetector
@@ -147,8 +148,10 @@ def test_same_seed_same_files_and_gaps_of_known_length(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     # its first 13 s, no robot: the grasp, the put-down and 0.8 s outside the field
     synth(a, replace(config, seconds=13.0, robot_episodes=0), log=lambda m: None)
-    for out in (b, c):  # and twice more, cut to 2 s so that the test stays short
-        synth(out, replace(config, seconds=2.0), log=lambda m: None)
+    # twice more, cut to 2 s so that the test stays short: once in this process, once with the
+    # handheld and the robot episode rendered side by side in two worker processes
+    for out, workers in ((b, 1), (c, 2)):
+        synth(out, replace(config, seconds=2.0, workers=workers), log=lambda m: None)
     for name in ("handheld/ep000.mp4", "handheld/ep000.frames.csv", "handheld/truth/ep000.truth.csv",
                  "handheld/episodes.csv", "handheld/ep000.objects.csv", "robot/ep000.mp4", "robot/ep000.mcap",
                  "robot/truth/arms.json"):
@@ -260,3 +263,17 @@ def test_a_users_own_gripper_layout_is_drawn_where_its_truth_says(tmp_path):
             assert np.median(np.linalg.norm(found[tag_id].corners_px - uv, axis=1)) < 0.2
             checked += 1
     assert checked >= 1 and set(found) <= set(range(20, 26))
+
+
+def test_recordings_made_side_by_side_come_back_in_order_and_pass_their_errors_on():
+    from functools import partial
+
+    from fvla.collect.workers import run_recordings
+
+    assert run_recordings([partial(int, 3), partial(int, 5), partial(int, 7)], workers=2) == [3, 5, 7]
+
+    def full_disk() -> int:
+        raise FvlaError("no space left on /out: free some and run synth again")
+
+    with pytest.raises(FvlaError, match="no space left"):
+        run_recordings([partial(int, 1), full_disk], workers=2)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -42,6 +43,7 @@ from fvla.collect.recording import RobotRecordingWriter
 from fvla.collect.sensor import Sensor, SensorConfig
 from fvla.collect.textures import aprilgrid_image, checkerboard_image, clutter_image
 from fvla.collect.video import VideoWriter
+from fvla.collect.workers import run_recordings
 from fvla.collect.world import World
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic, write_text_atomic
@@ -92,13 +94,16 @@ class SynthConfig:
     # only the hand's neighbourhood carries the detail a policy needs (the placement diagnostic's)
     cue_radius_m: float = 0.0
     cue_lead_s: float = 1.0
+    workers: int = 0  # recordings made at once, each in its own process (0: one per core); the
+    # bytes are the same for any number
 
     def sensor(self) -> SensorConfig:
         return SensorConfig(noise_sigma=self.noise_sigma, gain_step=self.gain_step)
 
     def __post_init__(self) -> None:
-        if min(self.episodes, self.robot_episodes, self.calibration_frames, self.gripper_calibration_frames) < 0 or self.seconds < 0 or self.fps <= 0:
-            raise FvlaError("synth: episode and frame counts and seconds must be >= 0, fps > 0")
+        if min(self.episodes, self.robot_episodes, self.calibration_frames, self.gripper_calibration_frames,
+               self.workers) < 0 or self.seconds < 0 or self.fps <= 0:
+            raise FvlaError("synth: episode and frame counts, workers and seconds must be >= 0, fps > 0")
         if self.region not in REGIONS_M:
             raise FvlaError(f"synth: region must be one of {', '.join(REGIONS_M)}, not {self.region!r}")
         if self.hands not in (0, 1, 2):
@@ -588,25 +593,34 @@ def write_index(folder: Path, rows: Sequence[Sequence[str]]) -> None:
     write_csv_atomic(folder / "episodes.csv", ["episode", "instruction", "domain"], rows)
 
 
-def record_handheld(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],
-                    body: BoxBody | None, folder: Path, log: Callable[[str], None]) -> int:
-    """Handheld episodes: a person's hands holding the grippers. Returns the frames written."""
+Recording = Callable[[], int]  # makes one recording, returns its frame count (workers.py runs them)
+
+
+def handheld_recordings(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],
+                        body: BoxBody | None, folder: Path, log: Callable[[str], None]
+                        ) -> tuple[list[Recording], list[list[str]]]:
+    """Handheld episodes (a person's hands holding the grippers), each planned here on its own
+    random stream; the recordings that render them, and their rows of episodes.csv."""
     actors = [HandheldGripper(g, body) for g in grippers]
     declared = [a.declared_gripper(config.declare_hand, config.declare_rail) for a in actors]
     write_rig(folder, world.camera, declared)
-    index, frames, t0_ns = [], 0, EPOCH_NS
+    recordings, index, t0_ns = [], [], EPOCH_NS
     for e in range(config.episodes):
         rng = np.random.default_rng([config.seed, 1, e])
         episode = plan_episode(f"ep{e:03d}", rng, config, top, actors)
-        t = time.perf_counter()
-        n = write_episode(world, episode, config, folder, t0_ns, rng)
-        frames += n
+        recordings.append(partial(_handheld_episode, world, episode, config, folder, t0_ns, rng, log))
         index.append([episode.name, episode.instruction, "human"])
-        log(f"synth: {episode.name}: {n} frames, {len(episode.hands)} gripper(s), "
-            f"{len(episode.occluders)} occluder(s), {n / (time.perf_counter() - t):.1f} frames/s")
         t0_ns += int((episode.duration_s + 5.0) * 1e9)
-    write_index(folder, index)
-    return frames
+    return recordings, index
+
+
+def _handheld_episode(world: World, episode: Episode, config: SynthConfig, folder: Path, t0_ns: int,
+                      rng: np.random.Generator, log: Callable[[str], None]) -> int:
+    t = time.perf_counter()
+    n = write_episode(world, episode, config, folder, t0_ns, rng)
+    log(f"synth: {episode.name}: {n} frames, {len(episode.hands)} gripper(s), "
+        f"{len(episode.occluders)} occluder(s), {n / (time.perf_counter() - t):.1f} frames/s")
+    return n
 
 
 # -- robot recordings ------------------------------------------------------------------------------
@@ -628,11 +642,13 @@ def arm_bases(top: Tabletop, rng: np.random.Generator) -> dict[str, np.ndarray]:
 T_EE_GRIPPER = se3.transform(se3.rotation_about_z(np.radians(30.0)), np.array([0.0, 0.0, 0.19]))
 
 
-def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],
-                 body: BoxBody | None, folder: Path, log: Callable[[str], None]) -> int:
+def robot_recordings(world: World, config: SynthConfig, top: Tabletop, grippers: Sequence[Gripper],
+                     body: BoxBody | None, folder: Path, log: Callable[[str], None]
+                     ) -> tuple[list[Recording], list[list[str]]]:
     """Two-arm robot episodes: the grippers (same tags, no hand) on arms, the video, the
     end-effector poses and gripper commands at the robot's 30 Hz in an MCAP beside it, and the
-    true base-to-camera transforms in truth/arms.json."""
+    true base-to-camera transforms in truth/arms.json (written here, with the rig); the
+    recordings, planned here, and their rows of episodes.csv."""
     cam = world.camera
     sides = arm_bases(top, np.random.default_rng([config.seed, 3]))
     bases = {g.name: sides[side] for g, side in zip(grippers, ("left", "right"))}
@@ -641,7 +657,7 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
     robot_config = replace(config, hands=config.hands or 2, leave_field_prob=0.0)
     write_rig(folder, cam, declared)
     save_arms(folder / "truth" / "arms.json", {name: ArmMount(name, T, T_EE_GRIPPER) for name, T in bases.items()})
-    index, frames, t0_ns = [], 0, EPOCH_NS + 10**12
+    recordings, index, t0_ns = [], [], EPOCH_NS + 10**12
     plans = [(f"ep{e:03d}", np.random.default_rng([config.seed, 4, e])) for e in range(config.robot_episodes)]
     if config.arm_calibration_poses > 0:
         plans.append(("armcal", np.random.default_rng([config.seed, 6])))
@@ -649,23 +665,27 @@ def record_robot(world: World, config: SynthConfig, top: Tabletop, grippers: Seq
         episode = (plan_arm_calibration(rng, robot_config, top, actors) if name == "armcal"
                    else plan_episode(name, rng, robot_config, top, actors))
         episode.arms = [Arm(bases[h.actor.gripper.name]) for h in episode.hands]
-        n = write_episode(world, episode, config, folder, t0_ns, rng)
-        offset_s = float(rng.uniform(0.0, 1.0 / config.fps))  # the robot's own 30 Hz clock
-        arms = [h.actor.gripper.name for h in episode.hands]
-        with RobotRecordingWriter(folder / f"{name}.mcap", arms, cam, t0_ns=t0_ns) as recording:
-            for t in np.arange(offset_s, episode.duration_s, 1.0 / 30.0):
-                t_ns = t0_ns + int(round(t * 1e9))
-                for hand in episode.hands:
-                    arm = hand.actor.gripper.name
-                    T_base_gripper = se3.invert(bases[arm]) @ hand.plan.pose(float(t))
-                    recording.pose(arm, t_ns, T_base_gripper @ se3.invert(T_EE_GRIPPER))
-                    recording.gripper(arm, t_ns, hand.plan.open_fraction(float(t)), hand.gap_m(float(t)))
+        recordings.append(partial(_robot_episode, world, episode, config, bases, folder, t0_ns, rng, log))
         index.append([name, episode.instruction, "robot"])
-        frames += n
-        log(f"synth: robot/{name}: {n} frames, {len(episode.hands)} arm(s)")
         t0_ns += int((episode.duration_s + 5.0) * 1e9)
-    write_index(folder, index)
-    return frames
+    return recordings, index
+
+
+def _robot_episode(world: World, episode: Episode, config: SynthConfig, bases: dict[str, np.ndarray],
+                   folder: Path, t0_ns: int, rng: np.random.Generator, log: Callable[[str], None]) -> int:
+    n = write_episode(world, episode, config, folder, t0_ns, rng)
+    offset_s = float(rng.uniform(0.0, 1.0 / config.fps))  # the robot's own 30 Hz clock
+    arms = [h.actor.gripper.name for h in episode.hands]
+    with RobotRecordingWriter(folder / f"{episode.name}.mcap", arms, world.camera, t0_ns=t0_ns) as recording:
+        for t in np.arange(offset_s, episode.duration_s, 1.0 / 30.0):
+            t_ns = t0_ns + int(round(t * 1e9))
+            for hand in episode.hands:
+                arm = hand.actor.gripper.name
+                T_base_gripper = se3.invert(bases[arm]) @ hand.plan.pose(float(t))
+                recording.pose(arm, t_ns, T_base_gripper @ se3.invert(T_EE_GRIPPER))
+                recording.gripper(arm, t_ns, hand.plan.open_fraction(float(t)), hand.gap_m(float(t)))
+    log(f"synth: robot/{episode.name}: {n} frames, {len(episode.hands)} arm(s)")
+    return n
 
 
 # -- the session ----------------------------------------------------------------------------------
@@ -677,6 +697,12 @@ def default_grippers(tag_size_m: float, jaw: Jaw = Jaw(), finger_tag_size_m: flo
     if finger_tag_size_m > 0:
         grippers = tuple(finger_tag_layout(g, 12 + 2 * k, finger_tag_size_m) for k, g in enumerate(grippers))
     return grippers
+
+
+def _logged(what: str, log: Callable[[str], None], record: Recording) -> int:
+    n = record()
+    log(f"{what}: {n} frames")
+    return n
 
 
 def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
@@ -706,25 +732,29 @@ def synth(out_dir: str | Path, config: SynthConfig = SynthConfig(),
     body = None if grippers else BoxBody()
     jaw = Jaw(config.jaw_open_width_m, config.jaw_closed_width_m, config.finger_length_m)
     grippers = list(grippers or default_grippers(config.tag_size_m, jaw, config.finger_tag_size_m))
-    frames = record_handheld(world, config, top, grippers, body, out / "handheld", log)
-    robot_frames = 0
+    handheld, handheld_index = handheld_recordings(world, config, top, grippers, body, out / "handheld", log)
+    robot, robot_index = [], []
     if config.robot_episodes > 0 or config.arm_calibration_poses > 0:
-        robot_frames = record_robot(world, config, top, grippers, body, out / "robot", log)
-    calib = {}
+        robot, robot_index = robot_recordings(world, config, top, grippers, body, out / "robot", log)
+    calibration: dict[str, Recording] = {}
     if config.calibration_frames > 0:
         boards = {"aprilgrid": AprilGrid(), "checkerboard": Checkerboard(rows=6, cols=8, square_m=0.04)}
         for kind in filter(None, (k.strip() for k in config.calibration_targets.split(","))):
-            target = boards[kind]
-            rng = np.random.default_rng([config.seed, 2, len(calib)])
-            calib[kind] = record_calibration(world, target, config, out / "calibration" / kind, rng)
-            log(f"synth: calibration/{kind}: {calib[kind]} frames")
+            rng = np.random.default_rng([config.seed, 2, len(calibration)])
+            calibration[kind] = partial(_logged, f"synth: calibration/{kind}", log, partial(
+                record_calibration, world, boards[kind], config, out / "calibration" / kind, rng))
     if config.gripper_calibration_frames > 0:
-        calib["gripper"] = record_gripper_calibration(world, config, grippers[0], body,
-                                                      out / "calibration" / "gripper",
-                                                      np.random.default_rng([config.seed, 5]))
-        log(f"synth: calibration/gripper: {calib['gripper']} frames")
-    summary = {"out": str(out), "episodes": config.episodes, "frames": frames,
-               "robot_episodes": config.robot_episodes, "robot_frames": robot_frames,
+        calibration["gripper"] = partial(_logged, "synth: calibration/gripper", log, partial(
+            record_gripper_calibration, world, config, grippers[0], body, out / "calibration" / "gripper",
+            np.random.default_rng([config.seed, 5])))
+    frames = run_recordings([*handheld, *robot, *calibration.values()], config.workers)
+    write_index(out / "handheld", handheld_index)
+    if robot:
+        write_index(out / "robot", robot_index)
+    calib = dict(zip(calibration, frames[len(handheld) + len(robot):]))
+    summary = {"out": str(out), "episodes": config.episodes, "frames": sum(frames[:len(handheld)]),
+               "robot_episodes": config.robot_episodes,
+               "robot_frames": sum(frames[len(handheld):len(handheld) + len(robot)]),
                "calibration_frames": calib, "seconds": round(time.perf_counter() - start, 1)}
     write_text_atomic(out / "synth.json", json.dumps({"config": config.__dict__, "summary": summary},
                                                      indent=1) + "\n")
