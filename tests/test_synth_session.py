@@ -4,6 +4,8 @@ puts them, files are laid out as DESIGN.md says, and the same seed gives the sam
 from __future__ import annotations
 
 import csv
+import subprocess
+import sys
 from dataclasses import replace
 
 import cv2
@@ -23,7 +25,6 @@ from fvla.collect.textures import tag_albedo
 from fvla.collect.reader import read_frames
 from fvla.collect.video import VideoWriter
 from fvla.collect.world import World
-from fvla.errors import FvlaError
 from fvla.render import Renderer, RenderConfig
 from fvla.render.views import VirtualView
 from fvla.tracking.apriltag import TagDetector
@@ -148,10 +149,13 @@ def test_same_seed_same_files_and_gaps_of_known_length(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     # its first 13 s, no robot: the grasp, the put-down and 0.8 s outside the field
     synth(a, replace(config, seconds=13.0, robot_episodes=0), log=lambda m: None)
-    # twice more, cut to 2 s so that the test stays short: once in this process, once with the
-    # handheld and the robot episode rendered side by side in two worker processes
-    for out, workers in ((b, 1), (c, 2)):
-        synth(out, replace(config, seconds=2.0, workers=workers), log=lambda m: None)
+    # twice more, cut to 2 s so that the test stays short: once in this process, once by the
+    # command, with the handheld and the robot episode made side by side in two forked workers
+    # (a fresh process: this one has threads a fork could deadlock on)
+    synth(b, replace(config, seconds=2.0), log=lambda m: None)
+    subprocess.run([sys.executable, "-m", "fvla.collect.cli", "synth", "--out", str(c), "--episodes", "1",
+                    "--seconds", "2", "--scale", "0.2", "--seed", "11", "--set", "hands=1", "calibration_frames=0",
+                    "leave_field_prob=1.0", "occluder_prob=0.0", "workers=2"], check=True, capture_output=True)
     for name in ("handheld/ep000.mp4", "handheld/ep000.frames.csv", "handheld/truth/ep000.truth.csv",
                  "handheld/episodes.csv", "handheld/ep000.objects.csv", "robot/ep000.mp4", "robot/ep000.mcap",
                  "robot/truth/arms.json"):
@@ -198,8 +202,9 @@ def test_bad_input_gets_one_line(tmp_path, capsys, args, message):
 
 
 def test_cli_writes_a_small_session(tmp_path, capsys):
+    # in-process, so no forked workers (the command's default; this process has threads)
     assert main(["synth", "--out", str(tmp_path), "--episodes", "1", "--seconds", "0.5",
-                 "--scale", "0.15", "--set", "calibration_frames=0"]) == 0
+                 "--scale", "0.15", "--set", "calibration_frames=0", "workers=1"]) == 0
     assert (tmp_path / "handheld" / "ep000.mp4").exists() and (tmp_path / "synth.json").exists()
     assert '"episodes": 1' in capsys.readouterr().out
 
@@ -266,14 +271,17 @@ def test_a_users_own_gripper_layout_is_drawn_where_its_truth_says(tmp_path):
 
 
 def test_recordings_made_side_by_side_come_back_in_order_and_pass_their_errors_on():
-    from functools import partial
-
-    from fvla.collect.workers import run_recordings
-
-    assert run_recordings([partial(int, 3), partial(int, 5), partial(int, 7)], workers=2) == [3, 5, 7]
-
-    def full_disk() -> int:
-        raise FvlaError("no space left on /out: free some and run synth again")
-
-    with pytest.raises(FvlaError, match="no space left"):
-        run_recordings([partial(int, 1), full_disk], workers=2)
+    script = """
+from functools import partial
+from fvla.collect.workers import run_recordings
+from fvla.errors import FvlaError
+print(run_recordings([partial(int, 3), partial(int, 5), partial(int, 7)], workers=2))
+def full_disk():
+    raise FvlaError("no space left on /out: free some and run synth again")
+try:
+    run_recordings([partial(int, 1), full_disk], workers=2)
+except FvlaError as e:
+    print("error:", e)
+"""
+    out = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True).stdout
+    assert out.splitlines() == ["[3, 5, 7]", "error: no space left on /out: free some and run synth again"]

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from fvla.calibrate.camera import load_camera
@@ -29,8 +30,9 @@ from fvla.collect.capture import CaptureConfig, TerminalKeys, open_source, recor
 from fvla.collect.ingest import IngestConfig, ingest
 from fvla.collect.raw import DOMAINS
 from fvla.collect.synth import SynthConfig, synth
-from fvla.config import add_config_arguments, load_config
+from fvla.config import add_config_arguments, load_config, parse_overrides
 from fvla.errors import run_command
+from fvla.files import read_json
 from fvla.executor import add_executor_arguments, executor_from_args
 
 PROG = "fvla-collect"
@@ -138,11 +140,21 @@ def run(args: argparse.Namespace) -> None:
     config = load_config(SynthConfig, args.config, overrides)
     camera = load_camera(args.camera) if args.camera else None
     if args.command == "synth":
+        if not _set_by_user("workers", args.config, overrides):
+            # This process has started no threads of its own, so forking workers from it is
+            # safe: one per core unless told otherwise (the library's default is in-process).
+            config = replace(config, workers=0)
         grippers = [load_gripper(p) for p in args.gripper]
         summary = synth(args.out, config, camera, log=log_line, grippers=grippers)
         print(f"{PROG}: {json.dumps(summary)}")
     else:
         main_bench(camera, config, args.frames)
+
+
+def _set_by_user(name: str, config_path: str | None, overrides: list[str]) -> bool:
+    """Whether ``--set`` or the ``--config`` file gives the setting ``name``."""
+    in_file = config_path is not None and name in read_json(Path(config_path), f"config file not found: {config_path}")
+    return name in parse_overrides(overrides) or in_file
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -94,8 +94,9 @@ class SynthConfig:
     # only the hand's neighbourhood carries the detail a policy needs (the placement diagnostic's)
     cue_radius_m: float = 0.0
     cue_lead_s: float = 1.0
-    workers: int = 0  # recordings made at once, each in its own process (0: one per core); the
-    # bytes are the same for any number
+    workers: int = 1  # recordings made at once, each in a forked process (0: one per core); the
+    # bytes are the same for any number. Fork only from a process that has started no threads
+    # of its own (a library or test process may have: FFmpeg's, Rerun's); fvla-collect synth does
 
     def sensor(self) -> SensorConfig:
         return SensorConfig(noise_sigma=self.noise_sigma, gain_step=self.gain_step)

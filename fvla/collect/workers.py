@@ -3,8 +3,11 @@
 Each recording (an episode, a calibration clip) depends only on the world, which all share, and
 on its own random stream, so they can be made in any order and at once, with the same bytes.
 The workers are forked: they inherit the world (its ray table alone is 45 MB at 1944²) rather
-than receive it. Where fork is not available, or with one worker, the recordings are made here
-in turn.
+than receive it, and an episode's plan (it holds closures, which pickling cannot send). A child
+forked from a process whose other threads hold locks can deadlock on one of them, so only a
+process that has started none of its own should ask for workers (``fvla-collect synth`` does
+by default; the library runs in-process unless told). Where fork is not available, or with one
+worker, the recordings are made here in turn.
 """
 
 from __future__ import annotations
