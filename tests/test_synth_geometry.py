@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import cv2
 import numpy as np
@@ -131,3 +132,24 @@ def test_world_casts_rays_through_the_fisheye_model():
         blocker = Capsule(0.3 * d - [0, 0.1, 0], 0.3 * d + [0, 0.1, 0], 0.03, (0.0, 0.0, 1.0))
         hidden = world.render([[quad, blocker]]).astype(float)[..., 0]
         assert (hidden > 100).sum() == 0
+
+
+@pytest.mark.parametrize("instants", [4, 9, 16])
+def test_motion_blur_averages_every_instant_even_past_the_sub_pixel_samples(instants):
+    """An edge pixel's sub-pixel rays are shared out among the instants; with more instants
+    than rays each instant takes one in turn. A quad swept across its own width leaves a smear
+    whose total brightness is the still quad's (no pixel left unrendered)."""
+    cam = small_camera()
+    world = World(cam, [Plane([0, 0, 1], 2.0, lambda p: np.full((len(p), 3), 0.2, np.float32))], supersample=3)
+    background = world.render([[]]).astype(float)[..., 0]
+
+    def quad_at(x: float) -> Quad:
+        return Quad(se3.transform(np.eye(3), [x, 0.0, 0.5]), 0.01, 0.01, np.ones((2, 2), np.float32))
+
+    still = world.render([[quad_at(0.0)]]).astype(float)[..., 0] - background
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a NaN from an instant without rays would warn
+        smear = world.render([[quad_at(x)] for x in np.linspace(-0.01, 0.01, instants)]).astype(float)[..., 0]
+    smear -= background
+    assert smear.sum() == pytest.approx(still.sum(), rel=0.03)
+    assert (smear > 1).sum() > (still > 1).sum()  # spread wider than the still quad

@@ -65,8 +65,11 @@ class SynthConfig:
     camera_height_m: float = 0.65
     peak_speed_min_mps: float = 0.2
     peak_speed_max_mps: float = 0.5
-    exposure_s: float = 1.0 / 120.0  # motion blur integrates over this (0: none)
-    blur_max_instants: int = 6
+    exposure_s: float = 1.0 / 120.0  # motion blur integrates over this (0: none) ...
+    blur_step_px: float = 0.33  # ... at instants this far apart for the fastest tracked point
+    # (a pixel apart, the copies, each with a share of an edge pixel's sub-pixel rays, striped
+    # the tags, which pupil-apriltags then could not read) ...
+    blur_max_instants: int = 16  # ... and at most this many
     occluder_prob: float = 0.5  # per episode: a pole crosses the line of sight to a gripper
     leave_field_prob: float = 0.3  # per hand: it leaves the field of view for a while
     supersample: int = 3  # sub-pixel rays per edge pixel: supersample²
@@ -109,6 +112,8 @@ class SynthConfig:
             raise FvlaError(f"synth: region must be one of {', '.join(REGIONS_M)}, not {self.region!r}")
         if self.hands not in (0, 1, 2):
             raise FvlaError(f"synth: hands must be 1, 2 or 0 (drawn per episode), not {self.hands}")
+        if not self.blur_step_px > 0 or self.blur_max_instants < 1:
+            raise FvlaError("synth: blur_step_px must be positive and blur_max_instants at least 1")
         if self.cue_radius_m < 0 or self.cue_lead_s <= 0:
             raise FvlaError("synth: cue_radius_m must be >= 0 and cue_lead_s > 0")
         if not 0.05 <= self.scale <= 4:
@@ -346,7 +351,7 @@ def frame_times_s(duration_s: float, fps: float, jitter_s: float, rng: np.random
 def exposure_instants(camera: FisheyeCamera, t_s: float, points_at: Callable[[float], np.ndarray],
                       config: SynthConfig) -> list[float]:
     """Instants over the exposure that motion blur averages: enough that the fastest tracked
-    point moves at most about a pixel between two of them."""
+    point moves at most ``blur_step_px`` between two of them (up to ``blur_max_instants``)."""
     if config.exposure_s <= 0:
         return [t_s]
     a, b = t_s - config.exposure_s / 2, t_s + config.exposure_s / 2
@@ -354,7 +359,7 @@ def exposure_instants(camera: FisheyeCamera, t_s: float, points_at: Callable[[fl
     uv_b, ok_b = camera.project(points_at(b))
     ok = ok_a & ok_b
     motion = float(np.linalg.norm(uv_b - uv_a, axis=1)[ok].max()) if ok.any() else 0.0
-    n = int(np.clip(np.ceil(motion), 1, config.blur_max_instants))
+    n = int(np.clip(np.ceil(motion / config.blur_step_px), 1, config.blur_max_instants))
     return [t_s] if n == 1 else list(np.linspace(a, b, n))
 
 

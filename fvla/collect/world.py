@@ -83,9 +83,16 @@ class World:
                 picked = [(s, b) for s, b in zip(shapes, boxes) if b is not None and _overlap(b, rect)]
                 acc += self._region(picked, rect, self.background_rgb[y0:y1, x0:x1],
                                     self.background_depth[y0:y1, x0:x1],
-                                    offsets=self.offsets[i::len(instants)])
+                                    offsets=self._instant_offsets(i, len(instants)))
             frame[y0:y1, x0:x1] = to_u8(acc / len(instants))
         return frame
+
+    def _instant_offsets(self, i: int, instants: int) -> np.ndarray:
+        """The sub-pixel offsets instant i of ``instants`` renders an edge pixel with: a share of
+        them, or one of them in turn when there are more instants than offsets."""
+        if instants <= len(self.offsets):
+            return self.offsets[i::instants]
+        return self.offsets[i % len(self.offsets)][None]
 
     def depth_along(self, rays_cam: np.ndarray, shapes: Sequence[Shape]) -> np.ndarray:
         """Distance to the first moving shape along each ray (inf where none): for visibility."""
