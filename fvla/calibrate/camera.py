@@ -56,28 +56,34 @@ def project_kannala_brandt(K: np.ndarray, D: np.ndarray, points_cam: np.ndarray)
 
 def project_jacobian(K: np.ndarray, D: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (N, 2) and their derivative with respect to the point, (N, 2, 3), analytically
-    (for pose refinement on many small problems, where numeric differences cost too much)."""
+    (for pose refinement on many small problems, where numeric differences cost too much; the
+    arithmetic is spelled out per component because numpy's per-call cost dominates at N ~ 20)."""
     p = np.asarray(points_cam, dtype=np.float64)
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    r = np.maximum(np.sqrt(x * x + y * y), 1e-12)
-    rho2 = r * r + z * z
+    r2 = np.maximum(x * x + y * y, 1e-24)
+    r = np.sqrt(r2)
+    rho2 = r2 + z * z
     theta = np.arctan2(r, z)
-    td = kb_theta_d(theta, D)
-    s = td / r
-    # ds/dr and ds/dz through θ = atan2(r, z): dθ/dr = z / ρ², dθ/dz = -r / ρ²
-    dtd = kb_dtheta_d(theta, D)
-    ds_dr = (dtd * z / rho2 - s) / r
-    ds_dz = -dtd / rho2
-    ds = np.stack((ds_dr * x / r, ds_dr * y / r, ds_dz), axis=-1)  # (N, 3)
-    mx, my = x * s, y * s
-    dm = np.empty((len(p), 2, 3))
-    dm[:, 0] = x[:, None] * ds
-    dm[:, 1] = y[:, None] * ds
-    dm[:, 0, 0] += s
-    dm[:, 1, 1] += s
-    A = np.asarray(K, dtype=np.float64)[:2, :2]
-    uv = np.stack((mx, my), axis=-1) @ A.T + np.asarray(K, dtype=np.float64)[:2, 2]
-    return uv, np.einsum("ij,njk->nik", A, dm)
+    k1, k2, k3, k4 = np.asarray(D, dtype=np.float64).tolist()
+    t2 = theta * theta
+    s = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) / r  # θd / r
+    dtd = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+    # s(r, z) through θ = atan2(r, z): dθ/dr = z / ρ², dθ/dz = -r / ρ²; ds/dp = (a x, a y, b)
+    a = (dtd * z / rho2 - s) / r2
+    b = -dtd / rho2
+    fx, k01, cx, fy, cy = float(K[0, 0]), float(K[0, 1]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
+    ax, ay = a * x, a * y
+    # m = s (x, y): dm_x/dp = s e_x + x ds/dp, dm_y/dp = s e_y + y ds/dp; uv = A m + c
+    dmx = (s + x * ax, x * ay, x * b)
+    dmy = (y * ax, s + y * ay, y * b)
+    uv = np.empty((len(p), 2))
+    uv[:, 0] = fx * (x * s) + k01 * (y * s) + cx
+    uv[:, 1] = fy * (y * s) + cy
+    J = np.empty((len(p), 2, 3))
+    for i in range(3):
+        J[:, 0, i] = fx * dmx[i] + k01 * dmy[i]
+        J[:, 1, i] = fy * dmy[i]
+    return uv, J
 
 
 def _first_non_monotonic_theta(D: np.ndarray, theta_max: float) -> float | None:

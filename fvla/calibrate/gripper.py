@@ -165,9 +165,16 @@ class Gripper:
         return (self.body_bounds(), *self.occluders)
 
     def tag_corners_gripper(self) -> dict[int, np.ndarray]:
-        """Each tag's four corners (4, 3) in the gripper frame, pupil-apriltags' order."""
-        c = tag_corners_tag(self.tag_size_m)
-        return {i: c @ T[:3, :3].T + T[:3, 3] for i, T in zip(self.tag_ids, self.T_gripper_tag)}
+        """Each tag's four corners (4, 3) in the gripper frame, pupil-apriltags' order
+        (read-only arrays, computed once: the tracker asks for them several times a frame)."""
+        corners = self.__dict__.get("_tag_corners")
+        if corners is None:
+            c = tag_corners_tag(self.tag_size_m)
+            corners = {i: c @ T[:3, :3].T + T[:3, 3] for i, T in zip(self.tag_ids, self.T_gripper_tag)}
+            for a in corners.values():
+                a.setflags(write=False)
+            object.__setattr__(self, "_tag_corners", corners)
+        return dict(corners)
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "gripper.json") -> Gripper:

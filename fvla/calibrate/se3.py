@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -54,13 +56,17 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
-    """Rodrigues: the rotation by |w| radians about w / |w|."""
-    w = np.asarray(rotvec, dtype=np.float64)
-    angle = float(np.linalg.norm(w))
+    """Rodrigues: the rotation by |w| radians about w / |w| (in scalar arithmetic: it runs in
+    every step of every pose refinement, on one vector)."""
+    wx, wy, wz = (float(v) for v in np.asarray(rotvec, dtype=np.float64).reshape(3))
+    angle = math.sqrt(wx * wx + wy * wy + wz * wz)
     if angle < 1e-12:
-        return np.eye(3) + skew(w)
-    k = skew(w / angle)
-    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+        return np.array([[1.0, -wz, wy], [wz, 1.0, -wx], [-wy, wx, 1.0]])
+    kx, ky, kz = wx / angle, wy / angle, wz / angle
+    s, c1 = math.sin(angle), 1.0 - math.cos(angle)
+    return np.array([[1.0 - c1 * (ky * ky + kz * kz), c1 * kx * ky - s * kz, c1 * kx * kz + s * ky],
+                     [c1 * kx * ky + s * kz, 1.0 - c1 * (kx * kx + kz * kz), c1 * ky * kz - s * kx],
+                     [c1 * kx * kz - s * ky, c1 * ky * kz + s * kx, 1.0 - c1 * (kx * kx + ky * ky)]])
 
 
 def rotvec_from_rotation(R: np.ndarray) -> np.ndarray:

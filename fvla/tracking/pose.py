@@ -86,15 +86,23 @@ def _tag_rms(camera: FisheyeCamera, poses: np.ndarray, corners: _Corners) -> np.
     return rms
 
 
+# A refinement step this small (1e-6 rad, 1 µm) moves no corner by more than a few
+# thousandths of a pixel: the pose has converged.
+_STEP_TOLERANCE = 1e-6
+
+
 def refine_pose(camera: FisheyeCamera, T: np.ndarray, points_obj: np.ndarray, uv_px: np.ndarray,
                 huber_px: float, iterations: int, weights: np.ndarray | None = None) -> np.ndarray:
     """Levenberg-Marquardt on the fisheye reprojection error, the pose perturbed on the left
     (``exp(δ) T``, δ = (ω, v) in the camera frame), Huber-weighted; ``weights`` (N, 2, 2), if
-    given, multiply each corner's residual first (:func:`blur_weights`)."""
-    lam = 1e-3
+    given, multiply each corner's residual first (:func:`blur_weights`). It stops once a step
+    moves the pose by less than ``_STEP_TOLERANCE`` (radians, metres) or the cost stalls."""
+    lam = 1e-6
+    R, t = T[:3, :3], T[:3, 3]
+    n = len(points_obj)
 
-    def residuals(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        p = points_obj @ T[:3, :3].T + T[:3, 3]
+    def residuals(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        p = points_obj @ R.T + t
         uv, J = project_jacobian(camera.K, camera.D, p)
         r = uv - uv_px
         if weights is not None:
@@ -105,33 +113,42 @@ def refine_pose(camera: FisheyeCamera, T: np.ndarray, points_obj: np.ndarray, uv
         a = np.abs(r)
         return float(np.sum(np.where(a <= huber_px, 0.5 * a * a, huber_px * (a - 0.5 * huber_px))))
 
-    r, p, J_proj = residuals(T)
+    r, p, J_proj = residuals(R, t)
     c = cost(r)
+    J = np.empty((n, 2, 6))
     for _ in range(iterations):
         # d(uv)/dδ: the rotation part is a^T (-[p]x) = p x a for each row a of d(uv)/dp
         x, y, z = p[:, None, 0], p[:, None, 1], p[:, None, 2]
         a0, a1, a2 = J_proj[..., 0], J_proj[..., 1], J_proj[..., 2]
-        J_rot = np.stack((y * a2 - z * a1, z * a0 - x * a2, x * a1 - y * a0), axis=-1)
-        J = np.concatenate((J_rot, J_proj), axis=2).reshape(-1, 6)
+        J[..., 0] = y * a2 - z * a1
+        J[..., 1] = z * a0 - x * a2
+        J[..., 2] = x * a1 - y * a0
+        J[..., 3:] = J_proj
+        J6 = J.reshape(-1, 6)
         a = np.abs(r)
-        w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
-        H = J.T @ (J * w[:, None])
-        g = J.T @ (w * r)
-        for _ in range(6):
-            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), -g)
-            T_new = se3.transform(se3.rotation_from_rotvec(step[:3]), step[3:]) @ T
-            r_new, p_new, J_new = residuals(T_new)
+        w = np.minimum(1.0, huber_px / np.maximum(a, 1e-12))
+        Jw = J6 * w[:, None]
+        H = Jw.T @ J6
+        g = Jw.T @ r
+        damping = np.diag(np.diag(H) + 1e-9)
+        for _ in range(10):  # λ from 1e-6 (Gauss-Newton, which a good start needs) up to 1e4
+            step = np.linalg.solve(H + lam * damping, -g)
+            if max(abs(float(v)) for v in step) < _STEP_TOLERANCE:
+                return se3.transform(R, t)  # converged: the step would move no corner
+            dR = se3.rotation_from_rotvec(step[:3])
+            R_new, t_new = dR @ R, dR @ t + step[3:]
+            r_new, p_new, J_new = residuals(R_new, t_new)
             c_new = cost(r_new)
             if c_new < c:
                 converged = c - c_new < 1e-5 * c
-                T, r, p, J_proj, c, lam = T_new, r_new, p_new, J_new, c_new, max(lam / 10, 1e-7)
+                R, t, r, p, J_proj, c, lam = R_new, t_new, r_new, p_new, J_new, c_new, max(lam / 10, 1e-7)
                 break
             lam *= 10
         else:
             break
         if converged:
             break
-    return T
+    return se3.transform(R, t)
 
 
 def _rotation_gap(A: np.ndarray, B: np.ndarray) -> float:
@@ -158,11 +175,10 @@ def fit_gripper_pose(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
         chosen = _best_candidate(camera, corners, prior, prior_turn_rad, config)
     if chosen is None:
         return None
-    T, inliers, ambiguity = chosen
+    T, inliers, ambiguity, tag_rms = chosen
 
     # Tags that still disagree with the body once it is fitted: dropped, the rest refitted.
     sub = corners.subset(inliers)
-    tag_rms = _tag_rms(camera, T[None], sub)[0]
     if len(inliers) > 1:
         errs = tag_rms.tolist()  # a handful of tags: Python's median costs less than numpy's
         keep = tuple(i for k, i in enumerate(inliers)
@@ -206,25 +222,26 @@ def _stacked_corners(camera: FisheyeCamera, gripper: Gripper, corners_px: dict[i
 
 
 def _refined_prediction(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray | None,
-                        config: DetectConfig) -> tuple[np.ndarray, tuple[int, ...], str] | None:
+                        config: DetectConfig) -> tuple[np.ndarray, tuple[int, ...], str, np.ndarray] | None:
     """A recent prediction that every tag agrees with, refined on all of them, when its error
     ends below the corners' noise (``ambiguity_px``): no other candidate could then be chosen
     (any flip fits worse than that plus the noise, or is settled by this same prediction), so
-    PnP is not run. None otherwise."""
+    PnP is not run: (T, the tags, "predicted", their RMS errors). None otherwise."""
     if prior is None or not (_tag_rms(camera, prior[None], corners)[0] < config.inlier_px).all():
         return None
     T = refine_pose(camera, prior, corners.points_gripper, corners.uv_px, config.huber_px, config.refine_iterations,
                     corners.weights)
-    err = float(np.sqrt(np.mean(_tag_rms(camera, T[None], corners) ** 2)))
-    return (T, corners.ids, "predicted") if err < config.ambiguity_px else None
+    tag_rms = _tag_rms(camera, T[None], corners)[0]
+    err = float(np.sqrt(np.mean(tag_rms ** 2)))
+    return (T, corners.ids, "predicted", tag_rms) if err < config.ambiguity_px else None
 
 
 def _best_candidate(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray | None,
                     prior_turn_rad: float | None, config: DetectConfig
-                    ) -> tuple[np.ndarray, tuple[int, ...], str] | None:
+                    ) -> tuple[np.ndarray, tuple[int, ...], str, np.ndarray] | None:
     """The pose most tags agree with among the candidates (the prior, PnP on all corners, and
     each tag's own PnP when neither explains every tag), refined, with its planar flips settled
-    by the prior where it can: (T, the tags it rests on, ambiguity)."""
+    by the prior where it can: (T, the tags it rests on, ambiguity, their RMS errors)."""
     ids = corners.ids
     # Candidates: the prediction and PnP on all corners; each tag's own solutions as well when
     # neither explains every tag (one of them may be a wrong detection).
@@ -246,19 +263,20 @@ def _best_candidate(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray 
     if n_in.max() == 0:
         return None
     score = np.sum(np.minimum(rms, config.inlier_px) ** 2, axis=1)
-    refined: list[tuple[np.ndarray, tuple[int, ...], float]] = []
+    refined: list[tuple[np.ndarray, tuple[int, ...], float, np.ndarray]] = []
     for c in np.flatnonzero(n_in == n_in.max())[np.argsort(score[n_in == n_in.max()])]:
         inliers = tuple(i for i, ok in zip(ids, inlier[c]) if ok)
-        if any(ins == inliers and _rotation_gap(poses[c], T) < np.radians(5.0) for T, ins, _ in refined):
+        if any(ins == inliers and _rotation_gap(poses[c], T) < np.radians(5.0) for T, ins, _, _ in refined):
             continue  # the same solution again
         sub = corners.subset(inliers)
         T = refine_pose(camera, poses[c], sub.points_gripper, sub.uv_px, config.huber_px, config.refine_iterations,
                         sub.weights)
-        refined.append((T, inliers, float(np.sqrt(np.mean(_tag_rms(camera, T[None], sub) ** 2)))))
+        tag_rms = _tag_rms(camera, T[None], sub)[0]
+        refined.append((T, inliers, float(np.sqrt(np.mean(tag_rms ** 2))), tag_rms))
         if len(refined) == 3:
             break
     refined.sort(key=lambda s: s[2])
-    T, inliers, err = refined[0]
+    T, inliers, err, tag_rms = refined[0]
     flips = [s for s in refined[1:] if _rotation_gap(s[0], T) > np.radians(10.0)
              and s[2] < config.ambiguity_ratio * err + config.ambiguity_px]
     ambiguity = ""
@@ -270,6 +288,6 @@ def _best_candidate(camera: FisheyeCamera, corners: _Corners, prior: np.ndarray 
             # An older prior: the true pose lies within the turn of it, and a flip that can be
             # told from it despite the tag's own noise lies beyond twice that.
             if prior_turn_rad is None or (near <= prior_turn_rad and rival > 2 * prior_turn_rad):
-                T, inliers, err = ranked[0]
+                T, inliers, err, tag_rms = ranked[0]
                 ambiguity = "resolved"
-    return T, inliers, ambiguity
+    return T, inliers, ambiguity, tag_rms

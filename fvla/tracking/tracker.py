@@ -173,16 +173,17 @@ class GripperTracker:
 
     def _detect_view(self, grey: np.ndarray, view: VirtualView, name: str, track: _Track) -> list[TagSeen]:
         image = self.renderer.local_view(grey, view)
-        out = []
+        mine = []
         for d in self.detector.detect(image):
             if self.owner.get(d.tag_id) is not track:
                 if d.tag_id not in self.owner:
                     self.unowned[d.tag_id] += 1
                 continue  # another gripper's tag: its own view measures it
-            uv, valid = self.camera.project(view.rays_cam(d.corners_px))
-            if valid.all():
-                out.append(self._screened(d, uv, name))
-        return out
+            mine.append(d)
+        if not mine:
+            return []
+        uv, valid = self.camera.project(view.rays_cam(np.stack([d.corners_px for d in mine])))
+        return [self._screened(d, uv[k], name) for k, d in enumerate(mine) if valid[k].all()]
 
     def _search(self, grey: np.ndarray, missing: list[_Track], t_ns: int) -> dict[_Track, list[TagSeen]]:
         """Detect in the search crops due this frame; the tags found, per missing gripper."""
