@@ -15,7 +15,7 @@ from fvla.collect.cli import main
 from fvla.collect.ingest import IngestConfig, find_drops, ingest, open_episode, read_index
 from fvla.collect.reader import FrameReader, probe_video
 from fvla.collect.synth import scaled_camera
-from fvla.collect.video import VideoWriter
+from fvla.collect.video import VideoWriter, reencode, reencode_folder
 from fvla.errors import FvlaError
 
 SIZE = 64
@@ -234,3 +234,26 @@ def test_ingest_on_a_process_pool_writes_the_same_bytes_and_a_killed_run_resumes
     assert set(finished) <= set(report["unchanged"]) and not set(finished) & set(report["indexed"])
     assert resumed["episodes"] == first["episodes"]
     assert (killed / "episodes.csv").read_bytes() == (inline / "episodes.csv").read_bytes()
+
+
+def test_a_folder_reencoded_at_a_camera_rate_keeps_every_frame_and_stamp(tmp_path):
+    raw = tmp_path / "raw"
+    write_video(raw / "ep.mp4", 24, size=96)
+    (raw / "episodes.csv").write_text("episode,instruction,domain\nep,pick,human\n")
+    (raw / "truth").mkdir()
+    (raw / "truth" / "ep.truth.csv").write_text("frame\n0\n")
+    out = reencode_folder(raw, tmp_path / "slow", mbps=0.3)
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in raw.iterdir())
+    assert (out / "ep.frames.csv").read_text() == (raw / "ep.frames.csv").read_text()
+    assert (out / "truth" / "ep.truth.csv").read_text() == "frame\n0\n"
+    with FrameReader(raw / "ep.mp4") as a, FrameReader(out / "ep.mp4") as b:
+        pairs = list(zip(a, b, strict=True))
+    assert len(pairs) == 24
+    assert max(np.abs(x.image.astype(int) - y.image.astype(int)).mean() for x, y in pairs) < 6.0
+    # Made once: a second call leaves the folder as it is; nothing temporary is left over.
+    mtime = (out / "ep.mp4").stat().st_mtime_ns
+    assert reencode_folder(raw, out, mbps=0.3) == out and (out / "ep.mp4").stat().st_mtime_ns == mtime
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    with pytest.raises(FvlaError, match="bit rate must be positive"):
+        reencode(raw / "ep.mp4", tmp_path / "x.mp4", mbps=0)
+    assert not (tmp_path / "x.mp4").exists()

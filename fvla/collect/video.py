@@ -1,9 +1,12 @@
 """Writing recordings as a camera does: H.264 through a real encoder (PyAV's libx264), the
-capture time stamps in ``<stem>.frames.csv`` beside the video, both written atomically."""
+capture time stamps in ``<stem>.frames.csv`` beside the video, both written atomically; and
+re-encoding a recording at a camera's bit rate (the synthetic world's videos carry its sensor
+noise at crf 18, about 65 Mbit/s at 1944², well above what a camera streams)."""
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from fractions import Fraction
 from pathlib import Path
@@ -69,3 +72,52 @@ class VideoWriter(CommitOnSuccess):
         finally:
             self._tmp.unlink(missing_ok=True)
 
+
+
+def reencode(source: str | Path, out: str | Path, mbps: float, preset: str = "veryfast", threads: int = 2) -> None:
+    """The frames of ``source`` encoded again by x264 at about ``mbps`` megabits a second, as a
+    camera that streams at that rate would have recorded them (same frames, same order; the
+    capture stamps live in the frames.csv, which the caller copies). Written atomically."""
+    if not mbps > 0:
+        raise FvlaError(f"reencode: the bit rate must be positive, not {mbps} Mbit/s")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=out.suffix)
+    os.close(fd)
+    try:
+        with av.open(str(source)) as src, av.open(tmp, "w") as dst:
+            video = src.streams.video[0]
+            stream = dst.add_stream("libx264", rate=video.average_rate or 30)
+            stream.width, stream.height, stream.pix_fmt = video.width, video.height, "yuv420p"
+            stream.bit_rate = int(mbps * 1e6)
+            stream.options = {"preset": preset, "bframes": "0", "threads": str(threads),
+                              "x264-params": "repeat-headers=1"}
+            for frame in src.decode(video):
+                for packet in stream.encode(av.VideoFrame.from_ndarray(frame.to_ndarray(format="rgb24"), format="rgb24")):
+                    dst.mux(packet)
+            for packet in stream.encode():
+                dst.mux(packet)
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def reencode_folder(raw: str | Path, out: str | Path, mbps: float) -> Path:
+    """A raw folder's videos re-encoded at ``mbps`` into ``out``, everything else (frames.csv,
+    calibrations, truth) copied: the same session as a camera at that rate would give it.
+    Made once: an ``out`` that already holds the episodes index is returned as it is."""
+    raw, out = Path(raw), Path(out)
+    if (out / "episodes.csv").exists():
+        return out
+    out.mkdir(parents=True, exist_ok=True)
+    for path in sorted(raw.iterdir()):
+        if path.suffix == ".mp4":
+            reencode(path, out / path.name, mbps)
+        elif path.is_dir():
+            shutil.copytree(path, out / path.name, dirs_exist_ok=True)
+        elif path.name != "episodes.csv":
+            shutil.copy2(path, out / path.name)
+    if (raw / "episodes.csv").exists():  # last: it marks the folder complete
+        shutil.copy2(raw / "episodes.csv", out / "episodes.csv")
+    return out

@@ -30,6 +30,7 @@ from fvla.calibrate.camera import load_camera
 from fvla.calibrate.gripper import load_gripper
 from fvla.collect.ingest import episode_dir, ingest, raw_folder, read_index
 from fvla.collect.reader import FrameReader
+from fvla.collect.video import reencode_folder
 from fvla.dataset.build import build
 from fvla.dataset.config import DatasetConfig, LoaderConfig
 from fvla.render.config import RenderConfig
@@ -79,24 +80,7 @@ def loader_throughput(dataset: Path, samples: int, workers: int, pixel_pass: boo
 def reencoded_work(cache: Path, folder: Path, work: Path, mbps: float) -> Path:
     """The bench's episodes re-encoded at ``mbps`` (same frames, same time stamps) and ingested,
     with the original tracks: a work folder to build from as if a camera had recorded them."""
-    import av
-
-    raw = cache / f"handheld-{mbps:g}mbps"
-    if not (raw / "episodes.csv").exists():
-        raw.mkdir(parents=True, exist_ok=True)
-        for path in folder.iterdir():
-            if path.suffix == ".mp4":
-                with av.open(str(path)) as src, av.open(str(raw / path.name), "w") as dst:
-                    stream = dst.add_stream("libx264", rate=30)
-                    stream.width, stream.height, stream.pix_fmt = src.streams.video[0].width, src.streams.video[0].height, "yuv420p"
-                    stream.bit_rate, stream.options = int(mbps * 1e6), {"preset": "veryfast"}
-                    for frame in src.decode(video=0):
-                        for packet in stream.encode(av.VideoFrame.from_ndarray(frame.to_ndarray(format="rgb24"), format="rgb24")):
-                            dst.mux(packet)
-                    for packet in stream.encode():
-                        dst.mux(packet)
-            elif path.is_file():
-                shutil.copy(path, raw / path.name)
+    raw = reencode_folder(folder, cache / f"handheld-{mbps:g}mbps", mbps)
     again = cache / f"work-{mbps:g}mbps"
     ingest(raw, again, load_camera(raw / "camera.json"))
     for record in read_index(again):

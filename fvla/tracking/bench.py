@@ -7,6 +7,9 @@ handheld episodes with ground truth (the synthetic world's, written beside the v
   on all of a gripper's tags.
 - The decoder alone (the collect frame reader, grey), which bounds any tracker's throughput,
   and the tracker alone on frames decoded beforehand (what is left once decoding is paid).
+- Each setup twice: on the synthetic world's videos (x264 at crf 18 over its sensor noise, about
+  65 Mbit/s at 1944², which costs this machine's decoder more than a camera's stream would), and
+  on the same frames re-encoded at a camera's rate (``camera_mbps``, 20 Mbit/s by default).
 
 Accuracy: position (mm) and rotation (deg) error of every pose against the truth, median and
 95th percentile; coverage: the share of frames with a tag facing the camera that get a pose.
@@ -31,6 +34,7 @@ from fvla.calibrate.gripper import Gripper, load_gripper
 from fvla.collect.ingest import ingest, read_index
 from fvla.collect.reader import FrameReader
 from fvla.collect.synth import SynthConfig, scaled_camera, synth
+from fvla.collect.video import reencode_folder
 from fvla.config import changed_settings
 from fvla.trackfile import read_track, row_pose
 from fvla.tracking.apriltag import TagDetector
@@ -167,8 +171,12 @@ class Detected:
 
 
 def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, work_name: str,
-                     config: DetectConfig = DetectConfig(), **synth_settings) -> Detected:
+                     config: DetectConfig = DetectConfig(), mbps: float = 0.0, **synth_settings) -> Detected:
+    """The setup's session detected into ``work_name``; with ``mbps``, its videos re-encoded at
+    that rate first."""
     folder = bench_session(cache / setup.name, setup, episodes, seconds, **synth_settings)
+    if mbps:
+        folder = reencode_folder(folder, cache / setup.name / f"handheld-{mbps:g}mbps", mbps)
     camera = load_camera(folder / "camera.json")
     grippers = [load_gripper(p) for p in sorted(folder.glob("*.gripper.json"))]
     work = cache / setup.name / work_name
@@ -180,8 +188,9 @@ def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, w
 
 
 def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int, cache: Path,
-                config: DetectConfig) -> dict:
-    d = detected_session(cache, setup, episodes, seconds, "work", config)
+                config: DetectConfig, mbps: float = 0.0) -> dict:
+    """Ours and the baseline on one setup's session (re-encoded at ``mbps`` if given)."""
+    d = detected_session(cache, setup, episodes, seconds, f"work-{mbps:g}mbps" if mbps else "work", config, mbps)
     folder, work, camera, grippers, summary, ours_s = d.folder, d.work, d.camera, d.grippers, d.summary, d.seconds
     ours, base, truth, base_frames = {}, {}, {}, set()
     base_s = decode_s = 0.0
@@ -205,6 +214,7 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
     ours_fps, base_fps = n_frames / ours_s, len(base_frames) / base_s
     return {
         "video": f"{camera.width}x{camera.height}", "fov_deg": camera.max_fov_deg, "tag_mm": setup.tag_mm,
+        "bitrate_mbps": round(_bitrate_mbps(folder, records), 1),
         "episodes": episodes, "frames": n_frames,
         "ours": {**accuracy(ours, truth), "fps": round(ours_fps, 1)},
         "baseline": {**base_acc, "fps": round(base_fps, 2), "frames": len(base_frames)},
@@ -221,8 +231,9 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
 
 
 def main_bench(episodes: int, seconds: float, baseline_every: int, cache: Path, setups: str = "all",
-               config: DetectConfig = DetectConfig()) -> dict:
-    """Every setup (or those named in ``setups``); ``config`` is ours (the settings it changes
+               config: DetectConfig = DetectConfig(), camera_mbps: float = 20.0) -> dict:
+    """Every setup (or those named in ``setups``), on its synthetic videos and (unless
+    ``camera_mbps`` is 0) re-encoded at that rate; ``config`` is ours (the settings it changes
     from the defaults are printed with the figures)."""
     chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
     if not chosen:
@@ -231,9 +242,19 @@ def main_bench(episodes: int, seconds: float, baseline_every: int, cache: Path, 
               "targets": {"posed_fraction": 0.995, "p95_mm_ratio": 3.0, "median_mm_ratio": 1.0,
                           "fps_1944": 60.0, "fps_ratio": 3.0},
               "settings": changed_settings(config),
+              "camera_mbps": camera_mbps,
               **{s.name: bench_setup(s, episodes, seconds, baseline_every, cache, config) for s in chosen}}
+    if camera_mbps:
+        result.update({f"{s.name}@{camera_mbps:g}mbps": bench_setup(s, episodes, seconds, baseline_every, cache,
+                                                                    config, camera_mbps) for s in chosen})
     print(json.dumps(result), flush=True)
     return result
+
+
+def _bitrate_mbps(folder: Path, records) -> float:
+    """The session's videos' mean bit rate."""
+    seconds = sum(r.duration_s for r in records)
+    return sum((folder / r.source).stat().st_size for r in records) * 8 / 1e6 / max(seconds, 1e-9)
 
 
 def _summaries(work: Path, episode: str) -> dict:

@@ -3,7 +3,7 @@
     fvla-track detect|smooth|run RAW --camera camera.json --gripper G.json [--gripper G2.json] --out WORK
                       [--state-model G.state ...] [--episodes PATTERN] [--config F] [--set name=value ...]
     fvla-track state RAW --camera camera.json --gripper G.json [...] --out WORK [--state-model G.state ...]
-    fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K] [--config F] [--set name=value ...]
+    fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K] [--camera-mbps M] [--config F] [--set name=value ...]
     fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
     fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES] [--config F] [--set name=value ...]
     fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--config F] [--set name=value ...]
@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the (slow) baseline on every k-th frame only")
     b.add_argument("--cache", type=Path, default=Path("out/bench-track"),
                    help="where the synthetic episodes are kept between runs")
+    b.add_argument("--camera-mbps", type=float, default=20.0,
+                   help="also run on the videos re-encoded at this camera bit rate (0: skip)")
     add_config_arguments(b, "DetectConfig (ours)")
     v = sub.add_parser("view", help="an episode's tracking in Rerun (a .rrd file or a live viewer)")
     v.add_argument("episode", type=Path, help="the episode's folder, WORK/<episode>")
@@ -127,7 +129,7 @@ def run(args: argparse.Namespace) -> None:
         from fvla.tracking.config import DetectConfig
 
         main_bench(args.episodes, args.seconds, args.baseline_every, args.cache, args.setups,
-                   load_config(DetectConfig, args.config, args.set))
+                   load_config(DetectConfig, args.config, args.set), args.camera_mbps)
     elif args.command == "view":
         from fvla.calibrate.camera import load_camera
         from fvla.config import load_config
