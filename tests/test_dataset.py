@@ -3,8 +3,10 @@ byte-identical rebuilds, per-domain statistics, the loader, and the errors bad i
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
+import tarfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,7 +23,7 @@ from fvla.dataset.build import build
 from fvla.dataset.config import DatasetConfig, LoaderConfig
 from fvla.dataset.manifest import read_manifest
 from fvla.dataset.pipeline import PipelineInputs, run_pipeline
-from fvla.dataset.shards import decode_sample, iter_tar_samples
+from fvla.dataset.shards import TarWriter, decode_sample, iter_tar_samples, tar_members
 from fvla.dataset.stats import Normaliser
 from fvla.dataset.trajectories import EpisodeTracks, SlotTrack
 from fvla.errors import FvlaError
@@ -187,6 +189,29 @@ def test_rebuilding_gives_byte_identical_shards_and_manifest(built, tmp_path):
     assert first == sorted(p.name for p in again.iterdir())
     for name in first:
         assert (built["dataset"] / name).read_bytes() == (again / name).read_bytes(), name
+
+
+def test_shards_are_the_tar_files_tarfile_writes_and_read_back_whole(tmp_path):
+    # The writer fills headers itself (tarfile's addfile is slow): the bytes must stay tarfile's,
+    # for short names, names past the 100-byte field (GNU long names), non-ASCII and empty members.
+    rng = np.random.default_rng(0)
+    members = [(f"ep_{k}/{k:06d}.{suffix}", rng.bytes(int(rng.integers(1, 3000))))
+               for k in range(5) for suffix in ("global.jpg", "rays.npy", "json")]
+    members += [("a" * 99, b"x"), ("b" * 100, b"yy"), ("c" * 150 + ".npy", b"z" * 700), ("é.json", b"{}"), ("empty", b"")]
+    expected = io.BytesIO()
+    with tarfile.open(fileobj=expected, mode="w", format=tarfile.GNU_FORMAT) as tar:
+        for name, data in members:
+            info = tarfile.TarInfo(name)
+            info.size, info.mode, info.mtime = len(data), 0o644, 0
+            tar.addfile(info, io.BytesIO(data))
+    with TarWriter(tmp_path / "s.tar") as writer:
+        for name, data in members:
+            writer.add(name, data)
+    assert (tmp_path / "s.tar").read_bytes() == expected.getvalue()
+    with open(tmp_path / "s.tar", "rb") as f:
+        assert list(tar_members(f)) == members
+    with tarfile.open(tmp_path / "s.tar") as tar:  # and the standard reader agrees
+        assert [(m.name, tar.extractfile(m).read()) for m in tar.getmembers()] == members
 
 
 def test_statistics_are_per_domain_and_the_loader_applies_each_domains_own(built):

@@ -71,20 +71,24 @@ def decode_image(data: bytes) -> np.ndarray:
 
 
 class TarWriter(CommitOnSuccess):
-    """``with TarWriter(path) as tar: tar.add_sample(key, files)``; the file appears on success."""
+    """``with TarWriter(path) as tar: tar.add_sample(key, files)``; the file appears on success.
+
+    The bytes are those of ``tarfile`` in GNU format (mode 644, no owner, time 0), but each
+    member's header is filled into one template instead of going through ``tarfile.addfile``,
+    which spent 0.15 ms a member (3 ms a sample, as much as rendering it); a name of 100 bytes
+    or more (or not ASCII) takes ``tarfile``'s own GNU long-name header."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, self._tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
         self._file = os.fdopen(fd, "wb")
-        self._tar = tarfile.open(fileobj=self._file, mode="w", format=tarfile.GNU_FORMAT)
         self.samples = 0
 
     def add(self, name: str, data: bytes) -> None:
-        info = tarfile.TarInfo(name)
-        info.size, info.mode, info.mtime = len(data), 0o644, 0
-        self._tar.addfile(info, io.BytesIO(data))
+        self._file.write(_member_header(name, len(data)))
+        self._file.write(data)
+        self._file.write(b"\0" * (-len(data) % tarfile.BLOCKSIZE))
 
     def add_sample(self, key: str, files: dict[str, bytes]) -> None:
         for suffix, data in files.items():
@@ -96,15 +100,38 @@ class TarWriter(CommitOnSuccess):
         return self._file.tell()
 
     def close(self) -> None:
-        self._tar.close()
+        # The end of the archive as tarfile writes it: two empty blocks, then zeros to a whole record.
+        self._file.write(b"\0" * (2 * tarfile.BLOCKSIZE))
+        self._file.write(b"\0" * (-self._file.tell() % tarfile.RECORDSIZE))
         self._file.close()
         os.chmod(self._tmp, 0o644)  # mkstemp's 0600 would hide shards from the team
         os.replace(self._tmp, self.path)
 
     def abort(self) -> None:
-        self._tar.close()
         self._file.close()
         Path(self._tmp).unlink(missing_ok=True)
+
+
+def _tar_info(name: str, size: int) -> tarfile.TarInfo:
+    info = tarfile.TarInfo(name)
+    info.size, info.mode, info.mtime = size, 0o644, 0
+    return info
+
+
+# tarfile's GNU header of a regular member, name and size blank: filled in per member.
+_HEADER = _tar_info("", 0).tobuf(tarfile.GNU_FORMAT, "utf-8", "surrogateescape")
+
+
+def _member_header(name: str, size: int) -> bytes:
+    raw = name.encode("ascii", "replace")
+    if len(raw) >= 100 or not name.isascii() or size >= 8 ** 11:
+        return _tar_info(name, size).tobuf(tarfile.GNU_FORMAT, "utf-8", "surrogateescape")
+    header = bytearray(_HEADER)
+    header[:len(raw)] = raw
+    header[124:136] = b"%011o\0" % size
+    header[148:156] = b" " * 8  # the checksum counts its own field as spaces
+    header[148:155] = b"%06o\0" % sum(header)
+    return bytes(header)
 
 
 def _octal(field: bytes) -> int:
