@@ -73,7 +73,6 @@ class VideoWriter(CommitOnSuccess):
             self._tmp.unlink(missing_ok=True)
 
 
-
 def reencode(source: str | Path, out: str | Path, mbps: float, preset: str = "veryfast", threads: int = 2) -> None:
     """The frames of ``source`` encoded again by x264 at about ``mbps`` megabits a second, as a
     camera that streams at that rate would have recorded them (same frames, same order; the

@@ -123,9 +123,9 @@ _HEADER = _tar_info("", 0).tobuf(tarfile.GNU_FORMAT, "utf-8", "surrogateescape")
 
 
 def _member_header(name: str, size: int) -> bytes:
-    raw = name.encode("ascii", "replace")
-    if len(raw) >= 100 or not name.isascii() or size >= 8 ** 11:
+    if not name.isascii() or len(name) >= 100 or size >= 8 ** 11:
         return _tar_info(name, size).tobuf(tarfile.GNU_FORMAT, "utf-8", "surrogateescape")
+    raw = name.encode("ascii")
     header = bytearray(_HEADER)
     header[:len(raw)] = raw
     header[124:136] = b"%011o\0" % size
