@@ -17,21 +17,26 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The shortest-arc rotation R (3x3) with R a = b for unit vectors a, b.
 
     For opposite vectors the arc is not unique; the rotation then turns by π about the
-    axis most perpendicular to ``a``.
+    axis most perpendicular to ``a``. (Scalar arithmetic: every rendered view makes one, and
+    numpy's ``cross`` alone costs 30 µs on one pair of vectors.)
     """
-    a, b = normalize(a), normalize(b)
-    c = float(np.dot(a, b))
-    axis = np.cross(a, b)
-    s = float(np.linalg.norm(axis))
+    ax, ay, az = normalize(a).tolist()
+    bx, by, bz = normalize(b).tolist()
+    c = ax * bx + ay * by + az * bz
+    kx, ky, kz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx  # a x b, |a x b| = sin
+    s = math.sqrt(kx * kx + ky * ky + kz * kz)
     if s < 1e-12:
         if c > 0:
             return np.eye(3)
-        helper = np.eye(3)[int(np.argmin(np.abs(a)))]
-        axis = normalize(np.cross(a, helper))
+        a_ = np.array([ax, ay, az])
+        helper = np.eye(3)[int(np.argmin(np.abs(a_)))]
+        axis = normalize(np.cross(a_, helper))
         return 2.0 * np.outer(axis, axis) - np.eye(3)
-    k = axis / s
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)
+    kx, ky, kz = kx / s, ky / s, kz / s
+    c1 = 1.0 - c  # R = I + s [k]x + (1 - c) [k]x², with [k]x² = k kᵀ - I
+    return np.array([[1.0 - c1 * (ky * ky + kz * kz), c1 * kx * ky - s * kz, c1 * kx * kz + s * ky],
+                     [c1 * kx * ky + s * kz, 1.0 - c1 * (kx * kx + kz * kz), c1 * ky * kz - s * kx],
+                     [c1 * kx * kz - s * ky, c1 * ky * kz + s * kx, 1.0 - c1 * (kx * kx + ky * ky)]])
 
 
 def rotation_about_z(angle_rad: float) -> np.ndarray:
