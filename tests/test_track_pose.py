@@ -14,7 +14,7 @@ from fvla.calibrate.gripper import box_tag_layout as nominal_gripper
 from fvla.errors import FvlaError
 from fvla.tracking.config import DetectConfig
 from fvla.calibrate.pnp import pnp_on_rays
-from fvla.tracking.pose import fit_gripper_pose
+from fvla.tracking.pose import fit_gripper_pose, refine_pose
 from fvla.tracking.tracker import check_disjoint
 from fvla.tracking.views import facing_tags, gripper_view, predict_pose, search_tiles
 
@@ -65,6 +65,28 @@ def test_projection_jacobian_matches_differences():
                          project_kannala_brandt(cam.K, cam.D, p - eps * e)[0]) / (2 * eps) for e in np.eye(3)], -1)
     np.testing.assert_allclose(uv, project_kannala_brandt(cam.K, cam.D, p)[0], atol=1e-9)
     np.testing.assert_allclose(J, numeric, rtol=1e-5, atol=1e-3)
+    K = np.array(cam.K, dtype=np.float64)
+    K[0, 1] = 0.8  # a skewed sensor: the x row mixes in the y derivative
+    uv, J = project_jacobian(K, cam.D, p)
+    numeric = np.stack([(project_kannala_brandt(K, cam.D, p + eps * e)[0] -
+                         project_kannala_brandt(K, cam.D, p - eps * e)[0]) / (2 * eps) for e in np.eye(3)], -1)
+    np.testing.assert_allclose(J, numeric, rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.parametrize("theta_deg", [20.0, 100.0])
+def test_refinement_reaches_the_exact_pose_from_a_rough_start(theta_deg):
+    # It stops once a step would move no corner (1e-6 rad, 1 µm): the pose must then lie within
+    # that of the exact one, from a start 15 mm and 4° away.
+    cam = paper_camera()
+    gripper = nominal_gripper("left", 0)
+    T = looking_at_camera(0.5 * direction(theta_deg, 60.0), turn_deg=25.0)
+    ids = facing_tags(gripper, T, cam)
+    points = np.concatenate([gripper.tag_corners_gripper()[i] for i in ids])
+    uv, _ = cam.project(points @ T[:3, :3].T + T[:3, 3])
+    start = se3.transform(se3.rotation_from_rotvec(np.radians([2.0, -1.5, 3.0])), [0.008, -0.005, 0.012]) @ T
+    fitted = refine_pose(cam, start, points, uv, CONFIG.huber_px, CONFIG.refine_iterations)
+    mm, deg = errors(fitted, T)
+    assert mm < 2e-3 and deg < 2e-4, (mm, deg)
 
 
 @pytest.mark.parametrize("theta_deg", [0.0, 45.0, 85.0, 100.0, 104.0])
