@@ -131,7 +131,7 @@ def refine_pose(camera: FisheyeCamera, T: np.ndarray, points_obj: np.ndarray, uv
         H = Jw.T @ J6
         g = Jw.T @ r
         damping = np.diag(np.diag(H) + 1e-9)
-        for _ in range(10):  # λ from 1e-6 (Gauss-Newton, which a good start needs) up to 1e4
+        for _ in range(10):  # λ starts near Gauss-Newton (what a good start needs), x10 per failed step
             step = np.linalg.solve(H + lam * damping, -g)
             if max(abs(float(v)) for v in step) < _STEP_TOLERANCE:
                 return se3.transform(R, t)  # converged: the step would move no corner
