@@ -244,7 +244,6 @@ class GripperTracker:
             reason = "not_in_view" if track.out_of_view else "nothing_found"
         return GripperFrame(name, reason, fit, (*tags, *finger), tuple(dict.fromkeys(views)))
 
-
     def _corner_motion(self, track: _Track, t_ns: int, prediction: np.ndarray | None,
                        tag_ids: Iterable[int]) -> dict[int, np.ndarray] | None:
         """Each tag's corners' image motion over one frame period (4, 2), from the prediction's
@@ -258,8 +257,9 @@ class GripperTracker:
         if t_ns <= t1 or not ids:
             return None
         points = np.concatenate([obj[i] for i in ids])
-        now, _ = self.camera.project(points @ prediction[:3, :3].T + prediction[:3, 3])
-        before, _ = self.camera.project(points @ T1[:3, :3].T + T1[:3, 3])
+        uv, _ = self.camera.project(np.concatenate((points @ prediction[:3, :3].T + prediction[:3, 3],
+                                                    points @ T1[:3, :3].T + T1[:3, 3])))
+        now, before = uv[:len(points)], uv[len(points):]  # one call: the model's cost is per call
         motion = (now - before) * (self._frame_dt_ns / (t_ns - t1))
         return {i: motion[4 * k:4 * k + 4] for k, i in enumerate(ids)}
 
