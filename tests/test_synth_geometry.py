@@ -34,6 +34,25 @@ def test_quaternions_and_rotation_vectors_round_trip():
         assert np.allclose(se3.invert(T) @ T, np.eye(4), atol=1e-12)
 
 
+def test_a_stack_of_rotations_gives_the_rotation_vectors_of_its_matrices_one_by_one():
+    rng = np.random.default_rng(1)
+    axes = rng.normal(size=(400, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    # the whole range, with the identity and the neighbourhood of π where the direct formula fails
+    angles = np.concatenate((rng.uniform(0, np.pi, 300), [0, 1e-12, 1e-7, 1e-3, np.pi - 1e-2, np.pi - 1e-4],
+                             np.pi - rng.uniform(0, 1e-6, 90), [np.pi] * 4))
+    w = axes * angles[:, None]
+    R = np.stack([se3.rotation_from_rotvec(v) for v in w])
+    batched = se3.rotvec_from_rotation(R)
+    one_by_one = np.stack([se3.rotvec_from_rotation(m) for m in R])
+    assert batched.shape == (400, 3)
+    assert np.abs(batched - one_by_one).max() < 1e-12
+    # each vector is its matrix's (at π, w and −w are the same rotation)
+    back = np.stack([se3.rotation_from_rotvec(v) for v in batched])
+    assert np.abs(back - R).max() < 1e-12
+    assert np.allclose(np.linalg.norm(batched, axis=1), angles, atol=1e-9)
+
+
 def test_tag_drawn_upright_decodes_with_pupils_corner_order():
     """A tag painted from tag_cells decodes to its id, and pupil's first corner is the
     bottom-left one of the upright tag (the tag frame of DESIGN.md)."""

@@ -75,14 +75,30 @@ def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
 
 
 def rotvec_from_rotation(R: np.ndarray) -> np.ndarray:
-    """The axis-angle vector of R (angle in [0, π]), through the quaternion for accuracy."""
-    q = quat_from_rotation(R)
-    if q[3] < 0:
-        q = -q
-    s = float(np.linalg.norm(q[:3]))
-    if s < 1e-12:
-        return 2.0 * q[:3]
-    return q[:3] / s * 2.0 * np.arctan2(s, q[3])
+    """The axis-angle vector (3,) of R (3, 3), or (N, 3) of a stack (N, 3, 3); angle in [0, π].
+
+    One matrix goes through its quaternion. A stack is done at once from R's antisymmetric part
+    v = sin θ · axis and cos θ = (tr R − 1) / 2, which atan2 turns into θ accurately over the
+    whole range, except near π, where v vanishes and its direction blurs: those go through
+    the quaternion too (both agree to about 1e-13)."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim == 2:
+        q = quat_from_rotation(R)
+        if q[3] < 0:
+            q = -q
+        s = float(np.linalg.norm(q[:3]))
+        if s < 1e-12:
+            return 2.0 * q[:3]
+        return q[:3] / s * 2.0 * np.arctan2(s, q[3])
+    v = 0.5 * np.stack((R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]), axis=1)
+    sin = np.linalg.norm(v, axis=1)
+    cos = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
+    theta = np.arctan2(sin, cos)
+    # θ / sin θ -> 1 at the identity (the guard only avoids 0 / 0)
+    out = v * np.where(sin > 0.0, theta / np.where(sin > 0.0, sin, 1.0), 1.0)[:, None]
+    for i in np.flatnonzero((sin < 1e-3) & (cos < 0.0)):
+        out[i] = rotvec_from_rotation(R[i])
+    return out
 
 
 def quat_from_rotation(R: np.ndarray) -> np.ndarray:

@@ -18,7 +18,6 @@ masked, and an unknown gripper state (no state model run) masks the gripper numb
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from fvla.calibrate import se3
 from fvla.dataset.trajectories import EpisodeTracks, SlotTrack
@@ -61,8 +60,7 @@ def slot_chunk(slot: SlotTrack, t: int, horizon: int, mode: str) -> tuple[np.nda
     anchors = (np.broadcast_to(slot.T_cam_tcp[t], future.shape) if mode == "relative"
                else slot.T_cam_tcp[t: t + steps])
     actions[:steps, :3] = future[:, :3, 3] - anchors[:, :3, 3]
-    # log(R_to R_fromᵀ) for all steps at once (scipy's is batched; ours is per matrix).
-    actions[:steps, 3:6] = Rotation.from_matrix(future[:, :3, :3] @ anchors[:, :3, :3].transpose(0, 2, 1)).as_rotvec()
+    actions[:steps, 3:6] = se3.rotvec_from_rotation(future[:, :3, :3] @ anchors[:, :3, :3].transpose(0, 2, 1))
     mask[:steps, :6] = True
     gripper = slot.gripper[t + 1: t + 1 + steps]
     known = np.isfinite(gripper)
