@@ -23,7 +23,7 @@ from fvla.dataset.build import build
 from fvla.dataset.config import DatasetConfig, LoaderConfig
 from fvla.dataset.manifest import read_manifest
 from fvla.dataset.pipeline import PipelineInputs, run_pipeline
-from fvla.dataset.shards import TarWriter, decode_sample, iter_tar_samples, tar_members
+from fvla.dataset.shards import TarWriter, decode_sample, iter_tar_samples, load_npy, npy_bytes, tar_members
 from fvla.dataset.stats import Normaliser
 from fvla.dataset.trajectories import EpisodeTracks, SlotTrack
 from fvla.errors import FvlaError
@@ -184,11 +184,24 @@ def test_rebuilding_gives_byte_identical_shards_and_manifest(built, tmp_path):
         record_file.unlink()  # force every episode to be rendered again
     again = tmp_path / "again"
     grippers = [load_gripper(p) for p in built["inputs"].grippers]
-    build(work, camera, again, RenderConfig(), replace(config, workers=1), built["inputs"].arms, grippers)
+    # how the build runs (processes, decoder threads) changes nothing it writes
+    build(work, camera, again, RenderConfig(), replace(config, workers=1, decode_threads=1), built["inputs"].arms, grippers)
     first = sorted(p.name for p in built["dataset"].iterdir())
     assert first == sorted(p.name for p in again.iterdir())
     for name in first:
         assert (built["dataset"] / name).read_bytes() == (again / name).read_bytes(), name
+
+
+def test_array_members_are_the_files_np_save_writes():
+    # npy_bytes caches headers by dtype and shape: its bytes must stay np.save's
+    arrays = [np.zeros((3, 256, 3), np.float32) + 0.5, np.ones((30, 14), bool), np.arange(20, dtype=np.float32),
+              np.zeros((0, 3)), np.arange(12, dtype=">i4").reshape(3, 4), np.asfortranarray(np.ones((3, 4))),
+              np.arange(24.0).reshape(4, 6)[:, ::2]]
+    for a in arrays * 2:  # the second time from the cache
+        expected = io.BytesIO()
+        np.save(expected, np.ascontiguousarray(a), allow_pickle=False)
+        assert npy_bytes(a) == expected.getvalue()
+        assert np.array_equal(load_npy(npy_bytes(a)), a)
 
 
 def test_shards_are_the_tar_files_tarfile_writes_and_read_back_whole(tmp_path):

@@ -30,9 +30,17 @@ ARRAY_KEYS = ("rays", "token_valid", "views", "state", "state_mask", "actions", 
 
 
 def npy_bytes(array: np.ndarray) -> bytes:
+    """The ``.npy`` file of an array, byte for byte what ``np.save`` writes; the header comes
+    from a cache (a sample's arrays have a few fixed shapes), which saves np.save's 40 µs each."""
+    array = np.ascontiguousarray(array)
+    return _npy_file_header(array.dtype.str, array.shape) + array.tobytes()
+
+
+@lru_cache(maxsize=256)
+def _npy_file_header(dtype: str, shape: tuple) -> bytes:
     buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
-    return buf.getvalue()
+    np.save(buf, np.zeros(shape, dtype=dtype), allow_pickle=False)
+    return buf.getvalue()[:buf.tell() - math.prod(shape) * np.dtype(dtype).itemsize]
 
 
 @lru_cache(maxsize=64)
