@@ -177,6 +177,13 @@ def test_frame_reader_seeks_to_the_same_images_it_reads_in_order(tmp_path):
             assert got.index == k and np.array_equal(got.image, frames[k].image)
         with pytest.raises(FvlaError, match="has 40 frames"):
             reader.seek(40)
+    # frames the caller does not want are decoded (the others need them) but come without pixels
+    wanted = np.arange(40) % 3 == 0
+    with FrameReader(path, stamps_ns=np.array(stamps), wanted=wanted, decode_threads=5) as sparse:
+        got = list(sparse)
+    assert [f.index for f in got] == list(range(40)) and [f.t_ns for f in got] == stamps
+    assert all((f.image is None) != wanted[f.index] for f in got)
+    assert all(np.array_equal(f.image, frames[f.index].image) for f in got if f.image is not None)
     with FrameReader(path, "grey") as grey:
         g = next(iter(grey))
     luma = frames[0].image.astype(float) @ [0.299, 0.587, 0.114]

@@ -29,7 +29,7 @@ av.logging.set_level(av.logging.PANIC)
 class Frame:
     index: int  # 0-based position in the video
     t_ns: int  # capture time stamp
-    image: np.ndarray  # (H, W, 3) RGB or (H, W) grey, uint8
+    image: np.ndarray | None  # (H, W, 3) RGB or (H, W) grey, uint8; None: not wanted (see FrameReader)
 
 
 @dataclass(frozen=True)
@@ -109,10 +109,16 @@ class FrameReader:
 
     ``with FrameReader(path, stamps_ns=stamps) as reader: for frame in reader: ...``
     ``reader.read(k)`` returns frame k (seeking when it is not the next one).
+
+    ``wanted`` (one bool per frame) names the frames whose pixels the caller needs: the others
+    are still decoded (later frames are predicted from them) but not converted, and come with
+    ``image=None``. Converting a 1944² frame to RGB costs about a tenth of decoding it.
+
+    ``decode_threads`` sets FFmpeg's frame threads (0: its own choice, a core's worth and one).
     """
 
     def __init__(self, path: str | Path, colour: str = "rgb", stamps_ns: np.ndarray | None = None,
-                 read_ahead: int = 8):
+                 read_ahead: int = 8, wanted: np.ndarray | None = None, decode_threads: int = 0):
         if colour not in COLOURS:
             raise ValueError(f"colour must be one of {COLOURS}, got {colour!r}")
         self.path = Path(path)
@@ -120,10 +126,12 @@ class FrameReader:
         self.read_ahead = read_ahead
         self._container, self._stream = _open(self.path)
         self._stream.thread_type = "AUTO"
+        self._stream.thread_count = decode_threads
         self.width = self._stream.codec_context.width
         self.height = self._stream.codec_context.height
         self.fps = float(self._stream.average_rate) if self._stream.average_rate else 0.0
         self._stamps = None if stamps_ns is None else np.asarray(stamps_ns, dtype=np.int64)
+        self._wanted = None if wanted is None else np.asarray(wanted, dtype=bool)
         self._frame_pts: list[int] | None = None  # presentation time of every frame, for seeking
         self._next = 0
         self._worker: threading.Thread | None = None
@@ -160,7 +168,8 @@ class FrameReader:
                         continue
                     target_pts = None
                 t_ns = self._stamp(index, frame)
-                out.put(Frame(index, t_ns, _to_image(frame, self.colour)))
+                skip = self._wanted is not None and index < len(self._wanted) and not self._wanted[index]
+                out.put(Frame(index, t_ns, None if skip else _to_image(frame, self.colour)))
                 index += 1
         except av.error.FFmpegError as exc:
             out.put(FvlaError(f"{self.path}: decoding failed after frame {index - 1}: {_reason(exc)}"))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 from fvla.collect.raw import DOMAINS
@@ -12,6 +13,7 @@ ACTION_MODES = ("relative", "per_step")
 IMAGE_FORMATS = ("jpg", "png")
 NORMALISATIONS = ("quantile", "mean_std", "none")
 VIEW_RULES = ("focal", "random", "object", "front")  # see placement.py
+RUN_SETTINGS = ("workers", "decode_threads")  # how a build runs, not what it makes: kept out of the manifest
 
 
 @dataclass(frozen=True)
@@ -31,10 +33,13 @@ class DatasetConfig:
     view_rule: str = "focal"  # where local views look: "focal" (the method), "random", "object", "front" (placement.py)
     front_fov_deg: float = 90.0  # the front-camera baseline's field of view (view_rule=front)
     workers: int = 0  # episodes rendered in parallel processes; 0: one per two cores (a decoder keeps two busy)
+    decode_threads: int = 0  # FFmpeg's frame threads per episode; 0: three per core of its share. Decoding
+    # bounds the build, and with more frames in flight the cores stay busy while each waits on its
+    # reference frame: 6 on 2 cores built 1944² video 6% faster than FFmpeg's own 3
 
     def __post_init__(self) -> None:
-        if self.horizon < 1 or self.frame_stride < 1 or self.workers < 0:
-            raise ValueError("horizon and frame_stride must be at least 1, workers at least 0")
+        if self.horizon < 1 or self.frame_stride < 1 or self.workers < 0 or self.decode_threads < 0:
+            raise ValueError("horizon and frame_stride must be at least 1, workers and decode_threads at least 0")
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.image_format not in IMAGE_FORMATS:
@@ -54,9 +59,11 @@ class DatasetConfig:
 
     @property
     def processes(self) -> int:
-        import os
-
         return self.workers or max(1, (os.cpu_count() or 2) // 2)
+
+    @property
+    def decoder_threads(self) -> int:
+        return self.decode_threads or 3 * max(1, (os.cpu_count() or 1) // self.processes)
 
     @property
     def slots(self) -> tuple[str, ...]:

@@ -19,7 +19,7 @@ from fvla.calibrate.arms import ArmMount
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.collect.ingest import episode_dir, sha256_file
 from fvla.dataset.actions import ACTION_NAMES, STATE_NAMES
-from fvla.dataset.config import DatasetConfig
+from fvla.dataset.config import RUN_SETTINGS, DatasetConfig
 from fvla.dataset.samples import REASONS, SAMPLES_FILE
 from fvla.dataset.shards import IMAGE_KEYS, TarWriter, iter_tar_samples, load_npy
 from fvla.dataset.stats import domain_stats
@@ -95,7 +95,7 @@ def assemble_shards(work: Path, out: Path, summaries: dict[str, dict], config: D
         close()
     stats = {d: domain_stats(*(np.array(b[k]) for k in ("state", "state_mask", "actions", "action_mask")))
              for d, b in sorted(numbers.items())}
-    settings = {k: v for k, v in asdict(config).items() if k != "workers"}  # how, not what
+    settings = {k: v for k, v in asdict(config).items() if k not in RUN_SETTINGS}
     manifest = {
         "schema": SCHEMA,
         "dataset_config": settings, "render_config": asdict(render_config),

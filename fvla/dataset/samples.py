@@ -120,12 +120,14 @@ def render_episode(video: Path, tracks: EpisodeTracks, camera: FisheyeCamera, re
     n = len(tracks.t_ns)
     reasons: Counter = Counter({r: 0 for r in REASONS})
     renderer = EpisodeRenderer(camera, render_config, config, tracks, meta, objects)
+    why_not = [frame_reason(tracks, t, config) for t in range(n)]
     frames = 0
-    with FrameReader(video, "rgb", stamps_ns=tracks.t_ns) as reader, TarWriter(out_tar) as tar:
+    with FrameReader(video, "rgb", stamps_ns=tracks.t_ns, wanted=[r is None for r in why_not],
+                     decode_threads=config.decoder_threads) as reader, TarWriter(out_tar) as tar:
         for frame in reader:
-            views = renderer.views_at(frame.index)
+            views = renderer.views_at(frame.index)  # every frame: focal tracking follows the motion
             frames += 1
-            reason = frame_reason(tracks, frame.index, config)
+            reason = why_not[frame.index]
             if reason:
                 reasons[reason] += 1
             else:
