@@ -48,10 +48,10 @@ def emit(line: dict) -> None:
     print(json.dumps(line), flush=True)
 
 
-def decode_rgb_fps(videos: list[Path]) -> tuple[float, int]:
+def decode_rgb_fps(videos: list[Path], threads: int) -> tuple[float, int]:
     started, n = time.perf_counter(), 0
     for video in videos:
-        with FrameReader(video, "rgb") as reader:
+        with FrameReader(video, "rgb", decode_threads=threads) as reader:
             n += sum(1 for _ in reader)
     return n / (time.perf_counter() - started), n
 
@@ -100,17 +100,21 @@ def main_bench(episodes: int, seconds: float, loader_samples: int, cache: Path, 
     results = {}
     for video, source in (("synthetic-65mbps", work), ("camera-20mbps", reencoded_work(cache / setup.name, folder, work, 20))):
         records = read_index(source)
-        decode_fps, frames = decode_rgb_fps([raw_folder(source) / r.source for r in records])
+        # the floor: decoding alone, with the decoder threads of a one-process build
+        decode_fps, frames = decode_rgb_fps([raw_folder(source) / r.source for r in records],
+                                            replace(DatasetConfig(), workers=1).decoder_threads)
         for workers in (1, 2):
             for r in records:
                 stage_state.forget(episode_dir(source, r.episode), "samples")
             out = cache / setup.name / f"dataset-{video}"
             shutil.rmtree(out, ignore_errors=True)
             started = time.perf_counter()
-            summary = build(source, camera, out, RenderConfig(), replace(DatasetConfig(), workers=workers, val_fraction=0.0))
+            config = replace(DatasetConfig(), workers=workers, val_fraction=0.0)
+            summary = build(source, camera, out, RenderConfig(), config)
             seconds_ = time.perf_counter() - started
             results[(video, workers)] = summary
-            emit({"bench": "dataset-build", "setup": setup.name, "video": video, "workers": workers, "frames": frames,
+            emit({"bench": "dataset-build", "setup": setup.name, "video": video, "workers": workers,
+                  "decode_threads": config.decoder_threads, "frames": frames,
                   "samples": summary["samples"], "seconds": round(seconds_, 2),
                   "samples_per_s": round(summary["samples"] / seconds_, 1),
                   "frames_per_s": round(frames / seconds_, 1), "shards_s": summary["shards_s"],
