@@ -60,6 +60,38 @@ def test_relative_and_per_step_chunks_give_back_the_future_poses():
     np.testing.assert_allclose(relative[:, 6], slot.gripper[6:6 + H])  # the gripper is absolute
 
 
+def test_a_faster_camera_gives_the_same_chunks_at_the_action_rate():
+    # the same motion seen at 60 fps: its chunks at 30 Hz steps are the 30 fps camera's chunks
+    n = 200
+    T60 = np.array([se3.transform(se3.rotation_about_z(0.3 * np.sin(k / 40)), [0.1 * np.sin(k / 25), 0.0, 0.5])
+                    for k in range(n)])
+    grip = (np.arange(n) > 90).astype(float)
+    slot60 = SlotTrack("left", T60, np.ones(n, bool), grip)
+    slot30 = SlotTrack("left", T60[::2], np.ones(n // 2, bool), grip[::2])
+    tracks60 = EpisodeTracks(np.arange(n) * 16_666_667 + 7, (slot60, None), "track.csv")
+    tracks30 = EpisodeTracks(np.arange(n // 2) * 33_333_333, (slot30, None), "track.csv")
+    assert tracks60.frames_per_step(30.0) == 2 and tracks30.frames_per_step(30.0) == 1
+    assert tracks60.frames_per_step(0.0) == 1  # a step per frame
+    for mode in ("relative", "per_step"):
+        for t in (0, 10, 70, 85):  # 85: the chunk runs past the last frame and is masked there
+            a60 = frame_numbers(tracks60, 2 * t, H, mode, stride=2)
+            a30 = frame_numbers(tracks30, t, H, mode, stride=1)
+            for key in a30:
+                np.testing.assert_allclose(a60[key], a30[key], atol=1e-6, err_msg=f"{key} {mode} t={t}")
+    # a frame lost between two steps still breaks the chunk
+    has = np.ones(n, bool)
+    has[41] = False
+    gappy = SlotTrack("left", T60, has, grip)
+    assert sample_reason(gappy, 20, H, stride=2) == "chunk_crosses_lost"
+    assert sample_reason(gappy, 42, H, stride=2) is None
+    # rates that are no whole multiple, or a camera slower than the action rate: a clear error
+    for fps in (25.0, 15.0, 45.0):
+        tracks = EpisodeTracks((np.arange(50) * 1e9 / fps).astype(np.int64), (slot30, None), "track.csv")
+        with pytest.raises(FvlaError, match=f"{fps:.3g} fps is not a whole multiple of action_rate_hz=30.*action_rate_hz={fps:.3g}"):
+            tracks.frames_per_step(30.0)
+    assert EpisodeTracks((np.arange(50) * 1e9 / 29.97).astype(np.int64), (slot30, None), "").frames_per_step(30.0) == 1
+
+
 def test_lost_frames_and_chunks_that_cross_them_are_not_samples_but_a_track_ending_is_masked():
     has = np.ones(100, bool)
     has[40:45] = False  # a gap the track comes back from

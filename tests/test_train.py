@@ -209,6 +209,9 @@ def test_a_trained_policy_is_dry_run_in_the_simulator_through_its_own_camera_and
     camera = json.loads((tmp_path / "roll" / "camera.json").read_text())
     assert (camera["width"], camera["height"], camera["max_fov_deg"]) == (640, 640, 200.0)  # the shards' camera
     assert set(json.loads((tmp_path / "roll" / "arms.json").read_text())) == {"arm_a", "arm_b"}
+    # its chunks' steps came at 30 Hz: a loop at another rate would play them too fast or slow
+    with pytest.raises(FvlaError, match="learnt chunks of 30 Hz steps.*set rate_hz=30"):
+        deploy_sim(str(tmp_path / "run"), DeployConfig(duration_s=0.3, rate_hz=15), tmp_path / "roll15")
 
 
 def test_bad_runs_get_one_line_errors(tmp_path):

@@ -34,7 +34,7 @@ from fvla.tracking import stage_state
 
 VERSION = 1
 # Settings that change what a sample holds (the others only change how shards are cut).
-SAMPLE_SETTINGS = ("horizon", "action_mode", "arm_slots", "frame_stride", "image_format", "jpeg_quality",
+SAMPLE_SETTINGS = ("horizon", "action_rate_hz", "action_mode", "arm_slots", "frame_stride", "image_format", "jpeg_quality",
                    "robot_max_gap_s", "view_rule", "front_fov_deg")
 
 

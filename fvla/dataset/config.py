@@ -20,7 +20,9 @@ RUN_SETTINGS = ("workers", "decode_threads")  # how a build runs, not what it ma
 class DatasetConfig:
     """What a sample holds and how shards are cut. Load from JSON, override with ``--set``."""
 
-    horizon: int = 30  # H, the action chunk's length in frames (1 s at 30 fps)
+    horizon: int = 30  # H, the action chunk's length in steps (1 s at 30 Hz)
+    action_rate_hz: float = 30.0  # the chunk's steps per second (the paper's 30 Hz control): a camera at
+    # a whole multiple of it (60, 90, 120 fps) gives a step every k-th frame; 0: a step per frame
     action_mode: str = "relative"  # "relative": step k against the pose at t; "per_step": against step k-1
     arm_slots: str = "left,right"  # gripper (human) or arm (robot) names, in the action's slot order
     frame_stride: int = 1  # every k-th frame is a sample
@@ -40,6 +42,8 @@ class DatasetConfig:
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.frame_stride < 1 or self.workers < 0 or self.decode_threads < 0:
             raise ValueError("horizon and frame_stride must be at least 1, workers and decode_threads at least 0")
+        if not self.action_rate_hz >= 0:
+            raise ValueError(f"action_rate_hz must be positive, or 0 for a step per frame; got {self.action_rate_hz}")
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.image_format not in IMAGE_FORMATS:

@@ -4,7 +4,7 @@ sensing ablations (its Table "Workspace", crop block and front-camera rows).
 - ``focal`` (the method): focal tracking of the slot's tool point, causal, with the motion lead
   and adaptive extent of :mod:`fvla.render.focal`.
 - ``random``: a direction drawn uniformly by solid angle over the valid field (at least
-  ``edge_margin_deg`` inside it), held for one chunk (``horizon`` frames) and then redrawn, at the
+  ``edge_margin_deg`` inside it), held for one chunk (``chunk_frames``) and then redrawn, at the
   nominal focal. Drawn from a generator seeded by the episode, the slot and the window, so a
   rebuild gives the same views.
 - ``object``: centred on the slot's instruction-referenced object (``<stem>.objects.csv``: the
@@ -44,7 +44,7 @@ class ViewPlacer:
     """Feed it every frame in order; it gives each slot's local view (None: no view)."""
 
     def __init__(self, rule: str, camera: FisheyeCamera, render_config: RenderConfig, tracks: EpisodeTracks,
-                 episode: str, horizon: int, objects: list[SceneObject] | None = None,
+                 episode: str, chunk_frames: int, objects: list[SceneObject] | None = None,
                  front_fov_deg: float = 90.0) -> None:
         if rule not in VIEW_RULES:
             raise FvlaError(f"view_rule must be one of {', '.join(VIEW_RULES)}, got {rule!r}")
@@ -52,7 +52,7 @@ class ViewPlacer:
         self.camera = camera
         self.render_config = render_config
         self.tracks = tracks
-        self.horizon = horizon
+        self.chunk_frames = chunk_frames  # the frames one action chunk spans
         self.size = render_config.view_size_px
         self.trackers = [FocalTracker(camera, render_config) for _ in tracks.slots]
         self._seed = int.from_bytes(hashlib.sha256(episode.encode()).digest()[:8], "little")
@@ -78,7 +78,7 @@ class ViewPlacer:
             if self.rule == "focal":
                 views.append(focal)
             elif self.rule == "random":
-                views.append(self._random_view(k, t // self.horizon))
+                views.append(self._random_view(k, t // self.chunk_frames))
             elif self.rule == "object":
                 views.append(self.objects[k])
             else:

@@ -41,15 +41,16 @@ def sample_key(episode: str, frame: int) -> str:
     return f"{episode.replace('.', '_')}/{frame:06d}"
 
 
-def frame_reason(tracks: EpisodeTracks, t: int, config: DatasetConfig) -> str | None:
+def frame_reason(tracks: EpisodeTracks, t: int, config: DatasetConfig, stride: int = 1) -> str | None:
+    """Why frame t is no sample (None: it is one), its chunk's steps ``stride`` frames apart."""
     if t % config.frame_stride:
         return "stride"
     present = [s for s in tracks.slots if s is not None]
     for slot in present:
-        reason = sample_reason(slot, t, config.horizon)
+        reason = sample_reason(slot, t, config.horizon, stride)
         if reason:
             return reason
-    if not any(slot.last_pose > t for slot in present):
+    if not any(slot.last_pose >= t + stride for slot in present):
         return "no_future"
     return None
 
@@ -68,8 +69,9 @@ class EpisodeRenderer:
         self.config = config
         self.tracks = tracks
         self.meta = meta
-        self.placer = ViewPlacer(config.view_rule, camera, render_config, tracks, meta["episode"], config.horizon,
-                                 objects, config.front_fov_deg)
+        self.stride = tracks.frames_per_step(config.action_rate_hz)  # frames between the chunk's steps
+        self.placer = ViewPlacer(config.view_rule, camera, render_config, tracks, meta["episode"],
+                                 config.horizon * self.stride, objects, config.front_fov_deg)
         size = render_config.view_size_px
         # An absent view still has a view's worth of rays (straight ahead), all marked invalid.
         self._absent_view = VirtualView(OPTICAL_AXIS, focal_from_fov(size, render_config.nominal_fov_deg), size, size)
@@ -98,7 +100,7 @@ class EpisodeRenderer:
             rays.append(r)
             valid.append(ok)
             geometry.append(view_geometry(view))
-        numbers = frame_numbers(self.tracks, t, self.config.horizon, self.config.action_mode)
+        numbers = frame_numbers(self.tracks, t, self.config.horizon, self.config.action_mode, self.stride)
         fmt = self.config.image_format
         files = {f"{name}.{fmt}": encode_image(img, fmt, self.config.jpeg_quality)
                  for name, img in zip(("global", "local0", "local1"), images)}
@@ -120,7 +122,7 @@ def render_episode(video: Path, tracks: EpisodeTracks, camera: FisheyeCamera, re
     n = len(tracks.t_ns)
     reasons: Counter = Counter({r: 0 for r in REASONS})
     renderer = EpisodeRenderer(camera, render_config, config, tracks, meta, objects)
-    why_not = [frame_reason(tracks, t, config) for t in range(n)]
+    why_not = [frame_reason(tracks, t, config, renderer.stride) for t in range(n)]
     frames = 0
     with FrameReader(video, "rgb", stamps_ns=tracks.t_ns, wanted=[r is None for r in why_not],
                      decode_threads=config.decoder_threads) as reader, TarWriter(out_tar) as tar:

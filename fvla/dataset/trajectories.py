@@ -41,6 +41,21 @@ class EpisodeTracks:
     slots: tuple[SlotTrack | None, ...]  # per arm slot; None: the episode has no such arm
     source: str  # "track.csv" or "mcap"
 
+    def frames_per_step(self, action_rate_hz: float) -> int:
+        """How many frames apart an action chunk's steps lie: the camera's frame rate over the
+        action rate, a whole number (a 60 fps camera gives 30 Hz steps every other frame); 1 for
+        ``action_rate_hz`` 0, a step per frame."""
+        if action_rate_hz == 0 or len(self.t_ns) < 2:
+            return 1
+        fps = 1e9 / float(np.median(np.diff(self.t_ns)))
+        ratio = fps / action_rate_hz
+        k = round(ratio)
+        if k < 1 or abs(ratio - k) > 0.03 * k:
+            raise FvlaError(f"the video's {fps:.3g} fps is not a whole multiple of action_rate_hz={action_rate_hz:g}: "
+                            f"set action_rate_hz={fps:.3g} (and the deploy loop's rate_hz to match), or 0 for a "
+                            "step per frame")
+        return k
+
 
 def _slot_index(slots: tuple[str, ...], name: str, what: str) -> int:
     if name not in slots:

@@ -79,16 +79,23 @@ def run_manifest(run: str | Path) -> tuple[Path, dict]:
     return shards, read_manifest(shards)
 
 
-def trained_policy(run: str | Path, camera: FisheyeCamera, instruction: str = "", seed: int = 0) -> PolicySetup:
+def trained_policy(run: str | Path, camera: FisheyeCamera, config: DeployConfig = DeployConfig(),
+                   seed: int = 0) -> PolicySetup:
     run = Path(run)
     shards, manifest = run_manifest(run)
     check_calibration(manifest, camera, str(shards))
+    # A chunk's steps are played one per control period: at another rate every motion would
+    # run faster or slower than the demonstrations it was learnt from.
+    trained_hz = manifest["layout"].get("action_rate_hz", 0.0)
+    if trained_hz and abs(trained_hz - config.rate_hz) > 1e-6 * trained_hz:
+        raise FvlaError(f"{run} learnt chunks of {trained_hz:g} Hz steps, the loop runs at rate_hz={config.rate_hz:g}: "
+                        f"set rate_hz={trained_hz:g} (or rebuild the shards with action_rate_hz={config.rate_hz:g})")
     if "robot" not in manifest["stats"]:
         raise FvlaError(f"{shards}: no robot samples, so no robot statistics to act with; fine-tune on robot "
                         "shards (fvla-train finetune) and deploy that run")
     normaliser = Normaliser(manifest["stats"], LoaderConfig().normalisation)
     robot_episodes = [e for e in manifest["episodes"].values() if e["domain"] == "robot"]
-    prompt = instruction or (robot_episodes[0]["instruction"] if robot_episodes else "")
+    prompt = config.instruction or (robot_episodes[0]["instruction"] if robot_episodes else "")
     return PolicySetup(TrainedPolicy(run, normaliser, seed), list(manifest["layout"]["slots"]),
                        manifest["layout"]["action_mode"], RenderConfig(**manifest["render_config"]), normaliser, prompt)
 
@@ -159,7 +166,7 @@ def deploy_sim(policy: str, config: DeployConfig = DeployConfig(), out: Path | N
     else:
         camera, slots = policy_rig(policy)
         rig = SimRig(replace(sim, scale=1.0), camera, slots)
-        setup = trained_policy(policy, rig.camera, config.instruction)
+        setup = trained_policy(policy, rig.camera, config)
     robot = SimRobot(rig)
     return run_session(setup, robot, SimCamera(rig, stall_after_s), SimClock(rig), rig.camera, rig.mounts,
                        rig.workspaces(), config, out, realtime=False, log=log)
@@ -184,7 +191,7 @@ def deploy_robot(policy: str, robot_spec: str, source: str, arms: Path, camera_j
     if not robot_spec.startswith("flexiv:"):
         raise FvlaError(f"--robot {robot_spec!r}: use sim or flexiv:ARM=SERIAL,ARM=SERIAL")
     fisheye, mounts = load_camera(camera_json), load_arms(arms)
-    setup = trained_policy(policy, fisheye, config.instruction) if policy != "reach" else None
+    setup = trained_policy(policy, fisheye, config) if policy != "reach" else None
     if setup is None:
         raise FvlaError("the scripted reach policy runs in simulation only (--robot sim)")
     workspaces = load_workspaces(workspace, setup.slots)
