@@ -19,7 +19,11 @@ class DetectConfig:
     target_tag_px: float = 30.0  # magnify until the smallest facing tag spans about this
     max_zoom: float = 3.0  # never more than this times the fisheye's own resolution
     track_margin: float = 1.25  # the view's half-angle: the body's spread times this ...
-    track_pad_deg: float = 1.5  # ... plus this, for the prediction's error
+    track_pad_deg: float = 1.5  # ... plus this, for the prediction's error ...
+    unseen_pad_deg_per_s: float = 30.0  # ... plus, for a gripper unseen for over unseen_grace_s, this
+    # per second unseen (a hand's angular speed at working distances), up to unseen_pad_max_deg
+    unseen_grace_s: float = 0.05
+    unseen_pad_max_deg: float = 20.0
     track_max_px: int = 480  # larger views are rendered at a lower zoom
     track_min_px: int = 96
     max_prediction_s: float = 0.25  # extrapolate a pose at most this far past its last
@@ -65,6 +69,8 @@ class DetectConfig:
         if min(self.inlier_px, self.max_tag_reproj_px, self.huber_px, self.reject_ratio) <= 0 or \
                 min(self.ambiguity_px, self.blur_ref_px) < 0:
             raise ValueError("the pose thresholds must be positive")
+        if min(self.unseen_pad_deg_per_s, self.unseen_grace_s, self.unseen_pad_max_deg) < 0:
+            raise ValueError("unseen_pad_deg_per_s, unseen_grace_s and unseen_pad_max_deg must be >= 0")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")
 

@@ -167,9 +167,10 @@ class GripperTracker:
 
     def _pad_rad(self, track: _Track, t_ns: int) -> float:
         """Extra half-angle for a gripper not seen for a while: it may have moved anywhere within
-        its reach at a hand's speed (about 30° a second at working distances)."""
-        lost_s = max(0.0, track.unseen_s(t_ns) - 0.05)
-        return math.radians(min(30.0 * lost_s, 20.0))
+        its reach at a hand's speed."""
+        c = self.config
+        lost_s = max(0.0, track.unseen_s(t_ns) - c.unseen_grace_s)
+        return math.radians(min(c.unseen_pad_deg_per_s * lost_s, c.unseen_pad_max_deg))
 
     def _detect_view(self, grey: np.ndarray, view: VirtualView, name: str, track: _Track) -> list[TagSeen]:
         image = self.renderer.local_view(grey, view)
