@@ -521,6 +521,11 @@ def test_the_placement_diagnostic_runs_end_to_end_on_re_rendered_candidate_views
         for src in lab["sources"]:
             if src.startswith("ee_current:"):
                 assert snap(np.array(window["meta"]["ee_dirs"][src.split(":")[1]]), anchors)[0] == lab["anchor"]
+    # the per-window record: each subset's error per hand (their mean is E) and each candidate's angle to each EE
+    row = json.loads((tmp_path / "diag" / "placement-windows.json").read_text())[0]
+    hands = len(row["candidate_deg"]["single:1"])
+    assert all(len(e) == hands and np.isclose(np.mean(e), row["E"][k]) for k, e in row["E_per_slot"].items())
+    assert set(row["candidate_deg"]) == {k for k in row["E"] if k.startswith("single:")}
     with pytest.raises(FvlaError, match="no validation windows"):
         diagnose(built["dataset"], built["work"], camera, tmp_path / "none", study, tiny, TrainConfig(steps=1))
 

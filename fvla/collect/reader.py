@@ -114,7 +114,7 @@ class FrameReader:
     are still decoded (later frames are predicted from them) but not converted, and come with
     ``image=None``. Converting a 1944² frame to RGB costs about a tenth of decoding it.
 
-    ``decode_threads`` sets FFmpeg's frame threads (0: its own choice, a core's worth and one).
+    ``decode_threads`` sets FFmpeg's frame threads (0: FFmpeg's own choice).
     """
 
     def __init__(self, path: str | Path, colour: str = "rgb", stamps_ns: np.ndarray | None = None,

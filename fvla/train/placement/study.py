@@ -105,12 +105,13 @@ def measure_window(policy: Policy, data: WindowDataset, window: dict, config: Di
     domain = DOMAINS[int(batch["domain"][0])]
     normaliser = data.normaliser
     true = window["actions"].astype(np.float64)
-    E = {}
+    E, E_slots = {}, {}
     for k, name in enumerate(names):
         p = normaliser.unnormalise(domain, "actions", predicted[k])
-        E[name] = float(np.mean(endpoint_errors_mm(p, true, window["action_mask"], mode)))
+        E_slots[name] = endpoint_errors_mm(p, true, window["action_mask"], mode)
+        E[name] = float(np.mean(E_slots[name]))
     single = lambda j: E[f"single:{j}"]  # noqa: E731
-    row = {"episode": meta["episode"], "frame": meta["frame"], "E": E,
+    row = {"episode": meta["episode"], "frame": meta["frame"], "E": E, "E_per_slot": E_slots,
            "ee1": float(np.mean([single(j) for j in ee.values()])) if ee else np.nan,
            "random1": float(np.mean([single(j) for j in randoms])) if randoms else np.nan,
            "object1": float(np.mean([single(j) for j in objects])) if objects else np.nan,
@@ -131,6 +132,8 @@ def measure_window(policy: Policy, data: WindowDataset, window: dict, config: Di
     ee_dirs = np.array(list(meta["ee_dirs"].values()))
     nearest_deg = np.degrees(np.min(np.arccos(np.clip(anchor_dirs @ ee_dirs.T, -1.0, 1.0)), axis=1))
     best = int(np.argmin([single(j) for j in candidates]))
+    row["candidate_deg"] = {f"single:{j}": [float(a) for a in np.degrees(np.arccos(np.clip(anchor_dirs[i] @ ee_dirs.T, -1, 1)))]
+                            for i, j in enumerate(candidates)}  # per candidate, its angle to each EE
     row["oracle"] = {f"{t:g}": (bool(nearest_deg[best] <= t), float(np.mean(nearest_deg <= t)))
                      for t in config.oracle_angles_deg}
     return row
