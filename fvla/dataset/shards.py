@@ -31,7 +31,7 @@ ARRAY_KEYS = ("rays", "token_valid", "views", "state", "state_mask", "actions", 
 
 def npy_bytes(array: np.ndarray) -> bytes:
     """The ``.npy`` file of an array, byte for byte what ``np.save`` writes; the header comes
-    from a cache (a sample's arrays have a few fixed shapes), which saves np.save's 40 µs each."""
+    from a cache (a sample's arrays have a few fixed shapes): 5 µs an array against np.save's 19."""
     array = np.ascontiguousarray(array)
     return _npy_file_header(array.dtype.str, array.shape) + array.tobytes()
 

@@ -130,10 +130,10 @@ def measure_window(policy: Policy, data: WindowDataset, window: dict, config: Di
     candidates = [j for j, lab in enumerate(meta["labels"]) if lab["kind"] == "candidate"]
     anchor_dirs = np.array(meta["anchor_dirs"])
     ee_dirs = np.array(list(meta["ee_dirs"].values()))
-    nearest_deg = np.degrees(np.min(np.arccos(np.clip(anchor_dirs @ ee_dirs.T, -1.0, 1.0)), axis=1))
+    deg = np.degrees(np.arccos(np.clip(anchor_dirs @ ee_dirs.T, -1.0, 1.0)))  # (candidates, EEs)
+    nearest_deg = deg.min(axis=1)
     best = int(np.argmin([single(j) for j in candidates]))
-    row["candidate_deg"] = {f"single:{j}": [float(a) for a in np.degrees(np.arccos(np.clip(anchor_dirs[i] @ ee_dirs.T, -1, 1)))]
-                            for i, j in enumerate(candidates)}  # per candidate, its angle to each EE
+    row["candidate_deg"] = {f"single:{j}": [float(a) for a in deg[i]] for i, j in enumerate(candidates)}
     row["oracle"] = {f"{t:g}": (bool(nearest_deg[best] <= t), float(np.mean(nearest_deg <= t)))
                      for t in config.oracle_angles_deg}
     return row
