@@ -13,12 +13,34 @@ from typing import Iterable, Sequence
 
 from fvla.errors import FvlaError
 
+# The process's umask (read once: setting it is the only way to read it), so that staged files
+# end with the mode a plain open() gives: mkstemp's 0600 and mkdtemp's 0700 would hide a lab's
+# tracks and datasets from everyone but their writer.
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+def temp_file_beside(path: Path, suffix: str = ".tmp") -> tuple[int, str]:
+    """A new hidden temporary file in ``path``'s folder, to be renamed onto ``path``: its open
+    descriptor and name, with the mode ``open`` would give it."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.fchmod(fd, 0o666 & ~_UMASK)
+    return fd, tmp
+
+
+def temp_dir_beside(path: Path) -> Path:
+    """A new hidden temporary folder beside ``path``, to be renamed onto it, with the mode
+    ``mkdir`` would give it."""
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+    tmp.chmod(0o777 & ~_UMASK)
+    return tmp
+
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:
     """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = temp_file_beside(path)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)

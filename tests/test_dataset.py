@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
 import tarfile
 from dataclasses import replace
@@ -253,6 +254,9 @@ def test_shards_are_the_tar_files_tarfile_writes_and_read_back_whole(tmp_path):
         for name, data in members:
             writer.add(name, data)
     assert (tmp_path / "s.tar").read_bytes() == expected.getvalue()
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "s.tar").stat().st_mode & 0o777 == 0o666 & ~umask  # readable by the team, as open() makes it
     with open(tmp_path / "s.tar", "rb") as f:
         assert list(tar_members(f)) == members
     with tarfile.open(tmp_path / "s.tar") as tar:  # and the standard reader agrees
@@ -622,6 +626,9 @@ def test_the_lerobot_export_follows_both_layouts_and_loads_in_lerobot(built, tmp
     assert summary["v2.1"]["episodes"] == summary["v3.0"]["episodes"] >= len(manifest["episodes"])
     for version in ("v2.1", "v3.0"):
         check_layout(out / version, version, samples)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (out / "v2.1").stat().st_mode & 0o777 == 0o777 & ~umask  # a folder anyone may read, not mkdtemp's 0700
     picks = (0, len(samples) // 2, len(samples) - 1)
     from fvla.train.rays import fourier_features
 

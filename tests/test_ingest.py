@@ -261,6 +261,11 @@ def test_a_folder_reencoded_at_a_camera_rate_keeps_every_frame_and_stamp(tmp_pat
     mtime = (out / "ep.mp4").stat().st_mtime_ns
     assert reencode_folder(raw, out, mbps=0.3) == out and (out / "ep.mp4").stat().st_mtime_ns == mtime
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
+    # staged files end with the mode a plain open() gives, not mkstemp's 0600: the team can read them
+    umask = os.umask(0)
+    os.umask(umask)
+    for p in (raw / "ep.mp4", raw / "ep.frames.csv", out / "ep.mp4"):
+        assert p.stat().st_mode & 0o777 == 0o666 & ~umask, p
     with pytest.raises(FvlaError, match="bit rate must be positive"):
         reencode(raw / "ep.mp4", tmp_path / "x.mp4", mbps=0)
     assert not (tmp_path / "x.mp4").exists()

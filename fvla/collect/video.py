@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from fractions import Fraction
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import av
 import numpy as np
 
 from fvla.errors import FvlaError
-from fvla.files import CommitOnSuccess, write_text_atomic
+from fvla.files import CommitOnSuccess, temp_file_beside, write_text_atomic
 
 
 class VideoWriter(CommitOnSuccess):
@@ -34,8 +33,7 @@ class VideoWriter(CommitOnSuccess):
             raise FvlaError(f"{path}: H.264 (4:2:0) needs an even image size, not {width}x{height}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.stem}.",
-                                   suffix=self.path.suffix)
+        fd, tmp = temp_file_beside(self.path, self.path.suffix)
         os.close(fd)
         self._tmp = Path(tmp)
         self._container = av.open(str(self._tmp), "w")
@@ -81,7 +79,7 @@ def reencode(source: str | Path, out: str | Path, mbps: float, preset: str = "ve
         raise FvlaError(f"reencode: the bit rate must be positive, not {mbps} Mbit/s")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=out.suffix)
+    fd, tmp = temp_file_beside(out, out.suffix)
     os.close(fd)
     try:
         with av.open(str(source)) as src, av.open(tmp, "w") as dst:

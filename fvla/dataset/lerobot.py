@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
@@ -34,6 +33,7 @@ from fvla.dataset.config import DOMAIN_IDS
 from fvla.dataset.manifest import check_shards, read_manifest
 from fvla.dataset.shards import IMAGE_KEYS, decode_sample, iter_tar_samples
 from fvla.errors import FvlaError
+from fvla.files import temp_dir_beside
 
 CHUNKS_SIZE = 1000  # episodes per chunk folder (v2.1) and per data/video file (v3.0)
 VIDEO_KEYS = tuple(f"observation.images.{k}" for k in IMAGE_KEYS)
@@ -391,7 +391,7 @@ def export_lerobot(dataset: str | Path, out: str | Path, fmt: str = "both", repo
     for version in versions:
         target = out / version if fmt == "both" else out
         target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}."))
+        tmp = temp_dir_beside(target)
         try:
             summary[version] = export_version(folder, manifest, version, tmp, repo_id, fps, log)
             if target.exists():

@@ -13,7 +13,6 @@ import json
 import math
 import os
 import tarfile
-import tempfile
 from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
@@ -23,7 +22,7 @@ import cv2
 import numpy as np
 
 from fvla.errors import FvlaError
-from fvla.files import CommitOnSuccess
+from fvla.files import CommitOnSuccess, temp_file_beside
 
 IMAGE_KEYS = ("global", "local0", "local1")  # the views, global first
 ARRAY_KEYS = ("rays", "token_valid", "views", "state", "state_mask", "actions", "action_mask")
@@ -89,7 +88,7 @@ class TarWriter(CommitOnSuccess):
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+        fd, self._tmp = temp_file_beside(self.path)
         self._file = os.fdopen(fd, "wb")
         self.samples = 0
 
@@ -112,7 +111,6 @@ class TarWriter(CommitOnSuccess):
         self._file.write(b"\0" * (2 * tarfile.BLOCKSIZE))
         self._file.write(b"\0" * (-self._file.tell() % tarfile.RECORDSIZE))
         self._file.close()
-        os.chmod(self._tmp, 0o644)  # mkstemp's 0600 would hide shards from the team
         os.replace(self._tmp, self.path)
 
     def abort(self) -> None:
