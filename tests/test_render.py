@@ -17,7 +17,7 @@ from fvla.collect.scene import great_circle_shader, render_fisheye
 from fvla.errors import FvlaError
 from fvla.render import Renderer, RenderConfig, VirtualView, front_camera_view, point_view, random_view
 from fvla.render.batched import BatchedRenderer
-from fvla.render.warp import OUTSIDE_PX, exact_source_map, source_map, view_cos_theta
+from fvla.render.warp import OUTSIDE_PX, exact_source_map, source_map, source_maps, view_cos_theta
 
 DARK, LIGHT = 0.1, 0.9
 
@@ -207,6 +207,35 @@ def test_observation_layout(cam_small):
     assert obs.token_rays_cam.shape == (3, 256, 3) and obs.token_valid.shape == (3, 256)
     # Token 0 of a local view is its top-left patch centre, (6.5, 6.5).
     assert np.allclose(obs.token_rays_cam[1, 0], views[0].rays_cam([[6.5, 6.5]])[0])
+
+
+def test_views_rendered_together_are_the_views_rendered_alone(cam_paper):
+    # A narrow view, a wide one that sets the shared knot grid, one near the rim, and one wide
+    # enough for the exact map: together, each is within the coarse map's bound of its exact map,
+    # and the rays and images equal those of the view rendered alone.
+    views = [VirtualView.from_fov(direction(30, 10), 30.0), VirtualView.from_fov(direction(60, 200), 70.0),
+             VirtualView.from_fov(direction(106, 45), 50.0), VirtualView.from_fov(direction(20, 90), 100.0)]
+    renderer = Renderer(cam_paper)
+    map_x, map_y = source_maps(cam_paper, views)
+    assert map_x.shape == map_y.shape == (4, 224, 224) and map_x.flags.c_contiguous
+    for k, view in enumerate(views):
+        exact = exact_source_map(cam_paper, view)
+        inside = (exact[..., 0] != OUTSIDE_PX) & (map_x[k] != OUTSIDE_PX)
+        assert ((exact[..., 0] != OUTSIDE_PX) != (map_x[k] != OUTSIDE_PX)).mean() < 1e-3
+        assert np.abs(np.stack((map_x[k], map_y[k]), -1) - exact)[inside].max() < 0.05
+    assert (map_x[2] == OUTSIDE_PX).any() and (map_x[3] == exact_source_map(cam_paper, views[3])[..., 0].astype(np.float32)).all()
+    noise = np.random.default_rng(1).normal(size=(cam_paper.height // 8, cam_paper.width // 8, 3))
+    smooth = cv2.resize(cv2.GaussianBlur(noise, (0, 0), 2.0), (cam_paper.width, cam_paper.height))
+    image = np.clip(128 + 600 * smooth, 0, 255).astype(np.uint8)  # a few grey levels per source pixel
+    obs = renderer.observe(image, views)
+    for k, view in enumerate(views):
+        rays, valid = renderer.local_token_rays(view)
+        assert np.allclose(obs.token_rays_cam[1 + k], rays, atol=1e-12) and np.array_equal(obs.token_valid[1 + k], valid)
+        # Alone, a view may get fewer knots: the images differ by what 1/32 px moves a grey level.
+        alone = renderer.local_view(image, view).astype(int)
+        assert np.abs(obs.local_images[k].astype(int) - alone).max() <= 1
+    with pytest.raises(ValueError, match="views of one size"):
+        source_maps(cam_paper, [views[0], VirtualView.from_fov(direction(0, 0), 40.0, 112, 112)])
 
 
 def test_bad_images_and_views(cam_small):

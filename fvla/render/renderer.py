@@ -18,8 +18,8 @@ import numpy as np
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
-from fvla.render.views import GlobalLayout, VirtualView, token_centres_px
-from fvla.render.warp import source_map
+from fvla.render.views import GlobalLayout, VirtualView, centred_pixels, ray_matrices, token_centres_px
+from fvla.render.warp import source_maps
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,21 +75,47 @@ class Renderer:
 
     def view_maps(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """The fixed-point ``cv2.remap`` maps of a view (OpenCV's 1/32-px interpolation table)."""
-        map_x, map_y = source_map(self.camera, view, self.config)
-        return cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
+        map_xy, map_frac = self.views_maps([view])
+        return map_xy[0], map_frac[0]
+
+    def views_maps(self, views: Sequence[VirtualView]) -> tuple[np.ndarray, np.ndarray]:
+        """The fixed-point maps of views of one size, (V, H, W, 2) int16 and (V, H, W) uint16,
+        made in one pass (:func:`~fvla.render.warp.source_maps`)."""
+        map_x, map_y = source_maps(self.camera, views, self.config)
+        n_views, height, width = map_x.shape
+        map_xy, map_frac = cv2.convertMaps(map_x.reshape(-1, width), map_y.reshape(-1, width), cv2.CV_16SC2)
+        return map_xy.reshape(n_views, height, width, 2), map_frac.reshape(n_views, height, width)
 
     def local_view(self, image: np.ndarray, view: VirtualView) -> np.ndarray:
         """Sample the view bilinearly from the frame; pixels whose rays leave the valid field
         or the image are black."""
         self.check_image(image)
-        map_xy, map_frac = self.view_maps(view)
-        return cv2.remap(image, map_xy, map_frac, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return self._sample(image, *self.view_maps(view))
+
+    def local_views(self, image: np.ndarray, views: Sequence[VirtualView]) -> tuple[np.ndarray, ...]:
+        """:meth:`local_view` of views of one size, their maps made together."""
+        self.check_image(image)
+        if not views:
+            return ()
+        map_xy, map_frac = self.views_maps(views)
+        return tuple(self._sample(image, xy, frac) for xy, frac in zip(map_xy, map_frac))
+
+    @staticmethod
+    def _sample(image: np.ndarray, map_xy: np.ndarray, map_frac: np.ndarray) -> np.ndarray:
+        return cv2.remap(image, map_xy, map_frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
-        rays = view.rays_cam(token_centres_px(view.width_px, view.height_px, self.config.patch_px))
-        valid = rays[:, 2] >= self._cos_theta_max  # unit rays: z = cos θ
+        rays, valid = self.views_token_rays([view])
+        return rays[0], valid[0]
+
+    def views_token_rays(self, views: Sequence[VirtualView]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`local_token_rays` of views of one size, (V, T, 3) and (V, T), in one pass."""
+        width, height = views[0].width_px, views[0].height_px
+        centres = token_centres_px(width, height, self.config.patch_px)
+        rays = centred_pixels(centres, width, height) @ ray_matrices(views).transpose(0, 2, 1)
+        rays /= np.sqrt(np.einsum("vti,vti->vt", rays, rays))[..., None]
+        valid = rays[..., 2] >= self._cos_theta_max  # unit rays: z = cos θ
         if not self._field_inside_image:  # the sensor crops the image circle: rays off it see nothing
             valid &= self.camera.in_image(self.camera.project(rays)[0])
         return rays, valid
@@ -105,14 +131,13 @@ class Renderer:
                     f"like the global view, got {view.width_px}x{view.height_px}"
                 )
         global_image = self.global_view(image)
-        local_images = tuple(self.local_view(image, v) for v in views)
-        rays = [self.global_token_rays_cam]
-        valid = [self.global_token_valid]
-        for view in views:
-            r, ok = self.local_token_rays(view)
-            rays.append(r)
-            valid.append(ok)
-        return Observation(global_image, local_images, tuple(views), np.stack(rays), np.stack(valid))
+        local_images = self.local_views(image, views)
+        rays = np.empty((1 + len(views), *self.global_token_rays_cam.shape))
+        valid = np.empty((1 + len(views), len(self.global_token_valid)), bool)
+        rays[0], valid[0] = self.global_token_rays_cam, self.global_token_valid
+        if views:
+            rays[1:], valid[1:] = self.views_token_rays(views)
+        return Observation(global_image, local_images, tuple(views), rays, valid)
 
     def check_image(self, image: np.ndarray) -> None:
         if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Sequence
 
 import numpy as np
 
@@ -93,6 +94,19 @@ class VirtualView:
         uv = p_view[..., :2] / zs[..., None] * self.focal_px
         uv = uv + [(self.width_px - 1) / 2.0, (self.height_px - 1) / 2.0]
         return uv, in_front
+
+
+def ray_matrices(views: Sequence[VirtualView]) -> np.ndarray:
+    """(V, 3, 3) U diag(1/f, 1/f, 1) of each view: it takes a pixel's offset from the principal
+    point, (u - cx, v - cy, 1), to the pixel's ray in the camera frame (not normalised)."""
+    return np.stack([v.R_cam_view * [1.0 / v.focal_px, 1.0 / v.focal_px, 1.0] for v in views])
+
+
+def centred_pixels(uv_px: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
+    """Pixels (..., 2) of a view of this size as (u - cx, v - cy, 1), (..., 3), for
+    :func:`ray_matrices`."""
+    uv = np.asarray(uv_px, dtype=np.float64) - [(width_px - 1) / 2.0, (height_px - 1) / 2.0]
+    return np.concatenate((uv, np.ones((*uv.shape[:-1], 1))), axis=-1)
 
 
 @lru_cache(maxsize=16)

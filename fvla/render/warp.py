@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import Sequence
 
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera, project_kannala_brandt
 from fvla.render.config import RenderConfig
-from fvla.render.views import VirtualView, pixel_grid
+from fvla.render.views import VirtualView, centred_pixels, pixel_grid, ray_matrices
 
 # Where a ray falls outside the valid field the map points here: off the image, so the
 # sampler's constant border (black) fills the pixel.
@@ -33,12 +34,10 @@ def knot_coordinates(n_px: int, knots: int) -> np.ndarray:
 
 @lru_cache(maxsize=64)
 def knot_offsets(width_px: int, height_px: int, knots: int) -> np.ndarray:
-    """(n, n, 3) knots as (u - cx, v - cy, 1) for a view of this size: divide the first two
-    by the focal and rotate to get their rays."""
-    ku = knot_coordinates(width_px, knots) - (width_px - 1) / 2.0
-    kv = knot_coordinates(height_px, knots) - (height_px - 1) / 2.0
-    u, v = np.meshgrid(ku, kv)
-    offsets = np.stack((u, v, np.ones_like(u)), axis=-1)
+    """(n * n, 3) knots as (u - cx, v - cy, 1), row by row, for a view of this size (n =
+    knots + 2): :func:`~fvla.render.views.ray_matrices` takes them to their rays."""
+    u, v = np.meshgrid(knot_coordinates(width_px, knots), knot_coordinates(height_px, knots))
+    offsets = centred_pixels(np.stack((u, v), axis=-1), width_px, height_px).reshape(-1, 3)
     offsets.setflags(write=False)
     return offsets
 
@@ -81,37 +80,57 @@ def knots_for_view(view: VirtualView, knot_step_deg: float) -> int:
 
 def source_map(camera: FisheyeCamera, view: VirtualView,
                config: RenderConfig = RenderConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """The view's source-pixel map as two (H, W) float32 arrays (x, y), for ``cv2.remap``.
+    """The view's source-pixel map as two (H, W) float32 arrays (x, y), for ``cv2.remap``."""
+    map_x, map_y = source_maps(camera, [view], config)
+    return map_x[0], map_y[0]
 
-    Views wider than about 86° (f < ``config.exact_map_min_focal_px`` at 224 px) bend the map
-    too hard at their corners for the cubics, and get the exact per-pixel map instead.
+
+def source_maps(camera: FisheyeCamera, views: Sequence[VirtualView],
+                config: RenderConfig = RenderConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """The maps of several views of one size, (V, H, W) float32 x and y, in one pass: their
+    knots are projected together and filled in by one pair of matrix products, so a second
+    view costs its arithmetic, not a second round of numpy calls (which cost more than the
+    arithmetic on a core that has just woken, as a control loop's does every period). The x
+    maps are one contiguous block and the y maps another: ``cv2.convertMaps`` takes them all
+    at once.
+
+    The views share the knot grid the widest of them needs (a finer grid only lowers the
+    error). Views wider than about 86° (f < ``config.exact_map_min_focal_px`` at 224 px) bend
+    the map too hard at their corners for the cubics, and get the exact per-pixel map instead.
     """
-    knot_step_deg = config.map_knot_step_deg
-    if view.focal_px < config.exact_map_min_focal_px:
-        exact = exact_source_map(camera, view).astype(np.float32)
-        return exact[..., 0].copy(), exact[..., 1].copy()
-    knots = knots_for_view(view, knot_step_deg)
-    n = knots + 2
+    if not views:
+        raise ValueError("source_maps needs at least one view")
+    width_px, height_px = views[0].width_px, views[0].height_px
+    if any((v.width_px, v.height_px) != (width_px, height_px) for v in views):
+        raise ValueError("source_maps takes views of one size; group the views by size")
+    step_deg = config.map_knot_step_deg
+    exact = [v.focal_px < config.exact_map_min_focal_px for v in views]
+    knots = max([knots_for_view(v, step_deg) for v, e in zip(views, exact) if not e], default=4)
+    n, n_views = knots + 2, len(views)
     # Unnormalised rays suffice: the projection depends on direction only. The model is called
     # bare (no validity mask): the valid-field test below is per pixel.
-    to_ray = view.R_cam_view * [1.0 / view.focal_px, 1.0 / view.focal_px, 1.0]
-    knot_rays = knot_offsets(view.width_px, view.height_px, knots) @ to_ray.T
+    knot_rays = knot_offsets(width_px, height_px, knots) @ ray_matrices(views).transpose(0, 2, 1)
     knot_px, knot_theta = project_kannala_brandt(camera.K, camera.D, knot_rays)
     # float32 products are four times faster, and exact to about 5e-4 px on a 2000 px frame,
     # well inside the 1/32 px of cv2.remap's interpolation table.
-    knot_xy = knot_px.astype(np.float32)
-    Wx = catmull_rom_matrix(view.width_px, knots)
-    Wy = catmull_rom_matrix(view.height_px, knots)
-    rows = Wy @ np.concatenate((knot_xy[..., 0], knot_xy[..., 1]), axis=1)  # (H, 2n)
-    both = np.concatenate((rows[:, :n], rows[:, n:])) @ Wx.T  # (2H, W): x above y
-    map_x, map_y = both[: view.height_px], both[view.height_px:]
+    knot_xy = knot_px.astype(np.float32).reshape(n_views, n, n, 2)
+    # Columns ordered (x or y, view, knot column): one product along the view's height...
+    rows = catmull_rom_matrix(height_px, knots) @ knot_xy.transpose(1, 3, 0, 2).reshape(n, 2 * n_views * n)
+    # ...and one along its width, each (x or y, view)'s rows stacked below the last.
+    stacked = rows.reshape(height_px, 2 * n_views, n).transpose(1, 0, 2).reshape(-1, n)
+    both = (stacked @ catmull_rom_matrix(width_px, knots).T).reshape(2 * n_views, height_px, width_px)
+    map_x, map_y = both[:n_views], both[n_views:]
 
-    # Only views that reach near the rim need the per-pixel test: no pixel lies more than a
-    # knot spacing's angle further out than its nearest knots.
-    if knot_theta.max() > camera.theta_max_rad - 2.0 * math.radians(knot_step_deg):
-        outside = view_cos_theta(view) < math.cos(camera.theta_max_rad)
-        map_x[outside] = OUTSIDE_PX
-        map_y[outside] = OUTSIDE_PX
+    for k, view in enumerate(views):
+        if exact[k]:
+            uv = exact_source_map(camera, view)
+            map_x[k], map_y[k] = uv[..., 0], uv[..., 1]
+        # Only views that reach near the rim need the per-pixel test: no pixel lies more than a
+        # knot spacing's angle further out than its nearest knots.
+        elif knot_theta[k].max() > camera.theta_max_rad - 2.0 * math.radians(step_deg):
+            outside = view_cos_theta(view) < math.cos(camera.theta_max_rad)
+            map_x[k][outside] = OUTSIDE_PX
+            map_y[k][outside] = OUTSIDE_PX
     return map_x, map_y
 
 

@@ -125,15 +125,11 @@ def build_windows(dataset: str | Path, work: str | Path, camera: FisheyeCamera, 
                         labels = ([{"kind": "global"}] + [{"kind": "candidate", "anchor": a, "sources": src}
                                                           for a, src in candidates]
                                   + [{"kind": "exact", "slot": name} for name in current])
-                        images = [renderer.global_view(image)] + [renderer.local_view(image, v) for v in views]
-                        rays, valid = [renderer.global_token_rays_cam], [renderer.global_token_valid]
-                        for v in views:
-                            r, ok = renderer.local_token_rays(v)
-                            rays.append(r)
-                            valid.append(ok)
+                        obs = renderer.observe(image, views)
+                        images = [obs.global_image, *obs.local_images]
                         files = {f"v{j:02d}.jpg": encode_image(img, "jpg", 95) for j, img in enumerate(images)}
-                        files["rays.npy"] = npy_bytes(np.stack(rays).astype(np.float32))
-                        files["valid.npy"] = npy_bytes(np.stack(valid))
+                        files["rays.npy"] = npy_bytes(obs.token_rays_cam.astype(np.float32))
+                        files["valid.npy"] = npy_bytes(obs.token_valid)
                         for name in ("state", "state_mask", "actions", "action_mask"):
                             files[f"{name}.npy"] = npy_bytes(sample[name])
                         meta = {**sample["meta"], "labels": labels, "moved_mm": moved,
