@@ -18,6 +18,7 @@ import torch
 from fvla.calibrate import se3
 from fvla.calibrate.camera import load_camera
 from fvla.calibrate.gripper import load_gripper
+from fvla.collect.ingest import episode_dir
 from fvla.collect.synth import SynthConfig, synth
 from fvla.dataset.actions import chunk_poses, frame_numbers, sample_reason, slot_chunk
 from fvla.dataset.build import build
@@ -170,6 +171,10 @@ def test_the_pipeline_counts_every_frame_and_fills_the_slots(built):
         assert e["samples"] + sum(e["reasons"].values()) == e["frames"]
         assert e["samples"] > 0.3 * e["frames"]
     assert episodes["two/robot/ep000"]["source"] == "mcap" and episodes["two/robot/ep000"]["domain"] == "robot"
+    # The robot episode's poses come from its MCAP: no time is spent detecting its tags.
+    assert built["result"]["detect"]["other_domains"] == 1 and built["result"]["detect"]["episodes"] == 2
+    assert not (episode_dir(built["work"], "two/robot/ep000") / "detect.json").exists()
+    assert (episode_dir(built["work"], "two/handheld/ep000") / "detect.json").exists()
     assert episodes["one/handheld/ep000"]["slots"].count(None) == 1
     assert "coverage" in built["result"]["table"] and "build" in built["result"]["seconds"]
     for s in samples_of(built["dataset"]):

@@ -1,7 +1,8 @@
 """``fvla-dataset run``: the whole pipeline over a raw folder, in one command.
 
 ingest → detect → smooth → state (given state models or finger tags) → samples and shards, each
-stage skipping what is up to date and isolating an episode that fails; it ends with a summary
+stage skipping what is up to date and isolating an episode that fails (robot episodes skip the
+tracking stages: their poses come from their MCAP); it ends with a summary
 table (episodes, frames, samples, coverage, time per stage) and a Rerun recording of one episode.
 """
 
@@ -43,6 +44,11 @@ class PipelineInputs:
     executor: Executor | None = None  # where episodes run (None: in this process; build keeps its own pool)
 
 
+# The domains whose poses come from tracking the grippers' tags: a robot episode's come from its
+# MCAP through arms.json (build.episode_source), so the pipeline spends no detection on it.
+TRACKED_DOMAINS = ("human",)
+
+
 def run_pipeline(inputs: PipelineInputs, configs: tuple = tuple(c() for c in CONFIGS),
                  log: Callable[[str], None] = lambda m: None) -> dict:
     """Every stage in order; returns each stage's summary and the table's rows."""
@@ -63,11 +69,15 @@ def run_pipeline(inputs: PipelineInputs, configs: tuple = tuple(c() for c in CON
     stage("ingest", lambda: ingest(inputs.raw, inputs.out, camera, camera_path=inputs.camera, log=log,
                                    executor=inputs.executor))
     run_on = inputs.executor
-    stage("detect", lambda: detect(inputs.out, camera, grippers, detect_config, inputs.episodes, log=log, executor=run_on))
-    stage("smooth", lambda: smooth(inputs.out, camera, grippers, smooth_config, inputs.episodes, log=log, executor=run_on))
+    detected = stage("detect", lambda: detect(inputs.out, camera, grippers, detect_config, inputs.episodes, log=log,
+                                              executor=run_on, domains=TRACKED_DOMAINS))
+    if detected["other_domains"]:
+        log(f"  {detected['other_domains']} robot episode(s) not tracked: their poses come from their MCAP")
+    stage("smooth", lambda: smooth(inputs.out, camera, grippers, smooth_config, inputs.episodes, log=log,
+                                   executor=run_on, domains=TRACKED_DOMAINS))
     if inputs.state_models or any(g.finger_tags for g in grippers):
         stage("state", lambda: state(inputs.out, camera, grippers, inputs.state_models, state_config, inputs.episodes,
-                                     log=log, executor=run_on))
+                                     log=log, executor=run_on, domains=TRACKED_DOMAINS))
     built = stage("build", lambda: build(inputs.out, camera, inputs.dataset, render_config, dataset_config,
                                          inputs.arms, grippers, inputs.episodes, log=log, executor=run_on))
     manifest = read_manifest(built["out"])

@@ -15,13 +15,14 @@ import time
 from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Collection, Iterable, Iterator
 
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode
+from fvla.collect.raw import DOMAINS
 from fvla.collect.raw import read_frames_csv
 from fvla.executor import Executor
 from fvla.errors import FvlaError
@@ -155,15 +156,17 @@ def detect_job(work: str, record: EpisodeRecord, camera: FisheyeCamera, grippers
 
 def detect(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
            config: DetectConfig = DetectConfig(), episodes: str = "*",
-           log: Callable[[str], None] = lambda m: None, executor: Executor | None = None) -> dict:
-    """Detect in every ingested episode of ``work`` (those matching the ``episodes`` pattern);
-    an episode that fails is reported and skipped. Returns the run's summary."""
+           log: Callable[[str], None] = lambda m: None, executor: Executor | None = None,
+           domains: Collection[str] = DOMAINS) -> dict:
+    """Detect in every ingested episode of ``work`` (those matching the ``episodes`` pattern, of
+    one of ``domains``); an episode that fails is reported and skipped. Returns the run's summary."""
     check_disjoint(grippers)
     work = Path(work)
     run, done = stage_state.run_episodes(
         work, "detect", episodes, FILES,
         key_of=lambda record, folder: fingerprint(record, camera, grippers, config),
-        job=detect_job, args=(camera, grippers, config), describe=_episode_line, log=log, executor=executor)
+        job=detect_job, args=(camera, grippers, config), describe=_episode_line, log=log, executor=executor,
+        domains=domains)
     return {**run, "frames": sum(s["frames"] for s in done),
             "gripper_frames_measured": sum(g["measured"] for s in done for g in s["grippers"].values())}
 

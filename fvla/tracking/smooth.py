@@ -15,13 +15,13 @@ import json
 from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Collection
 
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
-from fvla.collect.raw import read_frames_csv
+from fvla.collect.raw import DOMAINS, read_frames_csv
 from fvla.collect.ingest import EpisodeRecord, episode_dir
 from fvla.executor import Executor
 from fvla.errors import FvlaError
@@ -111,9 +111,11 @@ def smooth_job(work: str, record: EpisodeRecord, camera: FisheyeCamera, grippers
 
 def smooth(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
            config: SmoothConfig = SmoothConfig(), episodes: str = "*",
-           log: Callable[[str], None] = lambda m: None, executor: Executor | None = None) -> dict:
-    """Smooth every detected episode of ``work`` (matching ``episodes``); an episode that fails
-    (or was never detected) is reported and skipped. Returns the run's summary."""
+           log: Callable[[str], None] = lambda m: None, executor: Executor | None = None,
+           domains: Collection[str] = DOMAINS) -> dict:
+    """Smooth every detected episode of ``work`` (matching ``episodes``, of one of ``domains``);
+    an episode that fails (or was never detected) is reported and skipped. Returns the run's
+    summary."""
 
     def key_of(record, folder: Path) -> str:
         detected = stage_state.fingerprint_of(folder, "detect")
@@ -133,7 +135,7 @@ def smooth(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper],
         return text
 
     return stage_state.run_episodes(Path(work), "smooth", episodes, ("track.csv", "track_sigma.csv"), key_of,
-                                    smooth_job, (camera, grippers, config), describe, log, executor)[0]
+                                    smooth_job, (camera, grippers, config), describe, log, executor, domains)[0]
 
 
 def _median(values: list[float]) -> float | None:

@@ -9,9 +9,10 @@ import fnmatch
 import json
 import time
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Collection, Iterable
 
 from fvla.collect.ingest import EpisodeRecord, episode_dir, read_index
+from fvla.collect.raw import DOMAINS
 from fvla.errors import FvlaError
 from fvla.executor import Executor
 from fvla.files import write_text_atomic
@@ -39,17 +40,18 @@ def record(folder: Path, stage: str, key: str, summary: dict) -> None:
 def run_episodes(work: Path, stage: str, episodes: str, files: Iterable[str],
                  key_of: Callable[[EpisodeRecord, Path], str], job: Callable[..., dict], args: tuple,
                  describe: Callable[[dict], str], log: Callable[[str], None],
-                 executor: Executor | None = None) -> tuple[dict, list[dict]]:
+                 executor: Executor | None = None, domains: Collection[str] = DOMAINS) -> tuple[dict, list[dict]]:
     """Run ``job(work, record, *args)`` (a module-level function, so that a process pool or Ray
-    can run it) on every ingested episode of ``work`` matching ``episodes`` whose outputs
-    (``files``) are not up to date with ``key_of``'s fingerprint; an episode whose fingerprint or
-    processing raises FvlaError is reported and skipped. An episode is recorded as done once its
-    job has returned, here, so an interrupted run redoes exactly what it did not finish. Returns
-    the run's summary and the summaries of the episodes done."""
+    can run it) on every ingested episode of ``work`` matching ``episodes`` and of one of
+    ``domains`` whose outputs (``files``) are not up to date with ``key_of``'s fingerprint; an
+    episode whose fingerprint or processing raises FvlaError is reported and skipped. An episode
+    is recorded as done once its job has returned, here, so an interrupted run redoes exactly
+    what it did not finish. Returns the run's summary and the summaries of the episodes done."""
     started = time.perf_counter()
-    records = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
-    if not records:
+    matching = [r for r in read_index(work) if fnmatch.fnmatch(r.episode, episodes)]
+    if not matching:
         raise FvlaError(f"{work}: no ingested episode matches {episodes!r}")
+    records = [r for r in matching if r.domain in domains]
     files = tuple(files)
     done: dict[str, dict] = {}
     unchanged, failed, keys, jobs = 0, {}, {}, {}
@@ -79,4 +81,5 @@ def run_episodes(work: Path, stage: str, episodes: str, files: Iterable[str],
     failed = dict(sorted(failed.items()))  # the order episodes finished in is the executor's
     done_list = [done[e] for e in jobs if e in done]
     return ({"episodes": len(records), "done": len(done), "unchanged": unchanged, "failed": len(failed),
-             "failures": failed, "executor": executor.name, "seconds": round(time.perf_counter() - started, 2)}, done_list)
+             "failures": failed, "other_domains": len(matching) - len(records), "executor": executor.name,
+             "seconds": round(time.perf_counter() - started, 2)}, done_list)

@@ -24,13 +24,14 @@ import json
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Collection, Iterable
 
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode
+from fvla.collect.raw import DOMAINS
 from fvla.executor import Executor
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
@@ -272,9 +273,11 @@ def load_models(paths: Iterable[str | Path], grippers: list[Gripper]) -> tuple[d
 
 def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], model_paths: Iterable[str | Path],
           config: StateConfig = StateConfig(), episodes: str = "*",
-          log: Callable[[str], None] = lambda m: None, executor: Executor | None = None) -> dict:
-    """Classify and decode every tracked episode of ``work`` (matching ``episodes``); an episode
-    that fails (or was never tracked) is reported and skipped. Returns the run's summary."""
+          log: Callable[[str], None] = lambda m: None, executor: Executor | None = None,
+          domains: Collection[str] = DOMAINS) -> dict:
+    """Classify and decode every tracked episode of ``work`` (matching ``episodes``, of one of
+    ``domains``); an episode that fails (or was never tracked) is reported and skipped. Returns
+    the run's summary."""
     work = Path(work)
     models, digests = load_models(model_paths, grippers)
     if not models and not any(g.finger_tags for g in grippers):
@@ -302,7 +305,7 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
                          for name, s in summary.items() if name != "timing")
 
     run, done = stage_state.run_episodes(work, "state", episodes, ("state.csv", "track.csv"), key_of, state_job,
-                                         (camera, grippers, models, config), describe, log, executor)
+                                         (camera, grippers, models, config), describe, log, executor, domains)
     for summary in done:  # each job timed its own views
         timer.add(summary.pop("timing"))
     return {**run, **timer.ms_per_view()}
