@@ -22,8 +22,7 @@ import numpy as np
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.collect.ingest import EpisodeRecord, episode_dir, open_episode
-from fvla.collect.raw import DOMAINS
-from fvla.collect.raw import read_frames_csv
+from fvla.collect.raw import DOMAINS, read_frames_csv
 from fvla.executor import Executor
 from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
