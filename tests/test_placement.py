@@ -4,6 +4,8 @@ the contrasts on rows with a known effect. The study end to end runs in tests/te
 
 from __future__ import annotations
 
+import random
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +15,7 @@ from fvla.calibrate.se3 import angle_from_axis
 from fvla.train.config import ModelConfig
 from fvla.train.placement.anchors import anchor_bank, snap
 from fvla.train.placement.config import DiagnoseConfig
+from fvla.train.placement.data import dropout_mask
 from fvla.train.placement.study import clustered_bootstrap, contrasts, window_subsets
 from fvla.train.placement.windows import MIN_RANDOM, window_candidates
 
@@ -75,6 +78,16 @@ def labels_for(ee: dict[str, int], objects: list[int], randoms: list[int], n: in
         labels.append({"kind": "candidate", "anchor": j, "sources": sources or (["random"] if j in randoms else ["ee_past:left"])})
     labels += [{"kind": "exact", "slot": s} for s in ee]
     return labels
+
+
+def test_training_dropout_shows_every_number_of_views_alike():
+    rng = random.Random(0)
+    kept = [dropout_mask(11, 0.0, rng) for _ in range(20000)]
+    assert all(k[0] for k in kept)  # the global view always
+    counts = np.bincount([k[1:].sum() for k in kept], minlength=11) / len(kept)
+    assert np.abs(counts - 1 / 11).max() < 0.01  # none, one crop, ..., all ten: each 1/11
+    fixed = np.bincount([dropout_mask(11, 0.5, rng)[1:].sum() for _ in range(20000)], minlength=11) / 20000
+    assert fixed[:2].sum() < 0.02 and abs(fixed[5] - 0.246) < 0.02  # binomial(10, 0.5): one crop almost never
 
 
 def test_subsets_hold_the_global_view_and_the_views_their_names_say():

@@ -5,7 +5,7 @@
     fvla-train eval RUN SHARDS [--split val] [--chunk-samples N]
     fvla-train diagnose SHARDS --work WORK --camera camera.json --out DIAG [--set name=value ...]
     fvla-train bench [--seeds 3] [--pretrain-steps N] [--robot-steps N]
-    fvla-train diagnose-bench [--episodes 12] [--steps 800]
+    fvla-train diagnose-bench [--episodes 12] [--steps 1600]
     fvla-train deploy-bench [--seconds 10]
     fvla-train deploy --policy RUN|reach --robot sim|flexiv:left=SERIAL,right=SERIAL --out ROLLOUT [...]
 
@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     db = sub.add_parser("diagnose-bench", help="the placement diagnostic on a synthetic world made for it; JSON")
     db.add_argument("--episodes", type=int, default=12)
     db.add_argument("--seconds", type=float, default=6.0)
-    db.add_argument("--steps", type=int, default=800, help="the diagnostic policy's training steps")
+    db.add_argument("--steps", type=int, default=1600, help="the diagnostic policy's training steps")
     db.add_argument("--cache", type=Path, default=Path("out/bench-placement"))
     db.add_argument("--report", type=Path, default=Path("docs"), help="where placement.{md,png,json} are copied")
     dp = sub.add_parser("deploy", help="run a policy on arms (or the simulated rig) at 30 Hz, recorded as a robot episode")

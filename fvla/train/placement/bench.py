@@ -58,7 +58,7 @@ def cue_dataset(cache: Path, episodes: int, seconds: float) -> tuple[Path, Path,
     return work / "dataset", work, camera
 
 
-def main_bench(cache: Path, report: Path, episodes: int = 12, seconds: float = 6.0, steps: int = 800) -> dict:
+def main_bench(cache: Path, report: Path, episodes: int = 12, seconds: float = 6.0, steps: int = 1600) -> dict:
     started = time.perf_counter()
     dataset, work, camera = cue_dataset(cache, episodes, seconds)
     splits = read_manifest(dataset)["splits"]

@@ -1,8 +1,8 @@
 """Windows as the policy's batches: the global view and every candidate view with its rays, the
 views padded to one count (padding is invalid), types global / candidate, state and actions
 normalised with the dataset's own per-domain statistics. For training, independent Bernoulli
-dropout over the candidate views (each kept with ``keep_prob``; the global view always), drawn
-anew every epoch from a seeded generator.
+dropout over the candidate views (each kept with ``keep_prob``, or with a probability drawn per
+window when it is 0; the global view always), drawn anew every epoch from a seeded generator.
 """
 
 from __future__ import annotations
@@ -25,6 +25,16 @@ from fvla.train.placement.config import DiagnoseConfig
 from fvla.train.placement.windows import WINDOWS_INDEX, read_windows
 
 GLOBAL, CANDIDATE = VIEW_NAMES.index("global"), VIEW_NAMES.index("candidate")
+
+
+def dropout_mask(n_views: int, keep_prob: float, rng: random.Random) -> np.ndarray:
+    """(n_views,) training's views: the global view (first) always, each candidate with
+    ``keep_prob``, or with a probability drawn uniformly for this window when it is 0 (then k of
+    the n - 1 candidates are kept with probability 1 / n for every k)."""
+    p = keep_prob or rng.random()
+    keep = np.ones(n_views, bool)
+    keep[1:] = [rng.random() < p for _ in range(n_views - 1)]
+    return keep
 
 
 class WindowDataset(IterableDataset):
@@ -79,9 +89,7 @@ class WindowDataset(IterableDataset):
         if v > self.max_views:
             raise FvlaError(f"{self.path}: a window with {v} views; these windows were made with more candidates")
         if keep is None:
-            keep = np.ones(v, bool)
-            if self.dropout:
-                keep[1:] = [rng.random() < self.config.keep_prob for _ in range(v - 1)]
+            keep = dropout_mask(v, self.config.keep_prob, rng) if self.dropout else np.ones(v, bool)
         size = window["images"][0].shape[0]
         images = np.zeros((self.max_views, size, size, 3), np.uint8)
         images[:v] = np.stack(window["images"])

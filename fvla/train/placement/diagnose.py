@@ -59,7 +59,7 @@ def diagnose(dataset: str | Path, work: str | Path, camera: FisheyeCamera, out: 
         build_windows(dataset, work, camera, out, config, log, key=key)
     data = WindowDataset(out, dataset, "train", config, dropout=True, shuffle_buffer=train_config.shuffle_buffer,
                          seed=train_config.seed)
-    log(f"diagnostic policy: {train_config.steps} steps on {len(data)} windows, candidates kept with p = {config.keep_prob}")
+    log(f"diagnostic policy: {train_config.steps} steps on {len(data)} windows, candidates kept with p = {config.keep_prob or 'U(0, 1) per window'}")
     train(dataset, out / "policy", model_config, train_config, log=log, data=data)
     policy = load_policy(out / "policy")
     val = WindowDataset(out, dataset, "val", config)
