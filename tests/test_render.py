@@ -276,8 +276,9 @@ def test_torch_path_matches_the_cpu_path(cam_small, global_filter):
     for b in range(2):
         diff = np.abs(glob[b].astype(int) - cpu.global_view(frames[b]).astype(int))
         assert diff.max() <= 1
+        cpu_local = cpu.local_views(frames[b], views[b])  # a frame's views together, as both paths make them
         for k in range(2):
-            diff = np.abs(local[b, k].astype(int) - cpu.local_view(frames[b], views[b][k]).astype(int))
+            diff = np.abs(local[b, k].astype(int) - cpu_local[k].astype(int))
             assert diff.max() <= 1, (b, k, diff.max())
 
 

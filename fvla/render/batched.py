@@ -18,7 +18,7 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
 from fvla.render.views import GlobalLayout, VirtualView
-from fvla.render.warp import source_map
+from fvla.render.warp import source_maps
 
 # cv2.remap's bilinear weights come from a table of 32 sub-pixel steps (INTER_TAB_SIZE).
 _OPENCV_SUBPIXEL_STEPS = 32
@@ -65,9 +65,10 @@ class BatchedRenderer:
         """(N, C, S, S) float back to (N, S, S, C) uint8, rounding as OpenCV does."""
         return x.round().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
 
-    def grid(self, view: VirtualView) -> torch.Tensor:
-        """A view's sampling grid for ``grid_sample`` (align_corners=True), (S, S, 2)."""
-        map_x, map_y = source_map(self.camera, view, self.config)
+    def grids(self, views: Sequence[VirtualView]) -> torch.Tensor:
+        """Views' sampling grids for ``grid_sample`` (align_corners=True), (V, S, S, 2), their maps
+        made in one pass as the CPU path makes an observation's."""
+        map_x, map_y = source_maps(self.camera, views, self.config)
         steps = _OPENCV_SUBPIXEL_STEPS
         xy = np.stack((map_x, map_y), axis=-1).astype(np.float64)
         xy = np.round(xy * steps) / steps
@@ -97,7 +98,7 @@ class BatchedRenderer:
         n_views = len(views[0])
         if n_views == 0:
             raise FvlaError("no local views requested")
-        grids = torch.stack([self.grid(v) for frame_views in views for v in frame_views])
+        grids = torch.cat([self.grids(frame_views) for frame_views in views])
         grids = grids.to(self.device).view(x.shape[0], n_views, *grids.shape[1:])
         # One grid_sample per batch: each frame samples all its views as one tall grid.
         tall = grids.reshape(x.shape[0], n_views * grids.shape[2], grids.shape[3], 2)

@@ -89,8 +89,7 @@ class Renderer:
     def local_view(self, image: np.ndarray, view: VirtualView) -> np.ndarray:
         """Sample the view bilinearly from the frame; pixels whose rays leave the valid field
         or the image are black."""
-        self.check_image(image)
-        return self._sample(image, *self.view_maps(view))
+        return self.local_views(image, [view])[0]
 
     def local_views(self, image: np.ndarray, views: Sequence[VirtualView]) -> tuple[np.ndarray, ...]:
         """:meth:`local_view` of views of one size, their maps made together."""
@@ -98,11 +97,8 @@ class Renderer:
         if not views:
             return ()
         map_xy, map_frac = self.views_maps(views)
-        return tuple(self._sample(image, xy, frac) for xy, frac in zip(map_xy, map_frac))
-
-    @staticmethod
-    def _sample(image: np.ndarray, map_xy: np.ndarray, map_frac: np.ndarray) -> np.ndarray:
-        return cv2.remap(image, map_xy, map_frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return tuple(cv2.remap(image, xy, frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                     for xy, frac in zip(map_xy, map_frac))
 
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
