@@ -158,7 +158,7 @@ def test_detect_writes_accurate_tracks_and_explains_every_frame(session, capsys)
     assert main(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])
     assert summary["done"] == 2 and summary["failed"] == 0
-    errs, posed, visible_frames = [], 0, 0
+    errs, posed, visible_frames, shares = [], 0, 0, []
     for ep in ("ep000", "ep001"):
         truth = {(r["frame"], r["gripper"]): r for r in read_track(raw / "truth" / f"{ep}.truth.csv")}
         track = read_track(work / ep / "track.csv")
@@ -174,7 +174,14 @@ def test_detect_writes_accurate_tracks_and_explains_every_frame(session, capsys)
                 errs.append(errors(row_pose(row), row_pose(t)))
         tags = read_tags(work / ep / "tags.csv")
         assert tags and all(s.view.startswith(("track:", "tile:")) for s in tags)
+        shares += _exposure_shares(tags, truth, raw)
     errs = np.array(errs)
+    # The corner fits of moving tags find their blur along their motion, and as a share of it
+    # near the synthetic camera's exposure (1/120 s, a quarter of the frame period; at these
+    # half-size images, where the blur is about the image's own, the fits find it longer).
+    shares = np.array(shares)
+    assert len(shares) > 20 and np.median(shares[:, 1]) > 0.95
+    assert 0.15 < np.median(shares[:, 0]) < 0.6
     assert posed / visible_frames > 0.93  # half-size images: tags of 10-20 px, blurred
     assert np.median(errs[:, 0]) < 2.5 and np.percentile(errs[:, 0], 95) < 12.0
     assert np.median(errs[:, 1]) < 0.6
@@ -184,6 +191,25 @@ def test_detect_writes_accurate_tracks_and_explains_every_frame(session, capsys)
     summary = detect(work, *_rig(raw))
     assert summary["unchanged"] == 2 and summary["done"] == 0
     assert before == {p: p.stat().st_mtime_ns for p in work.glob("ep*/*.csv")}
+
+
+def _exposure_shares(tags, truth, raw) -> list[tuple[float, float]]:
+    """(length, |cosine of the angle| between) the blur the corner fit found and each fitted
+    tag's true motion over one frame."""
+    camera, grippers, _ = _rig(raw)
+    corners = {i: c for g in grippers for i, c in g.tag_corners_gripper().items()}
+    out = []
+    for s in tags:
+        before, after = truth.get((str(s.frame - 1), s.gripper)), truth.get((str(s.frame + 1), s.gripper))
+        if s.blur_px is None or before is None or after is None:
+            continue
+        centre = corners[s.tag_id].mean(axis=0)
+        uv, _ = camera.project(np.stack([row_pose(r)[:3, :3] @ centre + row_pose(r)[:3, 3] for r in (before, after)]))
+        motion = (uv[1] - uv[0]) / 2
+        blur = float(np.linalg.norm(s.blur_px))
+        if np.linalg.norm(motion) > 3.0 and blur > 0:
+            out.append((blur / float(np.linalg.norm(motion)), abs(float(s.blur_px @ motion)) / blur / float(np.linalg.norm(motion))))
+    return out
 
 
 def test_unowned_tags_are_reported_once_per_episode(session):

@@ -7,6 +7,7 @@
     fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
     fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES] [--config F] [--set name=value ...]
     fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--config F] [--set name=value ...]
+    fvla-track bench-corners [--tags N] [--seed S] [--config F] [--set name=value ...]
 
 ``detect`` ingests RAW into WORK on the way (only what changed), then finds every gripper's tags
 in each episode (in magnified rectified views around the predicted gripper, searching the whole
@@ -88,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--cache", type=Path, default=Path("out/bench-state"),
                    help="where the synthetic episodes are kept between runs")
     add_config_arguments(t, "StateConfig")
+    c = sub.add_parser("bench-corners", help="tag corners, pupil's and fitted, against ray-cast truth; prints JSON")
+    c.add_argument("--tags", type=int, default=100, help="tags per surround (black, grey, white)")
+    c.add_argument("--seed", type=int, default=5)
+    add_config_arguments(c, "DetectConfig")
     return parser
 
 
@@ -154,6 +159,12 @@ def run(args: argparse.Namespace) -> None:
 
         main_bench_state(args.episodes, args.cache, args.setups, args.jaws,
                          load_config(StateConfig, args.config, args.set), args.label_gap)
+    elif args.command == "bench-corners":
+        from fvla.config import load_config
+        from fvla.tracking.bench_corners import main_bench_corners
+        from fvla.tracking.config import DetectConfig
+
+        main_bench_corners(args.tags, args.seed, load_config(DetectConfig, args.config, args.set))
     else:
         run_stages(args)
 

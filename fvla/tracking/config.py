@@ -16,7 +16,8 @@ class DetectConfig:
     detector_threads: int = 1  # per view; views are small, and the decoder holds the other core
 
     # -- the tracking view: one magnified view around each gripper's predicted pose -------------
-    target_tag_px: float = 30.0  # magnify until the smallest facing tag spans about this
+    target_tag_px: float = 24.0  # magnify until the smallest facing tag spans about this (3 px a module
+    # of tag36h11: pupil decodes there, and the corners come from the fit, at fit_module_px)
     max_zoom: float = 3.0  # never more than this times the fisheye's own resolution
     track_margin: float = 1.25  # the view's half-angle: the body's spread times this ...
     track_pad_deg: float = 1.5  # ... plus this, for the prediction's error ...
@@ -52,6 +53,21 @@ class DetectConfig:
     # motion weighted by 1 / sqrt(1 + (m / this)²): blur shrinks quads along it (0: off)
     refine_iterations: int = 8
 
+    # -- the corners: fitted to the tag's printed pattern (tag_fit.py) ---------------------------
+    fit_corners: bool = True  # fit each tag's corners to its pattern (blur, surround and tilt included) ...
+    fit_min_motion_modules: float = 0.0  # ... where it moves at least this many of its modules a frame
+    # (pupil's quads are off when still too; raise it to trade accuracy for speed)
+    fit_exposure_guess: float = 0.5  # the exposure's share of the frame period, until the fits measure it
+    fit_module_px: float = 2.5  # fit where a module spans about this many pixels (a magnified view is reduced)
+    fit_sigma_px: float = 0.6  # the image's own blur at that scale, a Gaussian's sigma
+    fit_blur_step_px: float = 1.0  # the exposure's motion is averaged over instants this far apart ...
+    fit_blur_max_samples: int = 9  # ... at most this many
+    fit_iterations: int = 8  # at most; a fit stops once no corner moves a fiftieth of a pixel
+    fit_max_shift: float = 0.08  # a fitted corner moves at most this share of the tag's side
+    fit_border_margin: float = 0.25  # modules kept clear of the white border's outer edge
+    fit_outlier_scale: float = 1.0  # pixels off the model by more than this many times the residuals'
+    # robust spread count less and less (Cauchy's loss): a finger over part of a tag is not fitted
+
     def __post_init__(self) -> None:
         if self.min_decision_margin < 0 or self.max_hamming not in (0, 1, 2):
             raise ValueError("min_decision_margin must be >= 0 and max_hamming 0, 1 or 2")
@@ -73,6 +89,14 @@ class DetectConfig:
             raise ValueError("unseen_pad_deg_per_s, unseen_grace_s and unseen_pad_max_deg must be >= 0")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")
+        if min(self.fit_module_px - 1, self.fit_sigma_px, self.fit_blur_step_px, self.fit_max_shift,
+               self.fit_outlier_scale) <= 0 or min(self.fit_blur_max_samples, self.fit_iterations) < 1 \
+                or min(self.fit_min_motion_modules, self.fit_border_margin) < 0 \
+                or not 0 < self.fit_exposure_guess <= 1:
+            raise ValueError("the corner fit's settings: fit_module_px must exceed 1, fit_sigma_px, "
+                             "fit_blur_step_px, fit_max_shift and fit_outlier_scale be positive, fit_blur_max_samples "
+                             "and fit_iterations >= 1, fit_min_motion_modules and fit_border_margin >= 0, "
+                             "fit_exposure_guess in (0, 1]")
 
 
 @dataclass(frozen=True)

@@ -81,7 +81,8 @@ def write_outputs(folder: Path, stamps_ns: np.ndarray, results: list[list[Grippe
         for g in per_gripper:
             for s in g.tags:
                 tags.append([frame, t_ns, g.gripper, s.tag_id, s.view, f"{s.decision_margin:.1f}", s.hamming,
-                             s.rejected, *(f"{v:.4f}" for v in s.corners_px.ravel())])
+                             s.rejected, *(f"{v:.4f}" for v in s.corners_px.ravel()),
+                             *(("", "") if s.blur_px is None else (f"{v:.3f}" for v in s.blur_px))])
             used = len(g.fit.tag_ids) if g.fit else 0
             coverage.append([frame, t_ns, g.gripper, g.reason, len({s.tag_id for s in g.tags}), used,
                              ";".join(g.views)])

@@ -1,8 +1,10 @@
 """Frame-by-frame detection of the grippers' tags and their poses.
 
 Per frame and gripper: predict its pose from its last two measurements, render one magnified
-perspective view around it with the project's renderer, and detect there; the corners go back
-to fisheye pixels exactly through the view's rays. A gripper that is lost (or not yet found) is
+perspective view around it with the project's renderer, and detect there; each tag's corners
+are fitted to its printed pattern in that view (tag_fit.py: motion blur, the surround and the
+tilt modelled, where pupil-apriltags' quads shrink or grow), then go back to fisheye pixels
+exactly through the view's rays. A gripper that is lost (or not yet found) is
 searched for in crops tiling the fisheye's image circle, a few crops per frame in turn (all of
 them in an episode's first frame); what the search finds seeds a pose, around which the
 gripper's view is rendered and its tags detected again. Every frame gets, per gripper, either a
@@ -12,21 +14,26 @@ pose or the reason it has none.
 from __future__ import annotations
 
 import math
-from collections import Counter
-from collections.abc import Iterable
+import statistics
+from collections import Counter, deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
+from fvla.calibrate.tags import black_square_modules
 from fvla.errors import FvlaError
 from fvla.render.renderer import Renderer
 from fvla.render.views import VirtualView
 from fvla.tracking.apriltag import TagDetection, TagDetector
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.pose import PoseFit, fit_gripper_pose
+from fvla.tracking.tag_fit import TagFit, fit_tag
 from fvla.tracking.views import gripper_view, predict_pose, search_tiles
+
+_SHARE_WINDOW = 64  # corner fits whose exposure share makes the median the next ones start from
 
 # Why a gripper has no pose in a frame (coverage.csv's ``reason``; "measured" when it has one).
 REASONS = ("measured", "not_in_view", "rejected", "nothing_found", "decode_failed")
@@ -42,6 +49,8 @@ class TagSeen:
     hamming: int
     view: str  # "track:<gripper>" (the magnified view) or "tile:<k>" (a search crop)
     rejected: str = ""  # "", "margin", "hamming", "layout" or "ambiguous" (a flip nothing settles)
+    blur_px: np.ndarray | None = None  # (2,) the exposure's motion the corner fit found, fisheye
+    # pixels; None where the corners are pupil's
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,6 +86,7 @@ class _Track:
     gripper: Gripper
     history: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (t_ns, T_cam_gripper)
     out_of_view: bool = False  # its last prediction left the valid field
+    sigma_px: float | None = None  # the image's own blur in its view, as its tags' last fit found it
 
     def unseen_s(self, t_ns: int) -> float:
         """Seconds since its last measurement (inf before the first)."""
@@ -103,6 +113,10 @@ class GripperTracker:
         self._last_t_ns: int | None = None
         self._frame_dt_ns: int | None = None  # the latest frame period
         self.unowned: Counter[int] = Counter()  # tag ids seen that no gripper owns, per frame seen
+        # The exposure's share of the frame period, as the corner fits of moving tags found it
+        # (their blur over their motion): the next fits start from its median.
+        self._shares: deque[float] = deque(maxlen=_SHARE_WINDOW)
+        self._exposure_share = config.fit_exposure_guess
 
     # -- one frame ---------------------------------------------------------------------------
 
@@ -123,7 +137,7 @@ class GripperTracker:
             track.out_of_view = view is None
             if view is not None:
                 views[name].append(f"track:{name}")
-                seen[name] += self._detect_view(grey, view, f"track:{name}", track)
+                seen[name] += self._detect_view(grey, view, f"track:{name}", track, t_ns, P)
 
         missing = [t for t in self.tracks if not _usable(seen[t.gripper.name], t.gripper)]
         if missing:
@@ -139,7 +153,7 @@ class GripperTracker:
                     seen[name] += tags
                     continue
                 view = gripper_view(self.camera, track.gripper, seed.T_cam_gripper, self.config)
-                again = self._detect_view(grey, view, f"track:{name}", track) if view is not None else []
+                again = self._detect_view(grey, view, f"track:{name}", track, t_ns, None) if view is not None else []
                 views[name].append(f"track:{name}")
                 seen[name] += again if _usable(again, track.gripper) else tags
         self._first = False
@@ -172,7 +186,8 @@ class GripperTracker:
         lost_s = max(0.0, track.unseen_s(t_ns) - c.unseen_grace_s)
         return math.radians(min(c.unseen_pad_deg_per_s * lost_s, c.unseen_pad_max_deg))
 
-    def _detect_view(self, grey: np.ndarray, view: VirtualView, name: str, track: _Track) -> list[TagSeen]:
+    def _detect_view(self, grey: np.ndarray, view: VirtualView, name: str, track: _Track, t_ns: int,
+                     prediction: np.ndarray | None) -> list[TagSeen]:
         image = self.renderer.local_view(grey, view)
         mine = []
         for d in self.detector.detect(image):
@@ -183,8 +198,50 @@ class GripperTracker:
             mine.append(d)
         if not mine:
             return []
-        uv, valid = self.camera.project(view.rays_cam(np.stack([d.corners_px for d in mine])))
-        return [self._screened(d, uv[k], name) for k, d in enumerate(mine) if valid[k].all()]
+        fits = self._fit_corners(image, view, mine, track, t_ns, prediction)
+        corners = np.stack([d.corners_px if f is None else f.corners_px for d, f in zip(mine, fits)])
+        uv, valid = self.camera.project(view.rays_cam(corners))
+        out = []
+        for k, (d, f) in enumerate(zip(mine, fits)):
+            if valid[k].all():
+                blur = None if f is None else self._blur_in_fisheye(view, corners[k], f.blur_px)
+                out.append(self._screened(d, uv[k], name, blur))
+        return out
+
+    def _fit_corners(self, image: np.ndarray, view: VirtualView, found: list[TagDetection], track: _Track,
+                     t_ns: int, prediction: np.ndarray | None) -> list[TagFit | None]:
+        """The corner fit (tag_fit.py) of each tag that moves at least ``fit_min_motion_modules``
+        a frame across the view; None for the others and where a fit declines (their corners
+        stay pupil's)."""
+        fits: list[TagFit | None] = [None] * len(found)
+        if not self.config.fit_corners:
+            return fits
+        motion = self._corner_motion(track, t_ns, prediction, [d.tag_id for d in found],
+                                     lambda p: view.project_to_view(p)[0]) or {}
+        modules = black_square_modules(track.gripper.tag_family)
+        for k, d in enumerate(found):
+            if d.hamming > self.config.max_hamming:
+                continue
+            # without a recent prediction the tag is taken to be still (the fit finds its blur)
+            frame_motion = motion[d.tag_id].mean(axis=0) if d.tag_id in motion else np.zeros(2)
+            moved = math.hypot(*frame_motion)
+            module_px = sum(math.dist(d.corners_px[j], d.corners_px[j - 1]) for j in range(4)) / (4 * modules)
+            if moved < self.config.fit_min_motion_modules * module_px:
+                continue
+            fits[k] = fit = fit_tag(image, d.corners_px, track.gripper.tag_family, d.tag_id,
+                                    self._exposure_share * frame_motion, track.sigma_px, self.config)
+            if fit is not None:
+                track.sigma_px = fit.sigma_px
+                if moved >= 2 * module_px:  # long enough for its blur to tell the exposure's share
+                    self._shares.append(math.hypot(*fit.blur_px) / moved)
+                    self._exposure_share = statistics.median(self._shares)
+        return fits
+
+    def _blur_in_fisheye(self, view: VirtualView, corners_view: np.ndarray, blur_view: np.ndarray) -> np.ndarray:
+        """A segment across the view at a tag, as fisheye pixels."""
+        centre = corners_view.mean(axis=0)
+        uv, _ = self.camera.project(view.rays_cam(np.stack([centre - blur_view / 2, centre + blur_view / 2])))
+        return uv[1] - uv[0]
 
     def _search(self, grey: np.ndarray, missing: list[_Track], t_ns: int) -> dict[_Track, list[TagSeen]]:
         """Detect in the search crops due this frame; the tags found, per missing gripper."""
@@ -211,10 +268,10 @@ class GripperTracker:
                     found[track][d.tag_id] = s
         return {t: list(tags.values()) for t, tags in found.items()}
 
-    def _screened(self, d: TagDetection, uv: np.ndarray, view: str) -> TagSeen:
+    def _screened(self, d: TagDetection, uv: np.ndarray, view: str, blur_px: np.ndarray | None = None) -> TagSeen:
         rejected = ("hamming" if d.hamming > self.config.max_hamming else
                     "margin" if d.decision_margin < self.config.min_decision_margin else "")
-        return TagSeen(d.tag_id, uv, d.decision_margin, d.hamming, view, rejected)
+        return TagSeen(d.tag_id, uv, d.decision_margin, d.hamming, view, rejected, blur_px)
 
     def _finish(self, track: _Track, t_ns: int, seen: list[TagSeen], views: list[str],
                 prediction: np.ndarray | None) -> GripperFrame:
@@ -228,7 +285,9 @@ class GripperTracker:
         prior, turn = self._flip_prior(track, t_ns, prediction)
         fit = None
         if good:
-            motion = self._corner_motion(track, t_ns, prediction, good)
+            # The blur weighting is for pupil's shrunk quads: a fitted tag's corners need none.
+            unfitted = [s.tag_id for s in tags if not s.rejected and s.blur_px is None]
+            motion = self._corner_motion(track, t_ns, prediction, unfitted) if self.config.blur_ref_px > 0 else None
             fit = fit_gripper_pose(self.camera, track.gripper, good, prior, self.config, turn, motion)
         if fit is not None and fit.ambiguity == "unresolved":
             tags = [s if s.rejected else _mark(s, "ambiguous") for s in tags]
@@ -245,11 +304,12 @@ class GripperTracker:
             reason = "not_in_view" if track.out_of_view else "nothing_found"
         return GripperFrame(name, reason, fit, (*tags, *finger), tuple(dict.fromkeys(views)))
 
-    def _corner_motion(self, track: _Track, t_ns: int, prediction: np.ndarray | None,
-                       tag_ids: Iterable[int]) -> dict[int, np.ndarray] | None:
+    def _corner_motion(self, track: _Track, t_ns: int, prediction: np.ndarray | None, tag_ids: Iterable[int],
+                       project: Callable[[np.ndarray], np.ndarray] | None = None) -> dict[int, np.ndarray] | None:
         """Each tag's corners' image motion over one frame period (4, 2), from the prediction's
-        velocity; None without a recent prediction."""
-        if (self.config.blur_ref_px <= 0 or prediction is None or self._frame_dt_ns is None or not track.history
+        velocity, in fisheye pixels (or in those of ``project``: camera-frame points to pixels);
+        None without a recent prediction."""
+        if (prediction is None or self._frame_dt_ns is None or not track.history
                 or track.unseen_s(t_ns) > self.config.max_prediction_s):
             return None
         t1, T1 = track.history[-1]
@@ -258,9 +318,9 @@ class GripperTracker:
         if t_ns <= t1 or not ids:
             return None
         points = np.concatenate([obj[i] for i in ids])
-        uv, _ = self.camera.project(np.concatenate((points @ prediction[:3, :3].T + prediction[:3, 3],
-                                                    points @ T1[:3, :3].T + T1[:3, 3])))
-        now, before = uv[:len(points)], uv[len(points):]  # one call: the model's cost is per call
+        both = np.concatenate((points @ prediction[:3, :3].T + prediction[:3, 3], points @ T1[:3, :3].T + T1[:3, 3]))
+        uv = self.camera.project(both)[0] if project is None else project(both)  # one call: the cost is per call
+        now, before = uv[:len(points)], uv[len(points):]
         motion = (now - before) * (self._frame_dt_ns / (t_ns - t1))
         return {i: motion[4 * k:4 * k + 4] for k, i in enumerate(ids)}
 

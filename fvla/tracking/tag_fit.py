@@ -1,0 +1,252 @@
+"""A tag's corners fitted to the image of its printed pattern (direct photometric alignment).
+
+pupil-apriltags fits a quad's edges to the outlines of a thresholded image. Motion blur smears a
+tag along its image motion, and the quad then shrinks, mostly along it: a pose from it lies too
+far; and even a still tag's quad shrinks or grows with what surrounds its white border. Here the
+image of the tag is modelled instead:
+
+    I(p) ≈ mean over the samples of [g P(G_c(p + s b + t u)) + a O(G_c(p + s b + t u))] + o + o_x q_x + o_y q_y
+
+P is the printed pattern (``tags.tag_cells``: the black square, its bits, the white border), O
+where the tag ends (the surface around it, of unknown shade, bleeds into its border through the
+blur: a = g (shade - 1)), both blurred on the tag; G_c the homography from pixels to module
+coordinates q that the four corners c define; s runs over the exposure (-1/2..1/2) of the image
+motion b; g and o the gain and offset (o sloping across the tag with the lighting). The image's
+own blur σ (optics, sensor, resampling) is isotropic in the image, not on the tag: P and O are
+blurred by σ / s_max modules (s_max the larger singular value of d pixel / d module), and what a
+tilted tag's foreshortening leaves, σ sqrt(1 - (s_min / s_max)²), is sampled along its direction
+u (t, Gauss-Hermite nodes). Corners, b and σ are fitted by Levenberg-Marquardt to the pixels
+inside the white border, g, a and o solved in closed form at every step (tag_fit_kernel.py, the
+per-pixel work); Cauchy's loss keeps a finger or a glint over part of a tag from pulling the
+corners. True blur and modelled blur are both symmetric about the mid-exposure corners, so these
+come out where the tag was at the frame's time stamp; σ is fitted because a wrong one scales the
+tag (a thin module blurs wider).
+
+The fit runs where a module spans about ``fit_module_px`` pixels: a view magnified for the
+detector is area-averaged down first (magnification adds pixels, not information). It is kept
+only when it explains the pixels better than pupil's corners do and moves no corner more than
+``fit_max_shift`` of the tag's side; otherwise the caller keeps pupil's corners.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from fvla.calibrate.tags import black_square_modules, tag_cells
+from fvla.tracking import tag_fit_kernel as kernel
+from fvla.tracking.config import DetectConfig
+
+_SUPERSAMPLE = 8  # template pixels per module
+_SIGMA_STEP = 0.05  # modules between the blur levels of the templates ...
+_SIGMA_LEVELS = 30  # ... of which there are this many (up to 1.45 modules)
+
+
+def _hermite(points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Hermite nodes and weights (summing to 1) of a unit Gaussian."""
+    nodes, weights = np.polynomial.hermite_e.hermegauss(points)
+    return nodes, weights / weights.sum()
+
+
+_HERMITE3, _HERMITE5 = _hermite(3), _hermite(5)  # the image blur across a tilted tag's foreshortening
+_NO_SPREAD = (np.zeros(1), np.ones(1))
+_CORNER_EPS = 1e-3  # pixels: each corner coordinate moved this much for the Jacobian
+_CONVERGED_PX = 2e-2  # a step that moves no corner further than this (fit pixels) ends the fit
+
+
+@dataclass(frozen=True, eq=False)
+class TagFit:
+    corners_px: np.ndarray  # (4, 2) the image's pixels, pupil's order
+    blur_px: np.ndarray  # (2,) b, the image motion over the exposure, pixels
+    sigma_px: float  # σ, the image's own blur, pixels
+    rms: float  # RMS residual of the fit, grey levels
+    rms_before: float  # at pupil's corners
+
+
+_PAD = 2  # modules of padding around the tag in the templates (P and O are constant out there)
+
+
+@lru_cache(maxsize=1024)
+def _templates(family: str, tag_id: int, level: int) -> tuple[np.ndarray, np.ndarray]:
+    """P, the printed tag (1 white, 0 black; white beyond its border), and O, where the tag
+    ends (1 beyond its white border, 0 on it: the unknown surface around the tag bleeds into
+    its border through it), each blurred by a Gaussian of ``level * _SIGMA_STEP`` modules.
+    ``_SUPERSAMPLE`` pixels per module, ``_PAD`` modules of padding: template pixel (i, j) lies
+    at module coordinates ((j + 0.5) / S - _PAD, (i + 0.5) / S - _PAD)."""
+    s, pad = _SUPERSAMPLE, _PAD * _SUPERSAMPLE
+    cells = tag_cells(family, tag_id).astype(np.float32)
+    pattern = np.pad(np.kron(cells, np.ones((s, s), np.float32)), pad, constant_values=1.0)
+    outside = np.pad(np.zeros((cells.shape[0] * s,) * 2, np.float32), pad, constant_values=1.0)
+    if level > 0:
+        pattern, outside = (cv2.GaussianBlur(image, (0, 0), level * _SIGMA_STEP * s) for image in (pattern, outside))
+    return pattern, outside
+
+
+@lru_cache(maxsize=512)
+def _stack(family: str, tag_id: int, level: int) -> np.ndarray:
+    """(h, w, 4): P and O at blur levels ``level`` and ``level + 1``, for the kernel."""
+    (p0, o0), (p1, o1) = _templates(family, tag_id, level), _templates(family, tag_id, level + 1)
+    return np.ascontiguousarray(np.stack([p0, o0, p1, o1], axis=-1))
+
+
+@dataclass(frozen=True, eq=False)
+class _Crop:
+    """The tag's surroundings at the fit's scale: ``image`` area-averaged by (sx, sy) from the
+    source's pixels [x0, x1) x [y0, y1)."""
+
+    image: np.ndarray
+    x0: int
+    y0: int
+    sx: float
+    sy: float
+
+    @classmethod
+    def around(cls, source: np.ndarray, rim_px: np.ndarray, scale: float) -> _Crop | None:
+        x0, y0 = np.maximum(np.floor(rim_px.min(axis=0)).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(rim_px.max(axis=0)).astype(int) + 1, [source.shape[1], source.shape[0]])
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        image = source[y0:y1, x0:x1].astype(np.float32)
+        if scale < 1.0:
+            size = (max(4, round(image.shape[1] * scale)), max(4, round(image.shape[0] * scale)))
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        return cls(image, int(x0), int(y0), image.shape[1] / (x1 - x0), image.shape[0] / (y1 - y0))
+
+    def to_crop(self, uv: np.ndarray) -> np.ndarray:
+        return (uv - [self.x0 - 0.5, self.y0 - 0.5]) * [self.sx, self.sy] - 0.5
+
+    def from_crop(self, uv: np.ndarray) -> np.ndarray:
+        return (uv + 0.5) / [self.sx, self.sy] + [self.x0 - 0.5, self.y0 - 0.5]
+
+
+@dataclass(frozen=True, eq=False)
+class _Tag:
+    """One tag to fit: its crop, the crop's pixels it is fitted on, and its starting point."""
+
+    tag_id: int
+    crop: _Crop
+    p: np.ndarray  # (N, 2) crop pixels inside the white border
+    values: np.ndarray  # (N,) their grey levels
+    corners: np.ndarray  # (4, 2) pupil's, in the crop
+    blur: np.ndarray  # (2,) b at the start, in the crop
+    side_px: float  # the tag's side, crop pixels
+
+
+def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, tag_id: int, guess: np.ndarray,
+             config: DetectConfig) -> _Tag | None:
+    """The tag's crop at the fit's scale and the pixels whose blur stays inside its white border."""
+    side = float(np.mean(np.linalg.norm(corners_px - np.roll(corners_px, 1, axis=0), axis=1)))
+    if not side > 2.0 * (n - 2):
+        return None  # under 2 px a module: too few pixels to fit
+    H = np.linalg.inv(kernel.homography(corners_px, float(n)))
+    rim = np.array([[0, 0, 1], [n, 0, 1], [n, n, 1], [0, n, 1]], np.float64) @ H.T
+    rim = rim[:, :2] / rim[:, 2:]
+    reach = np.abs(guess) + 2
+    crop = _Crop.around(image, np.concatenate([rim - reach, rim + reach]),
+                        min(1.0, config.fit_module_px * (n - 2) / side))
+    if crop is None:
+        return None
+    c0, b0 = crop.to_crop(corners_px), guess * [crop.sx, crop.sy]
+    side_crop = side * crop.sx
+    m = config.fit_border_margin + float(np.hypot(*b0)) * (n - 2) / side_crop  # + the blur's reach, twice the guess's
+    p, values = kernel.pixels_inside(crop.image, kernel.homography(c0, float(n)), float(n), m)
+    if len(p) < 32:
+        return None
+    b = b0 if np.any(b0) else np.array([1e-2, 0.0])  # off zero, where b has a gradient
+    return _Tag(tag_id, crop, p, values, c0, b, side_crop)
+
+
+class _Model:
+    """The image model of the module docstring over a tag's pixels (tag_fit_kernel.py).
+
+    The image's own blur σ is isotropic in the image, not on the tag: a tilted tag's modules
+    are foreshortened, and an isotropic blur in module coordinates would blur them too little
+    across the foreshortening (which scales the tag: a 60° tilt cost 0.3%). So the template is
+    blurred by σ / s_max modules (s_max, s_min: the singular values of d pixel / d module at the
+    tag's centre), which blurs the image by σ along the unforeshortened direction, and the rest,
+    σ sqrt(1 - (s_min / s_max)²) along the foreshortened one, is sampled there (Gauss-Hermite:
+    three points up to half a pixel, five past it)."""
+
+    def __init__(self, family: str, n: int, tag: _Tag, config: DetectConfig):
+        self.family, self.n, self.tag_id, self.config = family, n, tag.tag_id, config
+        self.p, self.values = tag.p, tag.values
+        self.outlier = -config.fit_outlier_scale  # Cauchy's scale, grey levels (negative: not yet set)
+        G = kernel.homography(tag.corners, float(n))
+        H = np.linalg.inv(G)
+        centre = H @ [n / 2, n / 2, 1.0]
+        dp_dq = (H[:2, :2] - np.outer(centre[:2] / centre[2], H[2, :2])) / centre[2]
+        U, S, _ = np.linalg.svd(dp_dq)
+        self.s_max = float(S[0])
+        self.psf_dir = np.ascontiguousarray(U[:, 1])  # the foreshortened direction, in the image
+        self.foreshortening = float(S[1] / S[0])
+        self.sigma_max = (_SIGMA_LEVELS - 1) * _SIGMA_STEP * self.s_max  # pixels
+
+    def evaluate(self, c: np.ndarray, b: np.ndarray, sigma: float, w: np.ndarray, jacobian: bool = True):
+        """The robust cost, the residuals, the photometry, the residuals' new weights, the
+        weighted normal equations (JᵀJ, Jᵀr) and Cauchy's scale at corners c (4, 2), exposure
+        motion b (2,) and blur σ (pixels)."""
+        cfg = self.config
+        k = min(max(math.ceil(math.hypot(b[0], b[1]) / cfg.fit_blur_step_px), 1), cfg.fit_blur_max_samples)
+        extra = sigma * math.sqrt(max(0.0, 1.0 - self.foreshortening ** 2))
+        nodes = _NO_SPREAD if extra <= 0.1 else _HERMITE3 if extra <= 0.5 else _HERMITE5  # 3 points hold half a pixel
+        samples = kernel.samples(k, nodes[0], nodes[1], extra, sigma)
+        x = min(max(sigma / self.s_max / _SIGMA_STEP, 0.0), _SIGMA_LEVELS - 1 - 1e-9)
+        return kernel.evaluate(self.p, self.values, c, b, samples, x - int(x), 1.0 / (self.s_max * _SIGMA_STEP),
+                               self.psf_dir, _stack(self.family, self.tag_id, int(x)), float(_SUPERSAMPLE),
+                               float(_PAD), float(self.n), w, self.outlier, _CORNER_EPS, jacobian)
+
+
+def fit_tag(image: np.ndarray, corners_px: np.ndarray, family: str, tag_id: int,
+            blur_px: np.ndarray | None = None, sigma_px: float | None = None,
+            config: DetectConfig = DetectConfig()) -> TagFit | None:
+    """The corners (4, 2) of tag ``tag_id`` in ``image`` (2-D grey, OpenCV's pixel convention)
+    fitted to its printed pattern, starting from pupil's ``corners_px``, from a guess of the
+    image motion over the exposure ``blur_px`` (2,; None: a still tag) and of the image's own
+    blur ``sigma_px`` (None: ``fit_sigma_px`` at the fit's scale). None when the fit does not
+    beat pupil's corners."""
+    n = black_square_modules(family) + 2  # modules across, the white border included
+    corners = np.asarray(corners_px, np.float64)
+    guess = np.zeros(2) if blur_px is None else np.asarray(blur_px, np.float64).reshape(2)
+    tag = _prepare(image, corners, n, tag_id, guess, config)
+    if tag is None:
+        return None
+    model = _Model(family, n, tag, config)
+
+    # Pupil's corners: the reference the fit must beat. Their residuals' spread sets Cauchy's scale.
+    c, b = tag.corners.copy(), tag.blur.copy()
+    sigma = config.fit_sigma_px if sigma_px is None else sigma_px * tag.crop.sx
+    sigma = min(max(sigma, 0.05), model.sigma_max)
+    cost, r, coef, w, JtJ, g, model.outlier = model.evaluate(c, b, sigma, np.ones(len(model.p)))
+    if coef[0] <= 0:
+        return None  # the white border must be brighter than the black square
+    rms_before = float(np.sqrt(np.mean(r * r)))
+    cost_before = cost
+    lam = 1e-3
+    for _ in range(config.fit_iterations):
+        for _ in range(4):
+            step = kernel.damped_step(JtJ, g, lam)
+            c_new, b_new = c + step[:8].reshape(4, 2), b + step[8:10]
+            sigma_new = min(max(sigma + step[10], 0.0), model.sigma_max)
+            if math.hypot(*b_new) <= tag.side_px:  # a blur longer than the tag fits nothing real
+                trial = model.evaluate(c_new, b_new, sigma_new, w)
+                if trial[0] < cost:
+                    c, b, sigma, (cost, r, coef, w, JtJ, g, _) = c_new, b_new, sigma_new, trial
+                    lam = max(lam / 10, 1e-7)
+                    break
+            lam *= 10
+        else:
+            break  # no step lowers the cost: converged
+        if np.abs(step[:8]).max() < _CONVERGED_PX:
+            break
+    if cost >= cost_before:
+        return None
+    fitted = tag.crop.from_crop(c)
+    side = tag.side_px / tag.crop.sx
+    if np.abs(fitted - corners).max() > config.fit_max_shift * side:
+        return None
+    return TagFit(fitted, b / [tag.crop.sx, tag.crop.sy], sigma / tag.crop.sx, float(np.sqrt(np.mean(r * r))),
+                  rms_before)
