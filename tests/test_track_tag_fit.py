@@ -141,3 +141,5 @@ def test_fits_that_go_wrong_are_refused():
     assert fit is None
     assert fit_tag(np.full((SIZE, SIZE), 128, np.uint8), corners, FAMILY, 3) is None  # no tag there: no gain
     assert fit_tag(image, corners * 0.1, FAMILY, 3) is None  # too small to fit
+    assert fit_tag(image, np.repeat(corners[:1], 4, axis=0) + [[0, 0], [40, 0], [80, 0], [120, 0]],
+                   FAMILY, 3) is None  # a degenerate quad (its corners on one line)

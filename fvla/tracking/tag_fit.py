@@ -142,7 +142,10 @@ def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, tag_id: int, gue
     side = float(np.mean(np.linalg.norm(corners_px - np.roll(corners_px, 1, axis=0), axis=1)))
     if not side > 2.0 * (n - 2):
         return None  # under 2 px a module: too few pixels to fit
-    H = np.linalg.inv(kernel.homography(corners_px, float(n)))
+    G = kernel.homography(corners_px, float(n))
+    if not np.all(np.isfinite(G)) or abs(np.linalg.det(G)) < 1e-12:
+        return None  # a degenerate quad
+    H = np.linalg.inv(G)
     rim = np.array([[0, 0, 1], [n, 0, 1], [n, n, 1], [0, n, 1]], np.float64) @ H.T
     rim = rim[:, :2] / rim[:, 2:]
     reach = np.abs(guess) + 2
@@ -242,9 +245,11 @@ def fit_tag(image: np.ndarray, corners_px: np.ndarray, family: str, tag_id: int,
             break  # no step lowers the cost: converged
         if np.abs(step[:8]).max() < _CONVERGED_PX:
             break
-    if cost >= cost_before:
+    if not cost < cost_before:  # (a NaN fails too)
         return None
     fitted = tag.crop.from_crop(c)
+    if not np.all(np.isfinite(fitted)):
+        return None
     side = tag.side_px / tag.crop.sx
     if np.abs(fitted - corners).max() > config.fit_max_shift * side:
         return None

@@ -22,7 +22,7 @@ def homography(corners: np.ndarray, n: float) -> np.ndarray:
     """G (3, 3, G[2, 2] = 1): pixels to module coordinates, for a tag n modules across whose
     black square's corners (pupil's order: module coordinates (1, n-1), (n-1, n-1), (n-1, 1),
     (1, 1)) lie at the pixels ``corners`` (4, 2). Heckbert's closed form for the unit square to
-    the quad, then inverted."""
+    the quad, then inverted; NaNs for a degenerate quad."""
     x0, y0 = corners[3, 0], corners[3, 1]  # the unit square's (0, 0): the top-left corner
     x1, y1 = corners[2, 0], corners[2, 1]  # (1, 0)
     x2, y2 = corners[1, 0], corners[1, 1]  # (1, 1)
@@ -30,6 +30,8 @@ def homography(corners: np.ndarray, n: float) -> np.ndarray:
     dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
     dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
     det = dx1 * dy2 - dx2 * dy1
+    if det == 0.0:
+        return np.full((3, 3), np.nan)  # a degenerate quad
     g = (dx3 * dy2 - dx2 * dy3) / det
     h = (dx1 * dy3 - dx3 * dy1) / det
     a, b, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
@@ -51,6 +53,8 @@ def homography(corners: np.ndarray, n: float) -> np.ndarray:
     G[2, 0] = H[1, 0] * H[2, 1] - H[1, 1] * H[2, 0]
     G[2, 1] = H[0, 1] * H[2, 0] - H[0, 0] * H[2, 1]
     G[2, 2] = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+    if G[2, 2] == 0.0:
+        return np.full((3, 3), np.nan)
     return G / G[2, 2]
 
 
@@ -99,7 +103,8 @@ def pixels_inside(image: np.ndarray, G: np.ndarray, n: float, margin: float) -> 
     return p[:count].copy(), values[:count].copy()
 
 
-@numba.njit(cache=True, fastmath=True)
+# fastmath without its no-NaN/no-inf promises: a degenerate quad must still read as one
+@numba.njit(cache=True, fastmath={"contract", "reassoc", "arcp", "nsz"})
 def evaluate(p: np.ndarray, values: np.ndarray, corners: np.ndarray, b: np.ndarray, samples: np.ndarray,
              sigma_frac: float, dlevel_dsigma: float, psf_dir: np.ndarray, templates: np.ndarray,
              supersample: float, pad: float, n: float, w: np.ndarray, outlier: float, eps: float, jacobian: bool):
@@ -115,6 +120,8 @@ def evaluate(p: np.ndarray, values: np.ndarray, corners: np.ndarray, b: np.ndarr
     N = p.shape[0]
     K = samples.shape[0]
     G = homography(corners, n)
+    if not np.all(np.isfinite(G)):
+        return np.inf, np.zeros(N), np.zeros(5), w.copy(), np.zeros((16, 16)), np.zeros(16), outlier
     # per pixel: P, O, ∇P (2), ∇O (2), dP/dlevel, dO/dlevel, Σ s∇P (2), Σ s∇O (2),
     # Σ (t/σ)∇P (2), Σ (t/σ)∇O (2), q_x, q_y, 1/w
     feats = np.empty((N, 19))
