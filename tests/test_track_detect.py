@@ -241,3 +241,11 @@ def _rig(raw):
     from fvla.calibrate.camera import load_camera
     from fvla.calibrate.gripper import load_gripper
     return load_camera(raw / "camera.json"), [load_gripper(raw / f"{n}.gripper.json") for n in ("left", "right")], DetectConfig()
+
+
+def test_a_tags_csv_written_before_the_corner_fit_still_reads(tmp_path):
+    from fvla.tracking.detections import TAG_COLUMNS
+    path = tmp_path / "tags.csv"
+    path.write_text(",".join(TAG_COLUMNS[:-2]) + "\n3,100,left,1,track:left,55.0,0,,1,2,3,4,5,6,7,8\n")
+    (row,) = read_tags(path)
+    assert row.blur_px is None and row.corners_px[3].tolist() == [7.0, 8.0]

@@ -43,11 +43,11 @@ class TagRow:
 def read_tags(path: str | Path, used_only: bool = True) -> list[TagRow]:
     """The rows of a ``tags.csv`` (by default only the detections a pose was built on)."""
     out = []
-    for row in read_csv_rows(path, TAG_COLUMNS, "tags.csv", "run fvla-track detect first"):
+    for row in read_csv_rows(path, TAG_COLUMNS[:-2], "tags.csv", "run fvla-track detect first"):  # (older files have no blur)
         if used_only and row["rejected"]:
             continue
         corners = np.array([[float(row[f"u{k}"]), float(row[f"v{k}"])] for k in range(4)])
-        blur = np.array([float(row["blur_u"]), float(row["blur_v"])]) if row["blur_u"] else None
+        blur = np.array([float(row["blur_u"]), float(row["blur_v"])]) if row.get("blur_u") else None
         out.append(TagRow(int(row["frame"]), int(row["t_ns"]), row["gripper"], int(row["tag_id"]),
                           corners, float(row["decision_margin"]), row["view"], row["rejected"], blur))
     return out
