@@ -3,7 +3,7 @@ corner fit's (tag_fit.py), tag by tag, away from everything else the tracker doe
 
 Single tag plates rendered by the synthetic world's ray caster (its anti-aliasing, its motion
 blur over the exposure) through the paper's lens on a 1600² sensor: random distances, off-axis
-angles out past 90°, tilts up to 70° and speeds up to 0.6 m/s, on a black, a grey and a white
+angles out past 90°, tilts up to 65° and speeds up to 0.6 m/s, on a black, a grey and a white
 surround (a larger plate right behind the tag). Each is detected in a perspective view around
 it magnified as the tracker magnifies (``target_tag_px``), and both sets of corners are compared
 with the true corners at mid-exposure projected into that view. The fit is given the true
@@ -23,7 +23,7 @@ import numpy as np
 
 from fvla.calibrate import se3
 from fvla.calibrate.camera import paper_camera
-from fvla.calibrate.tags import bordered_size_m
+from fvla.calibrate.tags import black_square_modules, bordered_size_m
 from fvla.collect.primitives import Quad
 from fvla.collect.synth import scaled_camera
 from fvla.collect.textures import tag_albedo
@@ -32,7 +32,7 @@ from fvla.render.renderer import Renderer
 from fvla.render.views import view_around
 from fvla.tracking.apriltag import TagDetector
 from fvla.tracking.config import DetectConfig
-from fvla.tracking.tag_fit import fit_tag
+from fvla.tracking.tag_fit import fit_tag, mean_side_px
 
 FAMILY = "tag36h11"
 TAG_M = 0.026
@@ -53,10 +53,6 @@ def _pose(rng: np.random.Generator, tilt_deg: float) -> np.ndarray:
     return se3.transform(np.stack([x, np.cross(z, x), z], axis=1), centre)
 
 
-def _side(c: np.ndarray) -> float:
-    return float(np.mean(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
-
-
 def measure(tags: int = 100, seed: int = 5, config: DetectConfig = DetectConfig()) -> dict:
     camera = replace(scaled_camera(paper_camera(), 1600 / paper_camera().width), max_fov_deg=210.0)
     world, renderer = World(camera, []), Renderer(camera)
@@ -64,6 +60,7 @@ def measure(tags: int = 100, seed: int = 5, config: DetectConfig = DetectConfig(
     rng = np.random.default_rng(seed)
     half = bordered_size_m(FAMILY, TAG_M) / 2
     corners_tag = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]]) * TAG_M / 2
+    behind = se3.transform(np.eye(3), [0, 0, 0.002])  # the surround: 2 mm behind the tag, three times as wide
     rows = []
     for surround, albedo in SURROUNDS.items():
         backing = np.full((4, 4), albedo, np.float32)
@@ -73,7 +70,6 @@ def measure(tags: int = 100, seed: int = 5, config: DetectConfig = DetectConfig(
             velocity = rng.normal(size=3) * rng.uniform(0.0, 0.6) / math.sqrt(3)
             tag_id = int(rng.integers(0, 30))
             plate = tag_albedo(FAMILY, tag_id)
-            behind = se3.transform(np.eye(3), [0, 0, 0.002])  # 2 mm behind the tag, three times as wide
             instants = []
             for s in np.linspace(-0.5, 0.5, 9) * EXPOSURE_S:
                 Ts = se3.transform(T[:3, :3], T[:3, 3] + s * velocity)
@@ -84,7 +80,7 @@ def measure(tags: int = 100, seed: int = 5, config: DetectConfig = DetectConfig(
                 continue
             probe = view_around(camera, true_cam, margin=config.track_margin, min_px=config.track_min_px)
             uv, _ = probe.project_to_view(true_cam)
-            zoom = float(np.clip(config.target_tag_px / max(_side(uv), 1e-6), 1.0, config.max_zoom))
+            zoom = float(np.clip(config.target_tag_px / max(mean_side_px(uv), 1e-6), 1.0, config.max_zoom))
             view = view_around(camera, true_cam, margin=3.0, min_px=config.track_min_px, zoom=zoom)
             image = renderer.local_view(grey, view)
             found = [d for d in detector.detect(image) if d.tag_id == tag_id]
@@ -93,7 +89,7 @@ def measure(tags: int = 100, seed: int = 5, config: DetectConfig = DetectConfig(
             truth, _ = view.project_to_view(true_cam)
             moved, _ = view.project_to_view(true_cam + velocity * FRAME_S)
             guess = (moved - truth).mean(axis=0) * (EXPOSURE_S / FRAME_S)
-            module = _side(truth) / 8
+            module = mean_side_px(truth) / black_square_modules(FAMILY)
             fit = fit_tag(image, found[0].corners_px, FAMILY, tag_id, guess if np.any(guess) else None, config=config)
             rows.append({"surround": surround, "tilt": tilt, "blur_modules": float(np.linalg.norm(guess) / module),
                          "pupil": found[0].corners_px, "fit": None if fit is None else fit.corners_px, "truth": truth})
@@ -104,7 +100,7 @@ def _stats(rows: list[dict], key: str) -> dict:
     got = [r for r in rows if r[key] is not None]
     if not got:
         return {"tags": 0}
-    scale = np.array([_side(r[key]) / _side(r["truth"]) - 1 for r in got]) * 100
+    scale = np.array([mean_side_px(r[key]) / mean_side_px(r["truth"]) - 1 for r in got]) * 100
     err = np.array([np.abs(r[key] - r["truth"]).max() for r in got])
     return {"tags": len(got), "scale_mean_pct": round(float(scale.mean()), 3),
             "scale_p95_pct": round(float(np.percentile(np.abs(scale), 95)), 3),

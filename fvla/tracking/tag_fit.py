@@ -58,6 +58,11 @@ _CORNER_EPS = 1e-3  # pixels: each corner coordinate moved this much for the Jac
 _CONVERGED_PX = 2e-2  # a step that moves no corner further than this (fit pixels) ends the fit
 
 
+def mean_side_px(corners_px: np.ndarray) -> float:
+    """A quad's mean side (4, 2 corners in order), pixels."""
+    return float(np.mean(np.linalg.norm(corners_px - np.roll(corners_px, 1, axis=0), axis=1)))
+
+
 @dataclass(frozen=True, eq=False)
 class TagFit:
     corners_px: np.ndarray  # (4, 2) the image's pixels, pupil's order
@@ -132,6 +137,7 @@ class _Tag:
     p: np.ndarray  # (N, 2) crop pixels inside the white border
     values: np.ndarray  # (N,) their grey levels
     corners: np.ndarray  # (4, 2) pupil's, in the crop
+    G: np.ndarray  # (3, 3) their homography, crop pixels to module coordinates
     blur: np.ndarray  # (2,) b at the start, in the crop
     side_px: float  # the tag's side, crop pixels
 
@@ -139,7 +145,7 @@ class _Tag:
 def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, tag_id: int, guess: np.ndarray,
              config: DetectConfig) -> _Tag | None:
     """The tag's crop at the fit's scale and the pixels whose blur stays inside its white border."""
-    side = float(np.mean(np.linalg.norm(corners_px - np.roll(corners_px, 1, axis=0), axis=1)))
+    side = mean_side_px(corners_px)
     if not side > 2.0 * (n - 2):
         return None  # under 2 px a module: too few pixels to fit
     G = kernel.homography(corners_px, float(n))
@@ -156,11 +162,12 @@ def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, tag_id: int, gue
     c0, b0 = crop.to_crop(corners_px), guess * [crop.sx, crop.sy]
     side_crop = side * crop.sx
     m = config.fit_border_margin + float(np.hypot(*b0)) * (n - 2) / side_crop  # + the blur's reach, twice the guess's
-    p, values = kernel.pixels_inside(crop.image, kernel.homography(c0, float(n)), float(n), m)
+    G0 = kernel.homography(c0, float(n))
+    p, values = kernel.pixels_inside(crop.image, G0, float(n), m)
     if len(p) < 32:
         return None
     b = b0 if np.any(b0) else np.array([1e-2, 0.0])  # off zero, where b has a gradient
-    return _Tag(tag_id, crop, p, values, c0, b, side_crop)
+    return _Tag(tag_id, crop, p, values, c0, G0, b, side_crop)
 
 
 class _Model:
@@ -178,8 +185,7 @@ class _Model:
         self.family, self.n, self.tag_id, self.config = family, n, tag.tag_id, config
         self.p, self.values = tag.p, tag.values
         self.outlier = -config.fit_outlier_scale  # Cauchy's scale, grey levels (negative: not yet set)
-        G = kernel.homography(tag.corners, float(n))
-        H = np.linalg.inv(G)
+        H = np.linalg.inv(tag.G)
         centre = H @ [n / 2, n / 2, 1.0]
         dp_dq = (H[:2, :2] - np.outer(centre[:2] / centre[2], H[2, :2])) / centre[2]
         U, S, _ = np.linalg.svd(dp_dq)

@@ -30,7 +30,7 @@ from fvla.render.views import VirtualView
 from fvla.tracking.apriltag import TagDetection, TagDetector
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.pose import PoseFit, fit_gripper_pose
-from fvla.tracking.tag_fit import TagFit, fit_tag
+from fvla.tracking.tag_fit import TagFit, fit_tag, mean_side_px
 from fvla.tracking.views import gripper_view, predict_pose, search_tiles
 
 _SHARE_WINDOW = 64  # corner fits whose exposure share makes the median the next ones start from
@@ -200,12 +200,15 @@ class GripperTracker:
             return []
         fits = self._fit_corners(image, view, mine, track, t_ns, prediction)
         corners = np.stack([d.corners_px if f is None else f.corners_px for d, f in zip(mine, fits)])
-        uv, valid = self.camera.project(view.rays_cam(corners))
+        # each tag's blur as a segment through its centre, in the same projection (its cost is per call)
+        blur = np.stack([np.zeros(2) if f is None else f.blur_px for f in fits])[:, None] * [[-0.5], [0.5]]
+        points = np.concatenate([corners, corners.mean(axis=1, keepdims=True) + blur], axis=1)  # (T, 6, 2)
+        uv, valid = self.camera.project(view.rays_cam(points))
         out = []
         for k, (d, f) in enumerate(zip(mine, fits)):
-            if valid[k].all():
-                blur = None if f is None else self._blur_in_fisheye(view, corners[k], f.blur_px)
-                out.append(self._screened(d, uv[k], name, blur))
+            if valid[k, :4].all():
+                blur_px = None if f is None else uv[k, 5] - uv[k, 4]
+                out.append(self._screened(d, uv[k, :4], name, blur_px))
         return out
 
     def _fit_corners(self, image: np.ndarray, view: VirtualView, found: list[TagDetection], track: _Track,
@@ -225,7 +228,7 @@ class GripperTracker:
             # without a recent prediction the tag is taken to be still (the fit finds its blur)
             frame_motion = motion[d.tag_id].mean(axis=0) if d.tag_id in motion else np.zeros(2)
             moved = math.hypot(*frame_motion)
-            module_px = sum(math.dist(d.corners_px[j], d.corners_px[j - 1]) for j in range(4)) / (4 * modules)
+            module_px = mean_side_px(d.corners_px) / modules
             if moved < self.config.fit_min_motion_modules * module_px:
                 continue
             fits[k] = fit = fit_tag(image, d.corners_px, track.gripper.tag_family, d.tag_id,
@@ -236,12 +239,6 @@ class GripperTracker:
                     self._shares.append(math.hypot(*fit.blur_px) / moved)
                     self._exposure_share = statistics.median(self._shares)
         return fits
-
-    def _blur_in_fisheye(self, view: VirtualView, corners_view: np.ndarray, blur_view: np.ndarray) -> np.ndarray:
-        """A segment across the view at a tag, as fisheye pixels."""
-        centre = corners_view.mean(axis=0)
-        uv, _ = self.camera.project(view.rays_cam(np.stack([centre - blur_view / 2, centre + blur_view / 2])))
-        return uv[1] - uv[0]
 
     def _search(self, grey: np.ndarray, missing: list[_Track], t_ns: int) -> dict[_Track, list[TagSeen]]:
         """Detect in the search crops due this frame; the tags found, per missing gripper."""
