@@ -53,7 +53,6 @@ def _hermite(points: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 _HERMITE3, _HERMITE5 = _hermite(3), _hermite(5)  # the image blur across a tilted tag's foreshortening
-_NO_SPREAD = (np.zeros(1), np.ones(1))
 _CORNER_EPS = 1e-3  # pixels: each corner coordinate moved this much for the Jacobian
 _CONVERGED_PX = 2e-2  # a step that moves no corner further than this (fit pixels) ends the fit
 
@@ -91,11 +90,11 @@ def _templates(family: str, tag_id: int, level: int) -> tuple[np.ndarray, np.nda
     return pattern, outside
 
 
-@lru_cache(maxsize=512)
-def _stack(family: str, tag_id: int, level: int) -> np.ndarray:
-    """(h, w, 4): P and O at blur levels ``level`` and ``level + 1``, for the kernel."""
-    (p0, o0), (p1, o1) = _templates(family, tag_id, level), _templates(family, tag_id, level + 1)
-    return np.ascontiguousarray(np.stack([p0, o0, p1, o1], axis=-1))
+@lru_cache(maxsize=64)
+def _levels(family: str, tag_id: int) -> np.ndarray:
+    """(L, h, w, 2): P and O at every blur level, for the kernel."""
+    return np.ascontiguousarray(np.stack([np.stack(_templates(family, tag_id, level), axis=-1)
+                                          for level in range(_SIGMA_LEVELS)]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,45 +169,6 @@ def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, tag_id: int, gue
     return _Tag(tag_id, crop, p, values, c0, G0, b, side_crop)
 
 
-class _Model:
-    """The image model of the module docstring over a tag's pixels (tag_fit_kernel.py).
-
-    The image's own blur σ is isotropic in the image, not on the tag: a tilted tag's modules
-    are foreshortened, and an isotropic blur in module coordinates would blur them too little
-    across the foreshortening (which scales the tag: a 60° tilt cost 0.3%). So the template is
-    blurred by σ / s_max modules (s_max, s_min: the singular values of d pixel / d module at the
-    tag's centre), which blurs the image by σ along the unforeshortened direction, and the rest,
-    σ sqrt(1 - (s_min / s_max)²) along the foreshortened one, is sampled there (Gauss-Hermite:
-    three points up to half a pixel, five past it)."""
-
-    def __init__(self, family: str, n: int, tag: _Tag, config: DetectConfig):
-        self.family, self.n, self.tag_id, self.config = family, n, tag.tag_id, config
-        self.p, self.values = tag.p, tag.values
-        self.outlier = -config.fit_outlier_scale  # Cauchy's scale, grey levels (negative: not yet set)
-        H = np.linalg.inv(tag.G)
-        centre = H @ [n / 2, n / 2, 1.0]
-        dp_dq = (H[:2, :2] - np.outer(centre[:2] / centre[2], H[2, :2])) / centre[2]
-        U, S, _ = np.linalg.svd(dp_dq)
-        self.s_max = float(S[0])
-        self.psf_dir = np.ascontiguousarray(U[:, 1])  # the foreshortened direction, in the image
-        self.foreshortening = float(S[1] / S[0])
-        self.sigma_max = (_SIGMA_LEVELS - 1) * _SIGMA_STEP * self.s_max  # pixels
-
-    def evaluate(self, c: np.ndarray, b: np.ndarray, sigma: float, w: np.ndarray, jacobian: bool = True):
-        """The robust cost, the residuals, the photometry, the residuals' new weights, the
-        weighted normal equations (JᵀJ, Jᵀr) and Cauchy's scale at corners c (4, 2), exposure
-        motion b (2,) and blur σ (pixels)."""
-        cfg = self.config
-        k = min(max(math.ceil(math.hypot(b[0], b[1]) / cfg.fit_blur_step_px), 1), cfg.fit_blur_max_samples)
-        extra = sigma * math.sqrt(max(0.0, 1.0 - self.foreshortening ** 2))
-        nodes = _NO_SPREAD if extra <= 0.1 else _HERMITE3 if extra <= 0.5 else _HERMITE5  # 3 points hold half a pixel
-        samples = kernel.samples(k, nodes[0], nodes[1], extra, sigma)
-        x = min(max(sigma / self.s_max / _SIGMA_STEP, 0.0), _SIGMA_LEVELS - 1 - 1e-9)
-        return kernel.evaluate(self.p, self.values, c, b, samples, x - int(x), 1.0 / (self.s_max * _SIGMA_STEP),
-                               self.psf_dir, _stack(self.family, self.tag_id, int(x)), float(_SUPERSAMPLE),
-                               float(_PAD), float(self.n), w, self.outlier, _CORNER_EPS, jacobian)
-
-
 def fit_tag(image: np.ndarray, corners_px: np.ndarray, family: str, tag_id: int,
             blur_px: np.ndarray | None = None, sigma_px: float | None = None,
             config: DetectConfig = DetectConfig()) -> TagFit | None:
@@ -223,41 +183,17 @@ def fit_tag(image: np.ndarray, corners_px: np.ndarray, family: str, tag_id: int,
     tag = _prepare(image, corners, n, tag_id, guess, config)
     if tag is None:
         return None
-    model = _Model(family, n, tag, config)
-
-    # Pupil's corners: the reference the fit must beat. Their residuals' spread sets Cauchy's scale.
-    c, b = tag.corners.copy(), tag.blur.copy()
     sigma = config.fit_sigma_px if sigma_px is None else sigma_px * tag.crop.sx
-    sigma = min(max(sigma, 0.05), model.sigma_max)
-    cost, r, coef, w, JtJ, g, model.outlier = model.evaluate(c, b, sigma, np.ones(len(model.p)))
-    if coef[0] <= 0:
-        return None  # the white border must be brighter than the black square
-    rms_before = float(np.sqrt(np.mean(r * r)))
-    cost_before = cost
-    lam = 1e-3
-    for _ in range(config.fit_iterations):
-        for _ in range(4):
-            step = kernel.damped_step(JtJ, g, lam)
-            c_new, b_new = c + step[:8].reshape(4, 2), b + step[8:10]
-            sigma_new = min(max(sigma + step[10], 0.0), model.sigma_max)
-            if math.hypot(*b_new) <= tag.side_px:  # a blur longer than the tag fits nothing real
-                trial = model.evaluate(c_new, b_new, sigma_new, w)
-                if trial[0] < cost:
-                    c, b, sigma, (cost, r, coef, w, JtJ, g, _) = c_new, b_new, sigma_new, trial
-                    lam = max(lam / 10, 1e-7)
-                    break
-            lam *= 10
-        else:
-            break  # no step lowers the cost: converged
-        if np.abs(step[:8]).max() < _CONVERGED_PX:
-            break
-    if not cost < cost_before:  # (a NaN fails too)
+    fitted, c, b, sigma, rms, rms_before = kernel.fit(
+        tag.p, tag.values, tag.corners, tag.blur, sigma, _levels(family, tag_id), float(n), float(_SUPERSAMPLE),
+        float(_PAD), _SIGMA_STEP, config.fit_blur_step_px, config.fit_blur_max_samples, config.fit_iterations,
+        _CONVERGED_PX, tag.side_px, config.fit_outlier_scale, _CORNER_EPS, *_HERMITE3, *_HERMITE5)
+    if not fitted:
         return None
-    fitted = tag.crop.from_crop(c)
-    if not np.all(np.isfinite(fitted)):
+    corners_fit = tag.crop.from_crop(c)
+    if not np.all(np.isfinite(corners_fit)):
         return None
     side = tag.side_px / tag.crop.sx
-    if np.abs(fitted - corners).max() > config.fit_max_shift * side:
+    if np.abs(corners_fit - corners).max() > config.fit_max_shift * side:
         return None
-    return TagFit(fitted, b / [tag.crop.sx, tag.crop.sy], sigma / tag.crop.sx, float(np.sqrt(np.mean(r * r))),
-                  rms_before)
+    return TagFit(corners_fit, b / [tag.crop.sx, tag.crop.sy], sigma / tag.crop.sx, rms, rms_before)
