@@ -74,27 +74,30 @@ class TagFit:
 _PAD = 2  # modules of padding around the tag in the templates (P and O are constant out there)
 
 
-@lru_cache(maxsize=1024)
-def _templates(family: str, tag_id: int, level: int) -> tuple[np.ndarray, np.ndarray]:
-    """P, the printed tag (1 white, 0 black; white beyond its border), and O, where the tag
-    ends (1 beyond its white border, 0 on it: the unknown surface around the tag bleeds into
-    its border through it), each blurred by a Gaussian of ``level * _SIGMA_STEP`` modules.
-    ``_SUPERSAMPLE`` pixels per module, ``_PAD`` modules of padding: template pixel (i, j) lies
-    at module coordinates ((j + 0.5) / S - _PAD, (i + 0.5) / S - _PAD)."""
-    s, pad = _SUPERSAMPLE, _PAD * _SUPERSAMPLE
-    cells = tag_cells(family, tag_id).astype(np.float32)
-    pattern = np.pad(np.kron(cells, np.ones((s, s), np.float32)), pad, constant_values=1.0)
-    outside = np.pad(np.zeros((cells.shape[0] * s,) * 2, np.float32), pad, constant_values=1.0)
-    if level > 0:
-        pattern, outside = (cv2.GaussianBlur(image, (0, 0), level * _SIGMA_STEP * s) for image in (pattern, outside))
-    return pattern, outside
+_DIRECT_LEVELS = 4  # blur levels blurred from the sharp pattern; each above, from the one below
 
 
 @lru_cache(maxsize=64)
 def _levels(family: str, tag_id: int) -> np.ndarray:
-    """(L, h, w, 2): P and O at every blur level, for the kernel."""
-    return np.ascontiguousarray(np.stack([np.stack(_templates(family, tag_id, level), axis=-1)
-                                          for level in range(_SIGMA_LEVELS)]))
+    """(L, h, w, 2), for the kernel: at each blur level k, P, the printed tag (1 white, 0 black;
+    white beyond its border), and O, where the tag ends (1 beyond its white border, 0 on it: the
+    unknown surface around the tag bleeds into its border through it), each blurred by a
+    Gaussian of ``k * _SIGMA_STEP`` modules. ``_SUPERSAMPLE`` pixels per module, ``_PAD`` modules
+    of padding: template pixel (i, j) lies at module coordinates ((j + 0.5) / S - _PAD,
+    (i + 0.5) / S - _PAD). The wide blurs come from the level below (Gaussians compose: half
+    the time of blurring each from the sharp pattern, within 1e-4 of it)."""
+    s, pad = _SUPERSAMPLE, _PAD * _SUPERSAMPLE
+    cells = tag_cells(family, tag_id).astype(np.float32)
+    pattern = np.pad(np.kron(cells, np.ones((s, s), np.float32)), pad, constant_values=1.0)
+    outside = np.pad(np.zeros((cells.shape[0] * s,) * 2, np.float32), pad, constant_values=1.0)
+    sharp = np.dstack([pattern, outside])
+    levels = [sharp]
+    for k in range(1, _SIGMA_LEVELS):
+        if k <= _DIRECT_LEVELS:
+            levels.append(cv2.GaussianBlur(sharp, (0, 0), k * _SIGMA_STEP * s))
+        else:
+            levels.append(cv2.GaussianBlur(levels[-1], (0, 0), math.sqrt(2 * k - 1) * _SIGMA_STEP * s))
+    return np.ascontiguousarray(np.stack(levels))
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,12 +150,9 @@ def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, tag_id: int, gue
     side = mean_side_px(corners_px)
     if not side > 2.0 * (n - 2):
         return None  # under 2 px a module: too few pixels to fit
-    G = kernel.homography(corners_px, float(n))
-    if not np.all(np.isfinite(G)) or abs(np.linalg.det(G)) < 1e-12:
+    rim = kernel.outline(corners_px, float(n))
+    if not np.all(np.isfinite(rim)):
         return None  # a degenerate quad
-    H = np.linalg.inv(G)
-    rim = np.array([[0, 0, 1], [n, 0, 1], [n, n, 1], [0, n, 1]], np.float64) @ H.T
-    rim = rim[:, :2] / rim[:, 2:]
     reach = np.abs(guess) + 2
     crop = _Crop.around(image, np.concatenate([rim - reach, rim + reach]),
                         min(1.0, config.fit_module_px * (n - 2) / side))

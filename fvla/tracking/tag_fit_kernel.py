@@ -60,6 +60,25 @@ def homography(corners: np.ndarray, n: float) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def outline(corners: np.ndarray, n: float) -> np.ndarray:
+    """The pixels (4, 2) of the outline (the white border's outer corners, module coordinates 0
+    and n) of a tag n modules across whose black square's corners are ``corners`` (4, 2; see
+    :func:`homography`); NaNs for a degenerate quad."""
+    G = homography(corners, n)
+    rim = np.full((4, 2), np.nan)
+    if not np.all(np.isfinite(G)) or abs(np.linalg.det(G)) < 1e-12:
+        return rim
+    H = np.linalg.inv(G)
+    for k in range(4):
+        qx = n if k in (1, 2) else 0.0
+        qy = n if k >= 2 else 0.0
+        w = H[2, 0] * qx + H[2, 1] * qy + H[2, 2]
+        rim[k, 0] = (H[0, 0] * qx + H[0, 1] * qy + H[0, 2]) / w
+        rim[k, 1] = (H[1, 0] * qx + H[1, 1] * qy + H[1, 2]) / w
+    return rim
+
+
+@numba.njit(cache=True)
 def damped_step(JtJ: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray:
     """Levenberg-Marquardt's step: (JᵀJ + λ diag(JᵀJ)) δ = -Jᵀr."""
     A = JtJ.copy()
@@ -84,7 +103,7 @@ def samples(instants: int, nodes: np.ndarray, node_weights: np.ndarray, spread: 
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def pixels_inside(image: np.ndarray, G: np.ndarray, n: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """The pixels (N, 2) of ``image`` whose module coordinates under G lie ``margin`` modules
     inside the tag's outline (0..n), and their grey levels (N,)."""
@@ -290,7 +309,7 @@ def blur_samples(b: np.ndarray, sigma: float, foreshortened: float, blur_step: f
     return samples(k, nodes5, weights5, extra, sigma)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def fit(p: np.ndarray, values: np.ndarray, corners: np.ndarray, b: np.ndarray, sigma: float, templates: np.ndarray,
         n: float, supersample: float, pad: float, sigma_step: float, blur_step: float, max_instants: int,
         iterations: int, converged_px: float, max_blur_px: float, outlier_scale: float, eps: float,
