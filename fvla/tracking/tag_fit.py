@@ -59,7 +59,8 @@ _CONVERGED_PX = 2e-2  # a step that moves no corner further than this (fit pixel
 
 def mean_side_px(corners_px: np.ndarray) -> float:
     """A quad's mean side (4, 2 corners in order), pixels."""
-    return float(np.mean(np.linalg.norm(corners_px - np.roll(corners_px, 1, axis=0), axis=1)))
+    c = np.asarray(corners_px, np.float64).tolist()  # four points: plain floats beat array calls
+    return sum(math.dist(c[k], c[k - 1]) for k in range(4)) / 4
 
 
 @dataclass(frozen=True, eq=False)
