@@ -102,9 +102,10 @@ class GripperTracker:
         self.camera = camera
         self.config = config
         self.renderer = renderer or Renderer(camera)
-        self.detector = TagDetector(grippers[0].tag_family, decode_sharpening=config.decode_sharpening,
-                                    threads=config.detector_threads,
-                                    min_white_black_diff=config.min_white_black_diff)
+        self.detector, self.view_detector = (
+            TagDetector(grippers[0].tag_family, quad_decimate=decimate, decode_sharpening=config.decode_sharpening,
+                        threads=config.detector_threads, min_white_black_diff=config.min_white_black_diff)
+            for decimate in (1.0, config.view_quad_decimate))
         self.tracks = [_Track(g) for g in grippers]
         self.owner = {i: t for t in self.tracks for i in t.gripper.all_tag_ids()}
         self.tiles = search_tiles(camera, config.search_tile_px, config.search_overlap_px)
@@ -190,7 +191,7 @@ class GripperTracker:
                      prediction: np.ndarray | None) -> list[TagSeen]:
         image = self.renderer.local_view(grey, view)
         mine = []
-        for d in self.detector.detect(image):
+        for d in self.view_detector.detect(image):
             if self.owner.get(d.tag_id) is not track:
                 if d.tag_id not in self.owner:
                     self.unowned[d.tag_id] += 1
