@@ -65,7 +65,7 @@ class DetectConfig:
     fit_sigma_px: float = 0.6  # the image's own blur at that scale, a Gaussian's sigma
     fit_blur_step_px: float = 1.0  # the exposure's motion is averaged over instants this far apart ...
     fit_blur_max_samples: int = 9  # ... at most this many
-    fit_iterations: int = 8  # at most; a fit stops once no corner moves a fiftieth of a pixel
+    fit_iterations: int = 8  # at most; a fit ends where its next step would move no corner a fiftieth of a pixel
     fit_max_shift: float = 0.08  # a fitted corner moves at most this share of the tag's side
     fit_border_margin: float = 0.25  # modules kept clear of the white border's outer edge
     fit_outlier_scale: float = 1.0  # pixels off the model by more than this many times the residuals'

@@ -16,11 +16,12 @@ own blur σ (optics, sensor, resampling) is isotropic in the image, not on the t
 blurred by σ / s_max modules (s_max the larger singular value of d pixel / d module), and what a
 tilted tag's foreshortening leaves, σ sqrt(1 - (s_min / s_max)²), is sampled along its direction
 u (t, Gauss-Hermite nodes). Corners, b and σ are fitted by Levenberg-Marquardt to the pixels
-inside the white border, g, a and o solved in closed form at every step (tag_fit_kernel.py, the
-per-pixel work); Cauchy's loss keeps a finger or a glint over part of a tag from pulling the
-corners. True blur and modelled blur are both symmetric about the mid-exposure corners, so these
-come out where the tag was at the frame's time stamp; σ is fitted because a wrong one scales the
-tag (a thin module blurs wider).
+inside the white border, g, a and o solved in closed form at every step, until the next step
+would move no corner a fiftieth of a pixel (tag_fit_kernel.py: the loop and the per-pixel work);
+Cauchy's loss keeps a finger or a glint over part of a tag from pulling the corners. True blur
+and modelled blur are both symmetric about the mid-exposure corners, so these come out where the
+tag was at the frame's time stamp; σ is fitted because a wrong one scales the tag (a thin module
+blurs wider).
 
 The fit runs where a module spans about ``fit_module_px`` pixels: a view magnified for the
 detector is area-averaged down first (magnification adds pixels, not information). It is kept
@@ -54,7 +55,7 @@ def _hermite(points: int) -> tuple[np.ndarray, np.ndarray]:
 
 _HERMITE3, _HERMITE5 = _hermite(3), _hermite(5)  # the image blur across a tilted tag's foreshortening
 _CORNER_EPS = 1e-3  # pixels: each corner coordinate moved this much for the Jacobian
-_CONVERGED_PX = 2e-2  # a step that moves no corner further than this (fit pixels) ends the fit
+_CONVERGED_PX = 2e-2  # the fit ends where its next step would move no corner further (fit pixels)
 
 
 def mean_side_px(corners_px: np.ndarray) -> float:
