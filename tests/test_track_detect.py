@@ -19,7 +19,7 @@ from fvla.collect.synth import SynthConfig, synth
 from fvla.collect.world import World
 from fvla.errors import FvlaError
 from fvla.trackfile import read_track, row_pose
-from fvla.tracking.apriltag import TagDetector
+from fvla.tracking.apriltag import TagDetector, ViewDetector
 from fvla.tracking.cli import main
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.detect import detect, track_frames
@@ -46,6 +46,26 @@ def test_the_quad_threshold_reaches_pupils_detector_and_drops_only_faint_outline
     assert np.abs(a[0].corners_px - b[0].corners_px).max() < 0.05
     with pytest.raises(FvlaError, match="min_white_black_diff"):
         TagDetector(min_white_black_diff=300)
+
+
+
+def test_a_view_whose_tags_decimation_loses_is_searched_again_at_full_resolution(monkeypatch):
+    """A tag 2 px a module is lost at quad_decimate 4; the view detector then finds it at full
+    resolution. Where the decimated pass finds a tag looked for, there is no second pass."""
+    def printed(module_px: int) -> np.ndarray:
+        cells = np.kron(tag_cells("tag36h11", 5), np.ones((module_px, module_px)))
+        return np.pad(30 + 190 * cells, 3 * module_px, constant_values=220).astype(np.uint8)
+
+    small, large = printed(2), printed(8)
+    detector = ViewDetector("tag36h11", 4.0, min_white_black_diff=15)
+    assert detector.fast.detect(small) == [] and [d.tag_id for d in detector.full.detect(small)] == [5]
+    assert [d.tag_id for d in detector.detect(small, wanted=[5])] == [5]
+    monkeypatch.setattr(detector.full, "detect", lambda gray: pytest.fail("a second pass"))
+    assert [d.tag_id for d in detector.detect(large, wanted=[5])] == [5]
+    undecimated = ViewDetector("tag36h11", 1.0)
+    assert undecimated.full is undecimated.fast  # one pass
+    with pytest.raises(ValueError, match="view_quad_decimate"):
+        DetectConfig(view_quad_decimate=1.25)
 
 
 def test_a_detector_laid_out_otherwise_is_refused_before_anything_is_written(monkeypatch):

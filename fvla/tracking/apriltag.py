@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 from dataclasses import dataclass
+from typing import Collection
 
 import numpy as np
 import pupil_apriltags
@@ -99,6 +100,24 @@ class TagDetector:
         return [TagDetection(int(d.tag_id), np.asarray(d.corners, np.float64) - 0.5,
                              float(d.decision_margin), int(d.hamming)) for d in found]
 
+
+
+class ViewDetector:
+    """Detection in a magnified view, faster: quads found at ``quad_decimate`` (pupil-apriltags
+    takes 1, 1.5 or a whole number; their edges are still refined at full resolution), and the
+    view searched again at full resolution when that finds none of the tags looked for
+    (decimation loses a few tags, mostly steeply tilted ones, and a gripper must not be lost
+    for it). ``detect(gray, wanted)``; the other arguments as :class:`TagDetector`'s."""
+
+    def __init__(self, family: str, quad_decimate: float, **settings):
+        self.fast = TagDetector(family, quad_decimate=quad_decimate, **settings)
+        self.full = TagDetector(family, **settings) if quad_decimate > 1 else self.fast
+
+    def detect(self, gray: np.ndarray, wanted: Collection[int]) -> list[TagDetection]:
+        found = self.fast.detect(gray)
+        if self.full is not self.fast and not any(d.tag_id in wanted for d in found):
+            found = self.full.detect(gray)
+        return found
 
 def detect_in_rectified_view(detector: TagDetector, grey: np.ndarray, camera: FisheyeCamera,
                              rays_cam: np.ndarray, tag_id: int,

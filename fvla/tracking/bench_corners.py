@@ -30,7 +30,7 @@ from fvla.collect.textures import tag_albedo
 from fvla.collect.world import World
 from fvla.render.renderer import Renderer
 from fvla.render.views import view_around
-from fvla.tracking.apriltag import TagDetector
+from fvla.tracking.apriltag import ViewDetector
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.tag_fit import fit_tag, mean_side_px
 
@@ -56,7 +56,7 @@ def _pose(rng: np.random.Generator, tilt_deg: float) -> np.ndarray:
 def measure(tags: int = 100, seed: int = 5, config: DetectConfig = DetectConfig()) -> dict:
     camera = replace(scaled_camera(paper_camera(), 1600 / paper_camera().width), max_fov_deg=210.0)
     world, renderer = World(camera, []), Renderer(camera)
-    detector = TagDetector(FAMILY, min_white_black_diff=config.min_white_black_diff)
+    detector = ViewDetector(FAMILY, config.view_quad_decimate, min_white_black_diff=config.min_white_black_diff)
     rng = np.random.default_rng(seed)
     half = bordered_size_m(FAMILY, TAG_M) / 2
     corners_tag = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]]) * TAG_M / 2
@@ -83,7 +83,7 @@ def measure(tags: int = 100, seed: int = 5, config: DetectConfig = DetectConfig(
             zoom = float(np.clip(config.target_tag_px / max(mean_side_px(uv), 1e-6), 1.0, config.max_zoom))
             view = view_around(camera, true_cam, margin=3.0, min_px=config.track_min_px, zoom=zoom)
             image = renderer.local_view(grey, view)
-            found = [d for d in detector.detect(image) if d.tag_id == tag_id]
+            found = [d for d in detector.detect(image, [tag_id]) if d.tag_id == tag_id]
             if not found:
                 continue
             truth, _ = view.project_to_view(true_cam)

@@ -16,7 +16,8 @@ class DetectConfig:
     detector_threads: int = 1  # per view; views are small, and the decoder holds the other core
     view_quad_decimate: float = 1.5  # pupil's quad_decimate in the magnified tracking views: their
     # tags span target_tag_px or more, so quads are still found (at 2 px a module), a third faster; the
-    # corners still come from full-resolution edges and the fit. The search crops are never decimated.
+    # corners still come from full-resolution edges and the fit, and a view in which it finds none of
+    # its gripper's tags is searched again undecimated. The search crops are never decimated.
 
     # -- the tracking view: one magnified view around each gripper's predicted pose -------------
     target_tag_px: float = 24.0  # magnify until the smallest facing tag spans about this (3 px a module
@@ -92,8 +93,9 @@ class DetectConfig:
             raise ValueError("unseen_pad_deg_per_s, unseen_grace_s and unseen_pad_max_deg must be >= 0")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")
-        if self.view_quad_decimate < 1:
-            raise ValueError("view_quad_decimate must be >= 1 (1: no decimation)")
+        if not (self.view_quad_decimate == 1.5 or (self.view_quad_decimate >= 1 and self.view_quad_decimate.is_integer())):
+            raise ValueError("view_quad_decimate must be 1 (no decimation), 1.5 or a whole number: "
+                             "pupil-apriltags decimates by no other factor")
         if min(self.fit_module_px - 1, self.fit_sigma_px, self.fit_blur_step_px, self.fit_max_shift,
                self.fit_outlier_scale) <= 0 or min(self.fit_blur_max_samples, self.fit_iterations) < 1 \
                 or min(self.fit_min_motion_modules, self.fit_border_margin) < 0 \

@@ -27,7 +27,7 @@ from fvla.calibrate.tags import black_square_modules
 from fvla.errors import FvlaError
 from fvla.render.renderer import Renderer
 from fvla.render.views import VirtualView
-from fvla.tracking.apriltag import TagDetection, TagDetector
+from fvla.tracking.apriltag import TagDetection, TagDetector, ViewDetector
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.pose import PoseFit, fit_gripper_pose
 from fvla.tracking.tag_fit import TagFit, fit_tag, mean_side_px
@@ -102,10 +102,10 @@ class GripperTracker:
         self.camera = camera
         self.config = config
         self.renderer = renderer or Renderer(camera)
-        self.detector, self.view_detector = (
-            TagDetector(grippers[0].tag_family, quad_decimate=decimate, decode_sharpening=config.decode_sharpening,
-                        threads=config.detector_threads, min_white_black_diff=config.min_white_black_diff)
-            for decimate in (1.0, config.view_quad_decimate))
+        settings = dict(decode_sharpening=config.decode_sharpening, threads=config.detector_threads,
+                        min_white_black_diff=config.min_white_black_diff)
+        self.detector = TagDetector(grippers[0].tag_family, **settings)  # the search crops: never decimated
+        self.view_detector = ViewDetector(grippers[0].tag_family, config.view_quad_decimate, **settings)
         self.tracks = [_Track(g) for g in grippers]
         self.owner = {i: t for t in self.tracks for i in t.gripper.all_tag_ids()}
         self.tiles = search_tiles(camera, config.search_tile_px, config.search_overlap_px)
@@ -191,7 +191,7 @@ class GripperTracker:
                      prediction: np.ndarray | None) -> list[TagSeen]:
         image = self.renderer.local_view(grey, view)
         mine = []
-        for d in self.view_detector.detect(image):
+        for d in self.view_detector.detect(image, track.gripper.all_tag_ids()):
             if self.owner.get(d.tag_id) is not track:
                 if d.tag_id not in self.owner:
                     self.unowned[d.tag_id] += 1
