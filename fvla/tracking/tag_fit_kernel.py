@@ -170,8 +170,7 @@ def evaluate(p: np.ndarray, values: np.ndarray, corners: np.ndarray, b: np.ndarr
     offset = pad * supersample - 0.5
     H, W = templates.shape[1], templates.shape[2]
     for i in range(N):
-        # scalars, not an array: the accumulators stay in registers
-        P = O = Px = Py = Ox = Oy = Pl = Ol = sPx = sPy = sOx = sOy = tPx = tPy = tOx = tOy = 0.0
+        feats[i, :16] = 0.0
         for j in range(K):
             s_j, t_j, ts_j, wt = samples[j, 0], samples[j, 1], samples[j, 2], samples[j, 3]
             px = p[i, 0] + s_j * b[0] + t_j * psf_dir[0]
@@ -181,27 +180,16 @@ def evaluate(p: np.ndarray, values: np.ndarray, corners: np.ndarray, b: np.ndarr
             ty = min(max(((G[1, 0] * px + G[1, 1] * py + G[1, 2]) * hw) * supersample + offset, 0.0), H - 1.000001)
             x0, y0 = int(tx), int(ty)
             fx, fy = tx - x0, ty - y0
-            v, gx, gy, dv = _texel(templates, level, y0, x0, fx, fy, f, 0, supersample)
-            P += wt * v
-            Pl += wt * dv
-            Px += wt * gx
-            Py += wt * gy
-            sPx += wt * s_j * gx
-            sPy += wt * s_j * gy
-            tPx += wt * ts_j * gx
-            tPy += wt * ts_j * gy
-            v, gx, gy, dv = _texel(templates, level, y0, x0, fx, fy, f, 1, supersample)
-            O += wt * v
-            Ol += wt * dv
-            Ox += wt * gx
-            Oy += wt * gy
-            sOx += wt * s_j * gx
-            sOy += wt * s_j * gy
-            tOx += wt * ts_j * gx
-            tOy += wt * ts_j * gy
-        feats[i, 0], feats[i, 1], feats[i, 2], feats[i, 3], feats[i, 4], feats[i, 5] = P, O, Px, Py, Ox, Oy
-        feats[i, 6], feats[i, 7], feats[i, 8], feats[i, 9], feats[i, 10], feats[i, 11] = Pl, Ol, sPx, sPy, sOx, sOy
-        feats[i, 12], feats[i, 13], feats[i, 14], feats[i, 15] = tPx, tPy, tOx, tOy
+            for t in range(2):  # P, then O: value, gradient, level derivative
+                v, gx, gy, dv = _texel(templates, level, y0, x0, fx, fy, f, t, supersample)
+                feats[i, t] += wt * v
+                feats[i, 6 + t] += wt * dv
+                feats[i, 2 + 2 * t] += wt * gx
+                feats[i, 3 + 2 * t] += wt * gy
+                feats[i, 8 + 2 * t] += wt * s_j * gx
+                feats[i, 9 + 2 * t] += wt * s_j * gy
+                feats[i, 12 + 2 * t] += wt * ts_j * gx
+                feats[i, 13 + 2 * t] += wt * ts_j * gy
         hw = 1.0 / (G[2, 0] * p[i, 0] + G[2, 1] * p[i, 1] + G[2, 2])
         feats[i, 16] = (G[0, 0] * p[i, 0] + G[0, 1] * p[i, 1] + G[0, 2]) * hw
         feats[i, 17] = (G[1, 0] * p[i, 0] + G[1, 1] * p[i, 1] + G[1, 2]) * hw
