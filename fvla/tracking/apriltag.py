@@ -105,17 +105,20 @@ class TagDetector:
 class ViewDetector:
     """Detection in a magnified view, faster: quads found at ``quad_decimate`` (pupil-apriltags
     takes 1, 1.5 or a whole number; their edges are still refined at full resolution), and the
-    view searched again at full resolution when that finds none of the tags looked for
-    (decimation loses a few tags, mostly steeply tilted ones, and a gripper must not be lost
-    for it). ``detect(gray, wanted)``; the other arguments as :class:`TagDetector`'s."""
+    view searched again at full resolution when that finds none of the tags looked for well
+    enough to use (decimation loses a few tags, mostly steeply tilted or small ones, or decodes
+    them with too low a margin, and a gripper must not be lost for it). ``detect(gray, wanted,
+    min_margin, max_hamming)``; the other arguments as :class:`TagDetector`'s."""
 
     def __init__(self, family: str, quad_decimate: float, **settings):
         self.fast = TagDetector(family, quad_decimate=quad_decimate, **settings)
         self.full = TagDetector(family, **settings) if quad_decimate > 1 else self.fast
 
-    def detect(self, gray: np.ndarray, wanted: Collection[int]) -> list[TagDetection]:
+    def detect(self, gray: np.ndarray, wanted: Collection[int], min_margin: float = 0.0,
+               max_hamming: int = 2) -> list[TagDetection]:
         found = self.fast.detect(gray)
-        if self.full is not self.fast and not any(d.tag_id in wanted for d in found):
+        if self.full is not self.fast and not any(
+                d.tag_id in wanted and d.decision_margin >= min_margin and d.hamming <= max_hamming for d in found):
             found = self.full.detect(gray)
         return found
 

@@ -191,7 +191,8 @@ class GripperTracker:
                      prediction: np.ndarray | None) -> list[TagSeen]:
         image = self.renderer.local_view(grey, view)
         mine = []
-        for d in self.view_detector.detect(image, track.gripper.all_tag_ids()):
+        for d in self.view_detector.detect(image, track.gripper.all_tag_ids(), self.config.min_decision_margin,
+                                           self.config.max_hamming):
             if self.owner.get(d.tag_id) is not track:
                 if d.tag_id not in self.owner:
                     self.unowned[d.tag_id] += 1
