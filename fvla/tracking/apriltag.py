@@ -101,7 +101,6 @@ class TagDetector:
                              float(d.decision_margin), int(d.hamming)) for d in found]
 
 
-
 class ViewDetector:
     """Detection in a magnified view, faster: quads found at ``quad_decimate`` (pupil-apriltags
     takes 1, 1.5 or a whole number; their edges are still refined at full resolution), and the
@@ -121,6 +120,7 @@ class ViewDetector:
                 d.tag_id in wanted and d.decision_margin >= min_margin and d.hamming <= max_hamming for d in found):
             found = self.full.detect(gray)
         return found
+
 
 def detect_in_rectified_view(detector: TagDetector, grey: np.ndarray, camera: FisheyeCamera,
                              rays_cam: np.ndarray, tag_id: int,

@@ -94,7 +94,8 @@ class DetectConfig:
             raise ValueError("unseen_pad_deg_per_s, unseen_grace_s and unseen_pad_max_deg must be >= 0")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")
-        if not (self.view_quad_decimate == 1.5 or (self.view_quad_decimate >= 1 and self.view_quad_decimate.is_integer())):
+        decimate = self.view_quad_decimate
+        if not (decimate == 1.5 or (decimate >= 1 and float(decimate).is_integer())):
             raise ValueError("view_quad_decimate must be 1 (no decimation), 1.5 or a whole number: "
                              "pupil-apriltags decimates by no other factor")
         if min(self.fit_module_px - 1, self.fit_sigma_px, self.fit_blur_step_px, self.fit_max_shift,
