@@ -306,9 +306,9 @@ def fit(p: np.ndarray, values: np.ndarray, corners: np.ndarray, b: np.ndarray, s
     pixels ``p`` (N, 2) and their ``values`` (N,), the templates (L, H, W, 2) blurred by
     ``sigma_step`` modules a level. σ stays within the levels; b no longer than
     ``max_blur_px``; the fit ends where the next step would move no corner more than
-    ``converged_px``. Returns (fitted: whether the white border came out
-    brighter than the black square, and the fit lowered the robust cost below that of pupil's
-    corners), corners, b, σ, the RMS residual, and the RMS residual at pupil's corners."""
+    ``converged_px``. Returns (fitted: whether the white border came out brighter than the
+    black square and the fit lowered the robust cost below that of pupil's corners), corners,
+    b, σ, the RMS residual, and the RMS residual at pupil's corners."""
     s_max, s_min, psf_dir = foreshortening(homography(corners, n), n)
     ratio = s_min / s_max
     levels = templates.shape[0]
