@@ -74,8 +74,6 @@ class TagFit:
 
 
 _PAD = 2  # modules of padding around the tag in the templates (P and O are constant out there)
-
-
 _DIRECT_LEVELS = 4  # blur levels blurred from the sharp pattern; each above, from the one below
 
 
@@ -136,17 +134,15 @@ class _Crop:
 class _Tag:
     """One tag to fit: its crop, the crop's pixels it is fitted on, and its starting point."""
 
-    tag_id: int
     crop: _Crop
     p: np.ndarray  # (N, 2) crop pixels inside the white border
     values: np.ndarray  # (N,) their grey levels
     corners: np.ndarray  # (4, 2) pupil's, in the crop
-    G: np.ndarray  # (3, 3) their homography, crop pixels to module coordinates
     blur: np.ndarray  # (2,) b at the start, in the crop
     side_px: float  # the tag's side, crop pixels
 
 
-def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, tag_id: int, guess: np.ndarray,
+def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, guess: np.ndarray,
              config: DetectConfig) -> _Tag | None:
     """The tag's crop at the fit's scale and the pixels whose blur stays inside its white border."""
     side = mean_side_px(corners_px)
@@ -163,12 +159,11 @@ def _prepare(image: np.ndarray, corners_px: np.ndarray, n: int, tag_id: int, gue
     c0, b0 = crop.to_crop(corners_px), guess * [crop.sx, crop.sy]
     side_crop = side * crop.sx
     m = config.fit_border_margin + float(np.hypot(*b0)) * (n - 2) / side_crop  # + the blur's reach, twice the guess's
-    G0 = kernel.homography(c0, float(n))
-    p, values = kernel.pixels_inside(crop.image, G0, float(n), m)
+    p, values = kernel.pixels_inside(crop.image, kernel.homography(c0, float(n)), float(n), m)
     if len(p) < 32:
         return None
     b = b0 if np.any(b0) else np.array([1e-2, 0.0])  # off zero, where b has a gradient
-    return _Tag(tag_id, crop, p, values, c0, G0, b, side_crop)
+    return _Tag(crop, p, values, c0, b, side_crop)
 
 
 def fit_tag(image: np.ndarray, corners_px: np.ndarray, family: str, tag_id: int,
@@ -182,7 +177,7 @@ def fit_tag(image: np.ndarray, corners_px: np.ndarray, family: str, tag_id: int,
     n = black_square_modules(family) + 2  # modules across, the white border included
     corners = np.asarray(corners_px, np.float64)
     guess = np.zeros(2) if blur_px is None else np.asarray(blur_px, np.float64).reshape(2)
-    tag = _prepare(image, corners, n, tag_id, guess, config)
+    tag = _prepare(image, corners, n, guess, config)
     if tag is None:
         return None
     sigma = config.fit_sigma_px if sigma_px is None else sigma_px * tag.crop.sx
