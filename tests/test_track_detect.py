@@ -51,17 +51,26 @@ def test_the_quad_threshold_reaches_pupils_detector_and_drops_only_faint_outline
 
 def test_a_view_whose_tags_decimation_loses_is_searched_again_at_full_resolution(monkeypatch):
     """A tag 2 px a module is lost at quad_decimate 4; the view detector then finds it at full
-    resolution. Where the decimated pass finds a tag looked for, there is no second pass."""
-    def printed(module_px: int) -> np.ndarray:
-        cells = np.kron(tag_cells("tag36h11", 5), np.ones((module_px, module_px)))
+    resolution, both where it finds nothing else and where it is one of the tags the gripper
+    showed in the last frame (``expected``). Where the decimated pass finds what is looked for
+    and expected, there is no second pass."""
+    def printed(tag_id: int, module_px: int) -> np.ndarray:
+        cells = np.kron(tag_cells("tag36h11", tag_id), np.ones((module_px, module_px)))
         return np.pad(30 + 190 * cells, 3 * module_px, constant_values=220).astype(np.uint8)
 
-    small, large = printed(2), printed(8)
+    small, large = printed(5, 2), printed(6, 8)
+    both = np.full((large.shape[0], large.shape[1] + small.shape[1] + 20), 220, np.uint8)
+    both[:, :large.shape[1]] = large
+    both[:small.shape[0], -small.shape[1]:] = small
     detector = ViewDetector("tag36h11", 4.0, min_white_black_diff=15)
     assert detector.fast.detect(small) == [] and [d.tag_id for d in detector.full.detect(small)] == [5]
+    assert [d.tag_id for d in detector.fast.detect(both)] == [6]
     assert [d.tag_id for d in detector.detect(small, wanted=[5])] == [5]
+    assert sorted(d.tag_id for d in detector.detect(both, wanted=[5, 6], expected=[5, 6])) == [5, 6]
+    assert detector.passes == {"fast": 2, "full": 2}
     monkeypatch.setattr(detector.full, "detect", lambda gray: pytest.fail("a second pass"))
-    assert [d.tag_id for d in detector.detect(large, wanted=[5])] == [5]
+    assert [d.tag_id for d in detector.detect(large, wanted=[6])] == [6]
+    assert [d.tag_id for d in detector.detect(both, wanted=[5, 6], expected=[6])] == [6]
     undecimated = ViewDetector("tag36h11", 1.0)
     assert undecimated.full is undecimated.fast  # one pass
     with pytest.raises(ValueError, match="view_quad_decimate"):

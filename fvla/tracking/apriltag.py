@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import ctypes
+from collections import Counter
 from dataclasses import dataclass
 from typing import Collection
 
@@ -104,21 +105,28 @@ class TagDetector:
 class ViewDetector:
     """Detection in a magnified view, faster: quads found at ``quad_decimate`` (pupil-apriltags
     takes 1, 1.5 or a whole number; their edges are still refined at full resolution), and the
-    view searched again at full resolution when that finds none of the tags looked for well
-    enough to use (decimation loses a few tags, mostly steeply tilted or small ones, or decodes
-    them with too low a margin, and a gripper must not be lost for it). ``detect(gray, wanted,
-    min_margin, max_hamming)``; the other arguments as :class:`TagDetector`'s."""
+    view searched again at full resolution where that pass misses a tag the caller expects (the
+    tracker: those its gripper showed in the last frame) or finds none of those looked for well
+    enough to use. Decimation loses a few tags outright, mostly steeply tilted or small ones, or
+    decodes them with too low a margin; a gripper must lose neither its pose nor its tags for it.
+    ``detect(gray, wanted, min_margin, max_hamming, expected)``; the other arguments as
+    :class:`TagDetector`'s."""
 
     def __init__(self, family: str, quad_decimate: float, **settings):
         self.fast = TagDetector(family, quad_decimate=quad_decimate, **settings)
         self.full = TagDetector(family, **settings) if quad_decimate > 1 else self.fast
+        self.passes = Counter()  # "fast", "full": views searched by each pass, for benchmarks
 
     def detect(self, gray: np.ndarray, wanted: Collection[int], min_margin: float = 0.0,
-               max_hamming: int = 2) -> list[TagDetection]:
+               max_hamming: int = 2, expected: Collection[int] = ()) -> list[TagDetection]:
         found = self.fast.detect(gray)
-        if self.full is not self.fast and not any(
-                d.tag_id in wanted and d.decision_margin >= min_margin and d.hamming <= max_hamming for d in found):
-            found = self.full.detect(gray)
+        self.passes["fast"] += 1
+        if self.full is self.fast:
+            return found
+        usable = {d.tag_id for d in found if d.decision_margin >= min_margin and d.hamming <= max_hamming}
+        if usable.isdisjoint(wanted) or not usable.issuperset(expected):
+            self.passes["full"] += 1
+            return self.full.detect(gray)
         return found
 
 

@@ -140,15 +140,18 @@ def naive_poses(video: Path, camera: FisheyeCamera, grippers: list[Gripper], eve
 
 
 def tracking_only_fps(video: Path, camera: FisheyeCamera, grippers: list[Gripper], config: DetectConfig,
-                      frames: int = 120) -> float:
-    """The tracker alone, on frames decoded beforehand (what decoding leaves it)."""
+                      frames: int = 120) -> tuple[float, float]:
+    """The tracker alone, on frames decoded beforehand (what decoding leaves it): frames/s, and
+    the share of tracking views searched a second time at full resolution."""
     with FrameReader(video, "grey") as reader:
         decoded = [(f.t_ns, f.image) for f, _ in zip(reader, range(frames))]
     tracker = GripperTracker(camera, grippers, config)
     started = time.perf_counter()
     for t_ns, image in decoded:
         tracker.process(t_ns, image)
-    return len(decoded) / (time.perf_counter() - started)
+    fps = len(decoded) / (time.perf_counter() - started)
+    passes = tracker.view_detector.passes
+    return fps, passes["full"] / max(passes["fast"], 1)
 
 
 def decode_fps(video: Path) -> float:
@@ -208,7 +211,7 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
         base_s += len(frames) / fps
         decode_s += record.frames / decode_fps(folder / record.source)
         n_frames += record.frames
-    track_fps = tracking_only_fps(folder / records[0].source, camera, grippers, config)
+    track_fps, second_passes = tracking_only_fps(folder / records[0].source, camera, grippers, config)
     on_base = {k: v for k, v in truth.items() if k[:2] in base_frames}
     base_acc, ours_on_base = accuracy(base, on_base), accuracy(ours, on_base)
     ours_fps, base_fps = n_frames / ours_s, len(base_frames) / base_s
@@ -221,6 +224,7 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
         "ours_on_baseline_frames": ours_on_base,
         "decode_only_fps": round(n_frames / decode_s, 1),
         "tracking_only_fps": round(track_fps, 1),  # first episode, frames decoded beforehand
+        "view_second_pass_share": round(second_passes, 3),  # there: views searched again undecimated
         "p95_mm_ratio": round(base_acc.get("p95_mm", np.nan) / max(ours_on_base.get("p95_mm", np.nan), 1e-9), 2),
         "median_mm_ratio": round(base_acc.get("median_mm", np.nan) / max(ours_on_base.get("median_mm", np.nan), 1e-9), 2),
         "fps_ratio": round(ours_fps / base_fps, 1),

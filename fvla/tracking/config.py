@@ -14,11 +14,10 @@ class DetectConfig:
     min_white_black_diff: int = 15  # grey levels of local contrast a pixel needs to be part of a
     # quad: the library's 5 lets sensor noise in flat regions make most of the detector's work
     detector_threads: int = 1  # per view; views are small, and the decoder holds the other core
-    view_quad_decimate: float = 1.0  # pupil's quad_decimate in the magnified tracking views (1: none).
-    # 1.5 finds quads a third faster and a view in which it finds none of its gripper's tags well
-    # enough is searched again undecimated, but it loses some tags outright (steeply tilted, small):
-    # on an 875 px camera a gripper seen by two tags instead of four was never posed. The search
-    # crops are never decimated.
+    view_quad_decimate: float = 1.5  # pupil's quad_decimate in the magnified tracking views (1: none):
+    # quads found a third faster. Decimation loses some tags outright (steeply tilted, small), so a
+    # view whose decimated pass misses a tag its gripper showed in the last frame, or finds none of
+    # its tags well enough, is searched again undecimated. The search crops are never decimated.
 
     # -- the tracking view: one magnified view around each gripper's predicted pose -------------
     target_tag_px: float = 24.0  # magnify until the smallest facing tag spans about this (3 px a module

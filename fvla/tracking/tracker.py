@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections import Counter, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -87,6 +87,7 @@ class _Track:
     history: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (t_ns, T_cam_gripper)
     out_of_view: bool = False  # its last prediction left the valid field
     sigma_px: float | None = None  # the image's own blur in its view, as its tags' last fit found it
+    last_ids: frozenset[int] = frozenset()  # its tags that passed screening in the last frame
 
     def unseen_s(self, t_ns: int) -> float:
         """Seconds since its last measurement (inf before the first)."""
@@ -138,7 +139,7 @@ class GripperTracker:
             track.out_of_view = view is None
             if view is not None:
                 views[name].append(f"track:{name}")
-                seen[name] += self._detect_view(grey, view, f"track:{name}", track, t_ns, P)
+                seen[name] += self._detect_view(grey, view, f"track:{name}", track, t_ns, P, track.last_ids)
 
         missing = [t for t in self.tracks if not _usable(seen[t.gripper.name], t.gripper)]
         if missing:
@@ -154,7 +155,9 @@ class GripperTracker:
                     seen[name] += tags
                     continue
                 view = gripper_view(self.camera, track.gripper, seed.T_cam_gripper, self.config)
-                again = self._detect_view(grey, view, f"track:{name}", track, t_ns, None) if view is not None else []
+                found_ids = {s.tag_id for s in tags if not s.rejected}
+                again = (self._detect_view(grey, view, f"track:{name}", track, t_ns, None, found_ids)
+                         if view is not None else [])
                 views[name].append(f"track:{name}")
                 seen[name] += again if _usable(again, track.gripper) else tags
         self._first = False
@@ -188,11 +191,13 @@ class GripperTracker:
         return math.radians(min(c.unseen_pad_deg_per_s * lost_s, c.unseen_pad_max_deg))
 
     def _detect_view(self, grey: np.ndarray, view: VirtualView, name: str, track: _Track, t_ns: int,
-                     prediction: np.ndarray | None) -> list[TagSeen]:
+                     prediction: np.ndarray | None, expected: Collection[int]) -> list[TagSeen]:
+        """The gripper's tags in one view, in fisheye pixels; ``expected``: the tags it should
+        show (a view's decimated pass that misses one is searched again at full resolution)."""
         image = self.renderer.local_view(grey, view)
         mine = []
         for d in self.view_detector.detect(image, track.gripper.all_tag_ids(), self.config.min_decision_margin,
-                                           self.config.max_hamming):
+                                           self.config.max_hamming, expected):
             if self.owner.get(d.tag_id) is not track:
                 if d.tag_id not in self.owner:
                     self.unowned[d.tag_id] += 1
@@ -277,6 +282,7 @@ class GripperTracker:
         """The pose from the body's tags; the fingers' tags ride along (they measure the opening
         once the pose is known) with only their own screening's verdict."""
         name = track.gripper.name
+        track.last_ids = frozenset(s.tag_id for s in seen if not s.rejected)
         body = set(track.gripper.tag_ids)
         tags = [s for s in seen if s.tag_id in body]
         finger = [s for s in seen if s.tag_id not in body]
