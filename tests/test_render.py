@@ -17,6 +17,7 @@ from fvla.collect.scene import great_circle_shader, render_fisheye
 from fvla.errors import FvlaError
 from fvla.render import Renderer, RenderConfig, VirtualView, front_camera_view, point_view, random_view
 from fvla.render.batched import BatchedRenderer
+from fvla.render.renderer import remap_grid_steps
 from fvla.render.warp import OUTSIDE_PX, exact_source_map, source_map, source_maps, view_cos_theta
 
 DARK, LIGHT = 0.1, 0.9
@@ -231,7 +232,7 @@ def test_views_rendered_together_are_the_views_rendered_alone(cam_paper):
     for k, view in enumerate(views):
         rays, valid = renderer.local_token_rays(view)
         assert np.allclose(obs.token_rays_cam[1 + k], rays, atol=1e-12) and np.array_equal(obs.token_valid[1 + k], valid)
-        # Alone, a view may get fewer knots: the images differ by what 1/32 px moves a grey level.
+        # Alone, a view may get fewer knots: the images differ by what the maps do, under 0.05 px.
         alone = renderer.local_view(image, view).astype(int)
         assert np.abs(obs.local_images[k].astype(int) - alone).max() <= 1
     with pytest.raises(ValueError, match="views of one size"):
@@ -260,12 +261,14 @@ def test_random_views_cover_the_valid_field(cam_paper):
     assert abs(cos_median - (1 + math.cos(cam_paper.theta_max_rad)) / 2) < 0.05
 
 
-@pytest.mark.parametrize("global_filter", ["bilinear", "area"])
-def test_torch_path_matches_the_cpu_path(cam_small, global_filter):
+@pytest.mark.parametrize("global_filter,channels", [("bilinear", 3), ("area", 3), ("bilinear", 1)])
+def test_torch_path_matches_the_cpu_path(cam_small, global_filter, channels):
     scene = great_circle_shader(normalize(np.array([[1.0, 0.3, 0.2], [0.1, 1.0, -0.4], [0.3, -0.2, 1.0]])),
                                 edge_width_rad=3.0 / 175.0)
     frames = np.stack([render_fisheye(cam_small, scene),
                        np.random.default_rng(1).integers(0, 256, (600, 640, 3), dtype=np.uint8)])
+    if channels == 1:  # grey frames take the CPU path's other sampler (float maps)
+        frames = np.ascontiguousarray(frames[..., 1])
     config = RenderConfig(global_filter=global_filter)
     cpu = Renderer(cam_small, config)
     views = [[VirtualView.from_fov(direction(30, 10), 55.0), VirtualView.from_fov(direction(100, 200), 70.0)],
@@ -274,12 +277,33 @@ def test_torch_path_matches_the_cpu_path(cam_small, global_filter):
     local = batched.local_views(torch.from_numpy(frames), views).numpy()
     glob = batched.global_views(frames).numpy()
     for b in range(2):
-        diff = np.abs(glob[b].astype(int) - cpu.global_view(frames[b]).astype(int))
-        assert diff.max() <= 1
+        cpu_global = cpu.global_view(frames[b])
+        assert np.abs(glob[b].reshape(cpu_global.shape).astype(int) - cpu_global.astype(int)).max() <= 1
         cpu_local = cpu.local_views(frames[b], views[b])  # a frame's views together, as both paths make them
         for k in range(2):
-            diff = np.abs(local[b, k].astype(int) - cpu_local[k].astype(int))
+            diff = np.abs(local[b, k].reshape(cpu_local[k].shape).astype(int) - cpu_local[k].astype(int))
             assert diff.max() <= 1, (b, k, diff.max())
+
+
+def test_grey_views_are_sampled_where_the_map_says(cam_small):
+    """A grey frame's local view is the bilinear interpolation at the map's own positions
+    (where this OpenCV samples float maps exactly), within rounding: no 1/32 px grid, whose
+    error on a frame of random pixels reaches several grey levels."""
+    if remap_grid_steps(1):
+        pytest.skip("this OpenCV samples float maps on a 1/32 px grid")
+    frame = np.random.default_rng(2).integers(0, 256, (600, 640), dtype=np.uint8)
+    view = VirtualView.from_fov(direction(40, 30), 60.0)
+    map_x, map_y = source_map(cam_small, view)
+    x0, y0 = np.floor(map_x).astype(int), np.floor(map_y).astype(int)
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 < 639) & (y0 < 599)
+    fx, fy, x0, y0 = map_x[inside] - x0[inside], map_y[inside] - y0[inside], x0[inside], y0[inside]
+    g = frame.astype(float)
+    exact = (g[y0, x0] * (1 - fx) * (1 - fy) + g[y0, x0 + 1] * fx * (1 - fy)
+             + g[y0 + 1, x0] * (1 - fx) * fy + g[y0 + 1, x0 + 1] * fx * fy)
+    grey = Renderer(cam_small).local_view(frame, view)[inside].astype(float)
+    assert inside.mean() > 0.9 and np.abs(grey - exact).max() <= 0.51
+    colour = Renderer(cam_small).local_view(np.repeat(frame[..., None], 3, axis=2), view)[inside][:, 0]
+    assert np.abs(colour - exact).max() > 2  # the colour path's fixed-point maps: on the 1/32 px grid
 
 
 def _worst_line_residual_px(corners: np.ndarray, rows: int, cols: int) -> float:

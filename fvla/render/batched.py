@@ -2,8 +2,8 @@
 CPU or a GPU.
 
 The maps are the CPU path's (the same coarse-grid warp of :mod:`fvla.render.warp`), snapped to
-OpenCV's 1/32-px interpolation table, so that both paths give the same images within one grey
-level. Token rays do not depend on the device: take them from :class:`Renderer`.
+the sub-pixel grid the CPU path's ``cv2.remap`` samples on (1/32 px, or none for grey frames in
+OpenCV 5), so that both paths give the same images within one grey level. Token rays do not depend on the device: take them from :class:`Renderer`.
 """
 
 from __future__ import annotations
@@ -17,11 +17,10 @@ import torch.nn.functional as F
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
+from fvla.render.renderer import remap_grid_steps
 from fvla.render.views import GlobalLayout, VirtualView
 from fvla.render.warp import source_maps
 
-# cv2.remap's bilinear weights come from a table of 32 sub-pixel steps (INTER_TAB_SIZE).
-_OPENCV_SUBPIXEL_STEPS = 32
 
 
 def _area_matrix(n_src: int, n_dst: int) -> np.ndarray:
@@ -65,13 +64,14 @@ class BatchedRenderer:
         """(N, C, S, S) float back to (N, S, S, C) uint8, rounding as OpenCV does."""
         return x.round().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
 
-    def grids(self, views: Sequence[VirtualView]) -> torch.Tensor:
+    def grids(self, views: Sequence[VirtualView], channels: int = 3) -> torch.Tensor:
         """Views' sampling grids for ``grid_sample`` (align_corners=True), (V, S, S, 2), their maps
-        made in one pass as the CPU path makes an observation's."""
+        made in one pass as the CPU path makes an observation's, for frames of ``channels``."""
         map_x, map_y = source_maps(self.camera, views, self.config)
-        steps = _OPENCV_SUBPIXEL_STEPS
         xy = np.stack((map_x, map_y), axis=-1).astype(np.float64)
-        xy = np.round(xy * steps) / steps
+        steps = remap_grid_steps(channels)
+        if steps:
+            xy = np.round(xy * steps) / steps
         xy = xy / [self.camera.width - 1, self.camera.height - 1] * 2.0 - 1.0
         return torch.from_numpy(xy.astype(np.float32))
 
@@ -98,7 +98,7 @@ class BatchedRenderer:
         n_views = len(views[0])
         if n_views == 0:
             raise FvlaError("no local views requested")
-        grids = torch.cat([self.grids(frame_views) for frame_views in views])
+        grids = torch.cat([self.grids(frame_views, x.shape[1]) for frame_views in views])
         grids = grids.to(self.device).view(x.shape[0], n_views, *grids.shape[1:])
         # One grid_sample per batch: each frame samples all its views as one tall grid.
         tall = grids.reshape(x.shape[0], n_views * grids.shape[2], grids.shape[3], 2)

@@ -4,7 +4,9 @@ Renders the full observation of a 1944x1944 frame (global view + two focal-track
 + their token rays) on one CPU core, and, interleaved with it in the same run, the baseline for
 one local view:
 ``cv2.fisheye.initUndistortRectifyMap`` with the view's rotation and intrinsics, then
-``cv2.remap``. Maps are recomputed every frame, as they are when the views follow moving hands.
+``cv2.remap``, with fixed-point maps (``CV_16SC2``, OpenCV's usual advice) and with float maps
+(``CV_32FC1``), the faster of the two counting as the baseline. Maps are recomputed every frame,
+as they are when the views follow moving hands.
 Prints one JSON line.
 """
 
@@ -51,10 +53,11 @@ def _interleaved_median_ms(fns: dict[str, Callable[[], object]], repeats: int) -
     return {name: statistics.median(t) * 1e3 for name, t in times.items()}
 
 
-def opencv_local_view(camera: FisheyeCamera, image: np.ndarray, view: VirtualView) -> np.ndarray:
+def opencv_local_view(camera: FisheyeCamera, image: np.ndarray, view: VirtualView,
+                      map_type: int = cv2.CV_16SC2) -> np.ndarray:
     """The baseline: OpenCV's own fisheye rectification into the view (wrong past 90°)."""
     map1, map2 = cv2.fisheye.initUndistortRectifyMap(
-        camera.K, camera.D, view.R_cam_view.T, view.K, (view.width_px, view.height_px), cv2.CV_16SC2)
+        camera.K, camera.D, view.R_cam_view.T, view.K, (view.width_px, view.height_px), map_type)
     return cv2.remap(image, map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
@@ -68,19 +71,21 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
     renderer = Renderer(camera, config)
     views = bench_views(camera, config)
     # The floor any map-then-sample route shares: cv2.remap alone with the maps made beforehand.
-    map_xy, map_frac = renderer.view_maps(views[0])
+    maps = source_map(camera, views[0], config)
+    if image.ndim == 3:  # as the renderer samples a colour frame
+        maps = cv2.convertMaps(*maps, cv2.CV_16SC2)
     with threadpool_limits(limits=1):
         cv2.setNumThreads(1)
         ms = _interleaved_median_ms({
             "observation": lambda: renderer.observe(image, views),
             "local": lambda: renderer.local_view(image, views[0]),
-            "baseline": lambda: opencv_local_view(camera, image, views[0]),
+            "baseline_fixed": lambda: opencv_local_view(camera, image, views[0], cv2.CV_16SC2),
+            "baseline_float": lambda: opencv_local_view(camera, image, views[0], cv2.CV_32FC1),
             "global": lambda: renderer.global_view(image),
-            "sampling": lambda: cv2.remap(image, map_xy, map_frac, cv2.INTER_LINEAR,
-                                          borderMode=cv2.BORDER_CONSTANT),
+            "sampling": lambda: cv2.remap(image, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
         }, repeats)
-    obs_ms, local_ms, base_ms, global_ms, sample_ms = (
-        ms[k] for k in ("observation", "local", "baseline", "global", "sampling"))
+    obs_ms, local_ms, global_ms, sample_ms = (ms[k] for k in ("observation", "local", "global", "sampling"))
+    base_ms = min(ms["baseline_fixed"], ms["baseline_float"])
     map_error = 0.0
     for view in views:
         map_x, map_y = source_map(camera, view, config)
@@ -92,6 +97,7 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
         "local_fov_deg": [round(v.hfov_deg, 1) for v in views],
         "observation_ms": round(obs_ms, 4), "local_view_ms": round(local_ms, 4),
         "global_view_ms": round(global_ms, 4), "opencv_baseline_ms": round(base_ms, 4),
+        "opencv_fixed_maps_ms": round(ms["baseline_fixed"], 4), "opencv_float_maps_ms": round(ms["baseline_float"], 4),
         "speedup_vs_opencv": round(base_ms / local_ms, 2),
         "sampling_only_ms": round(sample_ms, 4),
         "speedup_bound_free_map": round(base_ms / sample_ms, 2),

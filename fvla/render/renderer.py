@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Sequence
 
 import cv2
@@ -73,32 +74,29 @@ class Renderer:
 
     # -- local views -----------------------------------------------------------------------
 
-    def view_maps(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
-        """The fixed-point ``cv2.remap`` maps of a view (OpenCV's 1/32-px interpolation table)."""
-        map_xy, map_frac = self.views_maps([view])
-        return map_xy[0], map_frac[0]
-
-    def views_maps(self, views: Sequence[VirtualView]) -> tuple[np.ndarray, np.ndarray]:
-        """The fixed-point maps of views of one size, (V, H, W, 2) int16 and (V, H, W) uint16,
-        made in one pass (:func:`~fvla.render.warp.source_maps`)."""
-        map_x, map_y = source_maps(self.camera, views, self.config)
-        n_views, height, width = map_x.shape
-        map_xy, map_frac = cv2.convertMaps(map_x.reshape(-1, width), map_y.reshape(-1, width), cv2.CV_16SC2)
-        return map_xy.reshape(n_views, height, width, 2), map_frac.reshape(n_views, height, width)
-
     def local_view(self, image: np.ndarray, view: VirtualView) -> np.ndarray:
         """Sample the view bilinearly from the frame; pixels whose rays leave the valid field
         or the image are black."""
         return self.local_views(image, [view])[0]
 
     def local_views(self, image: np.ndarray, views: Sequence[VirtualView]) -> tuple[np.ndarray, ...]:
-        """:meth:`local_view` of views of one size, their maps made together."""
+        """:meth:`local_view` of views of one size, their maps made together. A grey frame is
+        sampled from the float maps as they are, a colour one from fixed-point maps
+        (``cv2.convertMaps``, samples on a 1/32 px grid): OpenCV 5's ``cv2.remap`` samples float
+        maps exactly and, on one channel, in two thirds of the time, but on three it takes
+        longer than converting the maps and sampling those (see :func:`remap_grid_steps`)."""
         self.check_image(image)
         if not views:
             return ()
-        map_xy, map_frac = self.views_maps(views)
-        return tuple(cv2.remap(image, xy, frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                     for xy, frac in zip(map_xy, map_frac))
+        map_x, map_y = source_maps(self.camera, views, self.config)
+        if _channels(image) == 1:
+            maps = zip(map_x, map_y)
+        else:
+            n_views, height, width = map_x.shape
+            map_xy, map_frac = cv2.convertMaps(map_x.reshape(-1, width), map_y.reshape(-1, width), cv2.CV_16SC2)
+            maps = zip(map_xy.reshape(n_views, height, width, 2), map_frac.reshape(n_views, height, width))
+        return tuple(cv2.remap(image, a, b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                     for a, b in maps)
 
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
@@ -139,3 +137,25 @@ class Renderer:
         if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
             raise FvlaError(f"expected an image array (H, W) or (H, W, C), got {type(image).__name__}")
         self.camera.check_image_size(image.shape[1], image.shape[0])
+
+
+def _channels(image: np.ndarray) -> int:
+    return 1 if image.ndim == 2 else image.shape[2]
+
+
+def remap_grid_steps(channels: int) -> int:
+    """The grid :meth:`Renderer.local_views` puts its samples on, in steps a pixel, for a frame
+    of ``channels`` channels: 0 where they fall exactly where the map says. Colour frames go
+    through fixed-point maps (OpenCV's 32-step table, INTER_TAB_SIZE); grey ones through float
+    maps, which OpenCV 5 samples exactly and OpenCV 4 snaps to that table."""
+    return _float_map_steps() if channels == 1 else 32
+
+
+@lru_cache(maxsize=1)
+def _float_map_steps() -> int:
+    """An edge sampled 1/64 px past its dark side: exact bilinear weights give 255/64, about
+    4 grey levels; a 1/32 px grid, 0 or 8."""
+    edge = np.zeros((2, 8), np.uint8)
+    edge[:, 4:] = 255
+    x, y = np.full((1, 1), 3 + 1 / 64, np.float32), np.zeros((1, 1), np.float32)
+    return 0 if int(cv2.remap(edge, x, y, cv2.INTER_LINEAR)[0, 0]) == 4 else 32

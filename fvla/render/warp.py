@@ -91,8 +91,7 @@ def source_maps(camera: FisheyeCamera, views: Sequence[VirtualView],
     knots are projected together and filled in by one pair of matrix products, so a second
     view costs its arithmetic, not a second round of numpy calls (which cost more than the
     arithmetic on a core that has just woken, as a control loop's does every period). The x
-    maps are one contiguous block and the y maps another: ``cv2.convertMaps`` takes them all
-    at once.
+    maps are one contiguous block and the y maps another.
 
     The views share the knot grid the widest of them needs (a finer grid only lowers the
     error). Views wider than about 86° (f < ``config.exact_map_min_focal_px`` at 224 px) bend
@@ -112,7 +111,7 @@ def source_maps(camera: FisheyeCamera, views: Sequence[VirtualView],
     knot_rays = knot_offsets(width_px, height_px, knots) @ ray_matrices(views).transpose(0, 2, 1)
     knot_px, knot_theta = project_kannala_brandt(camera.K, camera.D, knot_rays)
     # float32 products are four times faster, and exact to about 5e-4 px on a 2000 px frame,
-    # well inside the 1/32 px of cv2.remap's interpolation table.
+    # a hundredth of what the cubics may err.
     knot_xy = knot_px.astype(np.float32).reshape(n_views, n, n, 2)
     # Columns ordered (x or y, view, knot column): one product along the view's height...
     rows = catmull_rom_matrix(height_px, knots) @ knot_xy.transpose(1, 3, 0, 2).reshape(n, 2 * n_views * n)
