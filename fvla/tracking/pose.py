@@ -21,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from fvla.calibrate import se3
-from fvla.calibrate.camera import FisheyeCamera, project_jacobian
+from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.calibrate.pnp import pnp_on_rays
+from fvla.tracking import pose_kernel
 from fvla.tracking.config import DetectConfig
 
 
@@ -96,58 +97,15 @@ def refine_pose(camera: FisheyeCamera, T: np.ndarray, points_obj: np.ndarray, uv
     """Levenberg-Marquardt on the fisheye reprojection error, the pose perturbed on the left
     (``exp(δ) T``, δ = (ω, v) in the camera frame), Huber-weighted; ``weights`` (N, 2, 2), if
     given, multiply each corner's residual first (:func:`blur_weights`). It stops once a step
-    moves the pose by less than ``_STEP_TOLERANCE`` (radians, metres) or the cost stalls."""
-    lam = 1e-6
-    R, t = T[:3, :3], T[:3, 3]
-    n = len(points_obj)
-
-    def residuals(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        p = points_obj @ R.T + t
-        uv, J = project_jacobian(camera.K, camera.D, p)
-        r = uv - uv_px
-        if weights is not None:
-            r, J = np.einsum("nij,nj->ni", weights, r), weights @ J
-        return r.ravel(), p, J
-
-    def cost(r: np.ndarray) -> float:
-        a = np.abs(r)
-        return float(np.sum(np.where(a <= huber_px, 0.5 * a * a, huber_px * (a - 0.5 * huber_px))))
-
-    r, p, J_proj = residuals(R, t)
-    c = cost(r)
-    J = np.empty((n, 2, 6))
-    for _ in range(iterations):
-        # d(uv)/dδ: the rotation part is a^T (-[p]x) = p x a for each row a of d(uv)/dp
-        x, y, z = p[:, None, 0], p[:, None, 1], p[:, None, 2]
-        a0, a1, a2 = J_proj[..., 0], J_proj[..., 1], J_proj[..., 2]
-        J[..., 0] = y * a2 - z * a1
-        J[..., 1] = z * a0 - x * a2
-        J[..., 2] = x * a1 - y * a0
-        J[..., 3:] = J_proj
-        J6 = J.reshape(-1, 6)
-        a = np.abs(r)
-        w = np.minimum(1.0, huber_px / np.maximum(a, 1e-12))
-        Jw = J6 * w[:, None]
-        H = Jw.T @ J6
-        g = Jw.T @ r
-        damping = np.diag(np.diag(H) + 1e-9)
-        for _ in range(10):  # λ starts near Gauss-Newton (what a good start needs), x10 per failed step
-            step = np.linalg.solve(H + lam * damping, -g)
-            if max(abs(float(v)) for v in step) < _STEP_TOLERANCE:
-                return se3.transform(R, t)  # converged: the step would move no corner
-            dR = se3.rotation_from_rotvec(step[:3])
-            R_new, t_new = dR @ R, dR @ t + step[3:]
-            r_new, p_new, J_new = residuals(R_new, t_new)
-            c_new = cost(r_new)
-            if c_new < c:
-                converged = c - c_new < 1e-5 * c
-                R, t, r, p, J_proj, c, lam = R_new, t_new, r_new, p_new, J_new, c_new, max(lam / 10, 1e-7)
-                break
-            lam *= 10
-        else:
-            break
-        if converged:
-            break
+    moves the pose by less than ``_STEP_TOLERANCE`` (radians, metres) or the cost stalls. The
+    loop is compiled (pose_kernel.py)."""
+    points = np.ascontiguousarray(points_obj, dtype=np.float64)
+    if weights is None:
+        weights = np.broadcast_to(np.eye(2), (len(points), 2, 2))
+    R, t = pose_kernel.refine(points, np.ascontiguousarray(uv_px, dtype=np.float64),
+                              np.ascontiguousarray(weights, dtype=np.float64), np.ascontiguousarray(T[:3, :3]),
+                              np.ascontiguousarray(T[:3, 3]), camera.K, np.asarray(camera.D, dtype=np.float64),
+                              float(huber_px), int(iterations), _STEP_TOLERANCE)
     return se3.transform(R, t)
 
 
