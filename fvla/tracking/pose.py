@@ -73,18 +73,10 @@ def blur_weights(motion_px: np.ndarray, blur_ref_px: float) -> np.ndarray:
 
 def _tag_rms(camera: FisheyeCamera, poses: np.ndarray, corners: _Corners) -> np.ndarray:
     """(C, n) RMS corner error of each tag under each of C poses (inf for a tag behind the
-    lens, outside its field, or turned away from it)."""
-    R, t = poses[:, :3, :3], poses[:, :3, 3]
-    pts = np.einsum("cij,mj->cmi", R, corners.points_gripper) + t[:, None]
-    proj, valid = camera.project(pts.reshape(-1, 3))
-    n = len(corners.ids)
-    err = np.sum((proj.reshape(len(poses), -1, 2) - corners.uv_px) ** 2, axis=-1).reshape(len(poses), n, 4)
-    rms = np.sqrt(err.mean(axis=-1))
-    centres = np.einsum("cij,mj->cmi", R, corners.centres_gripper) + t[:, None]
-    normals = np.einsum("cij,mj->cmi", R, corners.normals_gripper)
-    bad = ~valid.reshape(len(poses), n, 4).all(axis=-1) | (np.sum(centres * normals, axis=-1) >= 0)
-    rms[bad] = np.inf
-    return rms
+    lens, outside its field, or turned away from it); compiled (pose_kernel.py)."""
+    return pose_kernel.tag_rms(np.ascontiguousarray(poses, dtype=np.float64), corners.points_gripper,
+                               corners.uv_px, corners.centres_gripper, corners.normals_gripper, camera.K,
+                               np.asarray(camera.D, dtype=np.float64), camera.theta_max_rad)
 
 
 # A refinement step this small (1e-6 rad, 1 µm) moves no corner by more than a few

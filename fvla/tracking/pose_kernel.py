@@ -137,3 +137,42 @@ def refine(points: np.ndarray, uv: np.ndarray, weights: np.ndarray, R0: np.ndarr
         if not accepted or converged:
             break
     return R, t
+
+
+@numba.njit(cache=True, nogil=True)
+def tag_rms(poses: np.ndarray, points: np.ndarray, uv: np.ndarray, centres: np.ndarray, normals: np.ndarray,
+            K: np.ndarray, D: np.ndarray, theta_max: float) -> np.ndarray:
+    """(C, n) RMS corner error of each of n tags (``points``, ``uv``: 4 corners each, stacked)
+    under each of C ``poses`` (C, 4, 4); inf for a tag with a corner at the origin, outside the
+    field (θ > ``theta_max``) or off to infinity, or whose front faces away from the lens."""
+    n = centres.shape[0]
+    out = np.empty((poses.shape[0], n))
+    fx, k01, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    k1, k2, k3, k4 = D[0], D[1], D[2], D[3]
+    for c in range(poses.shape[0]):
+        R = poses[c, :3, :3]
+        t = poses[c, :3, 3]
+        for m in range(n):
+            facing = 0.0
+            for j in range(3):
+                centre = R[j, 0] * centres[m, 0] + R[j, 1] * centres[m, 1] + R[j, 2] * centres[m, 2] + t[j]
+                normal = R[j, 0] * normals[m, 0] + R[j, 1] * normals[m, 1] + R[j, 2] * normals[m, 2]
+                facing += centre * normal
+            bad = facing >= 0.0
+            err = 0.0
+            for q in range(4 * m, 4 * m + 4):
+                X = points[q]
+                x = R[0, 0] * X[0] + R[0, 1] * X[1] + R[0, 2] * X[2] + t[0]
+                y = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
+                z = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
+                r = math.sqrt(x * x + y * y)
+                theta = math.atan2(r, z)
+                t2 = theta * theta
+                s = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) / max(r, 1e-300)
+                u = (fx * x + k01 * y) * s + cx
+                v = fy * y * s + cy
+                if not (theta <= theta_max + 1e-12 and (r > 0.0 or z > 0.0) and math.isfinite(u) and math.isfinite(v)):
+                    bad = True
+                err += (u - uv[q, 0]) ** 2 + (v - uv[q, 1]) ** 2
+            out[c, m] = math.inf if bad else math.sqrt(err / 4.0)
+    return out
