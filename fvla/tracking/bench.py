@@ -41,6 +41,7 @@ from fvla.tracking.apriltag import TagDetector
 from fvla.tracking.config import DetectConfig
 from fvla.errors import FvlaError
 from fvla.files import write_text_atomic
+from fvla.threads import one_thread
 from fvla.tracking.detect import detect
 from fvla.tracking.tracker import GripperTracker
 
@@ -146,10 +147,11 @@ def tracking_only_fps(video: Path, camera: FisheyeCamera, grippers: list[Gripper
     with FrameReader(video, "grey") as reader:
         decoded = [(f.t_ns, f.image) for f, _ in zip(reader, range(frames))]
     tracker = GripperTracker(camera, grippers, config)
-    started = time.perf_counter()
-    for t_ns, image in decoded:
-        tracker.process(t_ns, image)
-    fps = len(decoded) / (time.perf_counter() - started)
+    with one_thread():  # as detect runs it
+        started = time.perf_counter()
+        for t_ns, image in decoded:
+            tracker.process(t_ns, image)
+        fps = len(decoded) / (time.perf_counter() - started)
     passes = tracker.view_detector.passes
     return fps, passes["full"] / max(passes["fast"], 1)
 
@@ -171,6 +173,7 @@ class Detected:
     grippers: list[Gripper]
     summary: dict
     seconds: float  # the detect stage's run time (decoding included, ingest not)
+    cpu_seconds: float  # the CPU time it took, all its threads (the decoder's included)
 
 
 def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, work_name: str,
@@ -185,9 +188,10 @@ def detected_session(cache: Path, setup: Setup, episodes: int, seconds: float, w
     work = cache / setup.name / work_name
     shutil.rmtree(work, ignore_errors=True)
     ingest(folder, work, camera)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     summary = detect(work, camera, grippers, config)
-    return Detected(folder, work, camera, grippers, summary, time.perf_counter() - started)
+    return Detected(folder, work, camera, grippers, summary, time.perf_counter() - started,
+                    time.process_time() - cpu_started)
 
 
 def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int, cache: Path,
@@ -219,7 +223,8 @@ def bench_setup(setup: Setup, episodes: int, seconds: float, baseline_every: int
         "video": f"{camera.width}x{camera.height}", "fov_deg": camera.max_fov_deg, "tag_mm": setup.tag_mm,
         "bitrate_mbps": round(_bitrate_mbps(folder, records), 1),
         "episodes": episodes, "frames": n_frames,
-        "ours": {**accuracy(ours, truth), "fps": round(ours_fps, 1)},
+        "ours": {**accuracy(ours, truth), "fps": round(ours_fps, 1),
+                 "cpu_ms_per_frame": round(d.cpu_seconds / n_frames * 1e3, 1)},  # decoding included, all threads
         "baseline": {**base_acc, "fps": round(base_fps, 2), "frames": len(base_frames)},
         "ours_on_baseline_frames": ours_on_base,
         "decode_only_fps": round(n_frames / decode_s, 1),
