@@ -65,16 +65,15 @@ def _huber_cost(r: np.ndarray, huber_px: float) -> float:
 
 @numba.njit(cache=True, nogil=True)
 def _rotation(w: np.ndarray) -> np.ndarray:
-    """Rodrigues, as calibrate/se3.py's ``rotation_from_rotvec``."""
-    wx, wy, wz = w[0], w[1], w[2]
-    angle = math.sqrt(wx * wx + wy * wy + wz * wz)
-    if angle < 1e-12:
-        return np.array([[1.0, -wz, wy], [wz, 1.0, -wx], [-wy, wx, 1.0]])
-    kx, ky, kz = wx / angle, wy / angle, wz / angle
-    s, c1 = math.sin(angle), 1.0 - math.cos(angle)
-    return np.array([[1.0 - c1 * (ky * ky + kz * kz), c1 * kx * ky - s * kz, c1 * kx * kz + s * ky],
-                     [c1 * kx * ky + s * kz, 1.0 - c1 * (kx * kx + kz * kz), c1 * ky * kz - s * kx],
-                     [c1 * kx * kz - s * ky, c1 * ky * kz + s * kx, 1.0 - c1 * (kx * kx + ky * ky)]])
+    """exp([w]x), through the unit quaternion (cos |w|/2, sin |w|/2 w/|w|): the same rotation
+    as calibrate/se3.py's Rodrigues ``rotation_from_rotvec``."""
+    angle = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    # sin(|w|/2) / |w|, by its series near 0
+    k = 0.5 - angle * angle / 48.0 if angle < 1e-4 else math.sin(0.5 * angle) / angle
+    qw, qx, qy, qz = math.cos(0.5 * angle), k * w[0], k * w[1], k * w[2]
+    return np.array([[1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)],
+                     [2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)],
+                     [2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)]])
 
 
 @numba.njit(cache=True, nogil=True)
