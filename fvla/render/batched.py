@@ -3,7 +3,8 @@ CPU or a GPU.
 
 The maps are the CPU path's (the same coarse-grid warp of :mod:`fvla.render.warp`), snapped to
 the sub-pixel grid the CPU path's ``cv2.remap`` samples on (1/32 px, or none for grey frames in
-OpenCV 5), so that both paths give the same images within one grey level. Token rays do not depend on the device: take them from :class:`Renderer`.
+OpenCV 5), so that both paths give the same images within one grey level. Token rays do not
+depend on the device: take them from :class:`Renderer`.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ from fvla.render.config import RenderConfig
 from fvla.render.renderer import remap_grid_steps
 from fvla.render.views import GlobalLayout, VirtualView
 from fvla.render.warp import source_maps
-
 
 
 def _area_matrix(n_src: int, n_dst: int) -> np.ndarray:
