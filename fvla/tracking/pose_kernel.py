@@ -14,6 +14,17 @@ import numba
 import numpy as np
 
 
+@numba.njit(cache=True, inline="always")
+def _radial(x: float, y: float, z: float, D: np.ndarray) -> tuple[float, float, float, float]:
+    """r² = x² + y² (floored at 1e-24, so that s takes its limit on the axis), r, θ = atan2(r, z)
+    and s = θd / r: the model's pixel is (fx x + k01 y, fy y) s + (cx, cy)."""
+    r2 = max(x * x + y * y, 1e-24)
+    r = math.sqrt(r2)
+    theta = math.atan2(r, z)
+    t2 = theta * theta
+    return r2, r, theta, theta * (1.0 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3])))) / r
+
+
 @numba.njit(cache=True, nogil=True)
 def _residuals(points: np.ndarray, uv: np.ndarray, weights: np.ndarray, R: np.ndarray, t: np.ndarray,
                K: np.ndarray, D: np.ndarray, r: np.ndarray, p: np.ndarray, J: np.ndarray) -> None:
@@ -27,12 +38,9 @@ def _residuals(points: np.ndarray, uv: np.ndarray, weights: np.ndarray, R: np.nd
         y = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
         z = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
         p[i, 0], p[i, 1], p[i, 2] = x, y, z
-        r2 = max(x * x + y * y, 1e-24)
-        rr = math.sqrt(r2)
+        r2, _, theta, s = _radial(x, y, z, D)
         rho2 = r2 + z * z
-        theta = math.atan2(rr, z)
         t2 = theta * theta
-        s = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) / rr  # θd / r
         dtd = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
         a = (dtd * z / rho2 - s) / r2
         b = -dtd / rho2
@@ -147,7 +155,6 @@ def tag_rms(poses: np.ndarray, points: np.ndarray, uv: np.ndarray, centres: np.n
     n = centres.shape[0]
     out = np.empty((poses.shape[0], n))
     fx, k01, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    k1, k2, k3, k4 = D[0], D[1], D[2], D[3]
     for c in range(poses.shape[0]):
         R = poses[c, :3, :3]
         t = poses[c, :3, 3]
@@ -164,13 +171,11 @@ def tag_rms(poses: np.ndarray, points: np.ndarray, uv: np.ndarray, centres: np.n
                 x = R[0, 0] * X[0] + R[0, 1] * X[1] + R[0, 2] * X[2] + t[0]
                 y = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
                 z = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
-                r = math.sqrt(x * x + y * y)
-                theta = math.atan2(r, z)
-                t2 = theta * theta
-                s = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) / max(r, 1e-300)
+                _, _, theta, s = _radial(x, y, z, D)
                 u = (fx * x + k01 * y) * s + cx
                 v = fy * y * s + cy
-                if not (theta <= theta_max + 1e-12 and (r > 0.0 or z > 0.0) and math.isfinite(u) and math.isfinite(v)):
+                if not (theta <= theta_max + 1e-12 and (x * x + y * y > 0.0 or z > 0.0)
+                        and math.isfinite(u) and math.isfinite(v)):
                     bad = True
                 err += (u - uv[q, 0]) ** 2 + (v - uv[q, 1]) ** 2
             out[c, m] = math.inf if bad else math.sqrt(err / 4.0)
