@@ -18,7 +18,7 @@ from fvla.errors import FvlaError
 from fvla.render import Renderer, RenderConfig, VirtualView, front_camera_view, point_view, random_view
 from fvla.render.batched import BatchedRenderer
 from fvla.render.renderer import remap_grid_steps
-from fvla.render.warp import OUTSIDE_PX, exact_source_map, source_map, source_maps, view_cos_theta
+from fvla.render.warp import OUTSIDE_PX, exact_source_map, fixed_point_maps, source_map, source_maps, view_cos_theta
 
 DARK, LIGHT = 0.1, 0.9
 
@@ -237,6 +237,24 @@ def test_views_rendered_together_are_the_views_rendered_alone(cam_paper):
         assert np.abs(obs.local_images[k].astype(int) - alone).max() <= 1
     with pytest.raises(ValueError, match="views of one size"):
         source_maps(cam_paper, [views[0], VirtualView.from_fov(direction(0, 0), 40.0, 112, 112)])
+
+
+@pytest.mark.parametrize("camera_name", ["cam_paper", "cam_small"])
+def test_fixed_point_maps_are_opencvs_conversion_of_the_float_maps(camera_name, request):
+    """The colour path's maps, made straight from the knots, are what cv2.convertMaps makes of
+    the float maps, bit for bit: the cubics, the rim test and the exact maps of wide views alike."""
+    cam = request.getfixturevalue(camera_name)
+    views = [VirtualView.from_fov(direction(30, 10), 30.0), VirtualView.from_fov(direction(60, 200), 70.0),
+             VirtualView.from_fov(direction(106, 45), 50.0), VirtualView.from_fov(direction(20, 90), 100.0),
+             VirtualView.from_fov(direction(0, 0), 40.0)]
+    map_x, map_y = source_maps(cam, views)
+    map_xy, map_frac = fixed_point_maps(cam, views)
+    assert map_xy.shape == (5, 224, 224, 2) and map_xy.dtype == np.int16
+    assert map_frac.shape == (5, 224, 224) and map_frac.dtype == np.uint16
+    for k in range(len(views)):
+        cv_xy, cv_frac = cv2.convertMaps(map_x[k], map_y[k], cv2.CV_16SC2)
+        assert np.array_equal(map_xy[k], cv_xy) and np.array_equal(map_frac[k], cv_frac), k
+    assert (map_xy[2] == OUTSIDE_PX).any() and (map_frac.max() > 1000)
 
 
 def test_bad_images_and_views(cam_small):

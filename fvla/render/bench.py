@@ -28,7 +28,7 @@ from fvla.render.config import RenderConfig
 from fvla.render.focal import lead_view
 from fvla.render.renderer import Renderer
 from fvla.render.views import VirtualView
-from fvla.render.warp import exact_source_map, source_map
+from fvla.render.warp import exact_source_map, fixed_point_maps, source_map
 
 # Two tool points over the table and their velocities (m, m/s, camera frame): one hand
 # reaching at the reference speed, one nearly still.
@@ -71,9 +71,9 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
     renderer = Renderer(camera, config)
     views = bench_views(camera, config)
     # The floor any map-then-sample route shares: cv2.remap alone with the maps made beforehand.
-    maps = source_map(camera, views[0], config)
-    if image.ndim == 3:  # as the renderer samples a colour frame
-        maps = cv2.convertMaps(*maps, cv2.CV_16SC2)
+    # (grey frames are sampled from float maps, colour ones from fixed-point maps, as the renderer does)
+    maps = source_map(camera, views[0], config) if image.ndim == 2 else \
+        tuple(m[0] for m in fixed_point_maps(camera, views[:1], config))
     with threadpool_limits(limits=1):
         cv2.setNumThreads(1)
         ms = _interleaved_median_ms({

@@ -20,7 +20,7 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
 from fvla.render.views import GlobalLayout, VirtualView, centred_pixels, ray_matrices, token_centres_px
-from fvla.render.warp import source_maps
+from fvla.render.warp import fixed_point_maps, source_maps
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,20 +81,17 @@ class Renderer:
 
     def local_views(self, image: np.ndarray, views: Sequence[VirtualView]) -> tuple[np.ndarray, ...]:
         """:meth:`local_view` of views of one size, their maps made together. A grey frame is
-        sampled from the float maps as they are, a colour one from fixed-point maps
-        (``cv2.convertMaps``, samples on a 1/32 px grid): OpenCV 5's ``cv2.remap`` samples float
-        maps exactly and, on one channel, in two thirds of the time, but on three it takes
-        longer than converting the maps and sampling those (see :func:`remap_grid_steps`)."""
+        sampled from float maps, a colour one from fixed-point maps (samples on a 1/32 px
+        grid, :func:`~fvla.render.warp.fixed_point_maps`): OpenCV 5's ``cv2.remap`` samples
+        float maps exactly and, on one channel, in two thirds of the time, but on three it
+        takes longer than from fixed-point maps (see :func:`remap_grid_steps`)."""
         self.check_image(image)
         if not views:
             return ()
-        map_x, map_y = source_maps(self.camera, views, self.config)
         if _channels(image) == 1:
-            maps = zip(map_x, map_y)
+            maps = zip(*source_maps(self.camera, views, self.config))
         else:
-            n_views, height, width = map_x.shape
-            map_xy, map_frac = cv2.convertMaps(map_x.reshape(-1, width), map_y.reshape(-1, width), cv2.CV_16SC2)
-            maps = zip(map_xy.reshape(n_views, height, width, 2), map_frac.reshape(n_views, height, width))
+            maps = zip(*fixed_point_maps(self.camera, views, self.config))
         return tuple(cv2.remap(image, a, b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
                      for a, b in maps)
 

@@ -3,7 +3,7 @@ m(u) = P(r(u)) in the fisheye image (the paper's Eq. 1).
 
 Projecting every pixel's ray costs more than sampling the image, and the map is smooth, so it
 is computed exactly on a coarse grid of knots (one extra "ghost" knot beyond each edge) and
-filled in with separable Catmull-Rom cubics: a few small matrix products. The knots are spaced
+filled in with separable Catmull-Rom cubics (compiled: warp_kernel.py). The knots are spaced
 by angle (4° by default), since the cubic's error grows with the angle a cell spans; against
 the exact per-pixel map this errs by under 0.05 px for views up to about 86° wide (the tests
 and ``fvla-render bench`` measure it); wider views use the exact map.
@@ -12,14 +12,17 @@ and ``fvla-render bench`` measure it); wider views use the exact map.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
 
+import cv2
 import numpy as np
 
-from fvla.calibrate.camera import FisheyeCamera, project_kannala_brandt
+from fvla.calibrate.camera import FisheyeCamera
 from fvla.render.config import RenderConfig
 from fvla.render.views import VirtualView, centred_pixels, pixel_grid, ray_matrices
+from fvla.render.warp_kernel import INTER_TAB_SIZE, fill_fixed_maps, fill_float_maps, project_knots
 
 # Where a ray falls outside the valid field the map points here: off the image, so the
 # sampler's constant border (black) fills the pixel.
@@ -43,11 +46,12 @@ def knot_offsets(width_px: int, height_px: int, knots: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=32)
-def catmull_rom_matrix(n_px: int, knots: int) -> np.ndarray:
-    """(n_px, knots + 2) weights: row i interpolates the knot values at pixel i."""
+def catmull_rom_cells(n_px: int, knots: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel i's cubic: the first of its four knots (a column of the (knots + 2) ghost-padded
+    grid), (n_px,) int32, and their weights, (n_px, 4) float32."""
     spacing = (n_px - 1) / (knots - 1)
     t = np.arange(n_px, dtype=np.float64) / spacing
-    cell = np.clip(np.floor(t).astype(int), 0, knots - 2)
+    cell = np.clip(np.floor(t).astype(np.int32), 0, knots - 2)  # knot k sits in column k + 1
     f = t - cell
     f2, f3 = f * f, f * f * f
     weights = np.stack((
@@ -55,11 +59,18 @@ def catmull_rom_matrix(n_px: int, knots: int) -> np.ndarray:
         (3 * f3 - 5 * f2 + 2) / 2,
         (-3 * f3 + 4 * f2 + f) / 2,
         (f3 - f2) / 2,
-    ), axis=-1)
-    W = np.zeros((n_px, knots + 2))
-    rows = np.arange(n_px)[:, None]
-    W[rows, cell[:, None] + np.arange(4)] = weights  # knot k sits in column k + 1
-    W = W.astype(np.float32)
+    ), axis=-1).astype(np.float32)
+    cell.setflags(write=False)
+    weights.setflags(write=False)
+    return cell, weights
+
+
+@lru_cache(maxsize=32)
+def catmull_rom_matrix_T(n_px: int, knots: int) -> np.ndarray:
+    """(knots + 2, n_px) float32 weights: column i interpolates the knot values at pixel i."""
+    cell, weights = catmull_rom_cells(n_px, knots)
+    W = np.zeros((knots + 2, n_px), np.float32)
+    W[cell[:, None] + np.arange(4), np.arange(n_px)[:, None]] = weights
     W.setflags(write=False)
     return W
 
@@ -88,49 +99,81 @@ def source_map(camera: FisheyeCamera, view: VirtualView,
 def source_maps(camera: FisheyeCamera, views: Sequence[VirtualView],
                 config: RenderConfig = RenderConfig()) -> tuple[np.ndarray, np.ndarray]:
     """The maps of several views of one size, (V, H, W) float32 x and y, in one pass: their
-    knots are projected together and filled in by one pair of matrix products, so a second
-    view costs its arithmetic, not a second round of numpy calls (which cost more than the
-    arithmetic on a core that has just woken, as a control loop's does every period). The x
-    maps are one contiguous block and the y maps another.
+    knots are projected together and filled in by one compiled loop, so a second view costs
+    its arithmetic, not a second round of calls (which cost more than the arithmetic on a core
+    that has just woken, as a control loop's does every period).
 
     The views share the knot grid the widest of them needs (a finer grid only lowers the
     error). Views wider than about 86° (f < ``config.exact_map_min_focal_px`` at 224 px) bend
     the map too hard at their corners for the cubics, and get the exact per-pixel map instead.
     """
-    if not views:
-        raise ValueError("source_maps needs at least one view")
-    width_px, height_px = views[0].width_px, views[0].height_px
-    if any((v.width_px, v.height_px) != (width_px, height_px) for v in views):
-        raise ValueError("source_maps takes views of one size; group the views by size")
-    step_deg = config.map_knot_step_deg
-    exact = [v.focal_px < config.exact_map_min_focal_px for v in views]
-    knots = max([knots_for_view(v, step_deg) for v, e in zip(views, exact) if not e], default=4)
-    n, n_views = knots + 2, len(views)
-    # Unnormalised rays suffice: the projection depends on direction only. The model is called
-    # bare (no validity mask): the valid-field test below is per pixel.
-    knot_rays = knot_offsets(width_px, height_px, knots) @ ray_matrices(views).transpose(0, 2, 1)
-    knot_px, knot_theta = project_kannala_brandt(camera.K, camera.D, knot_rays)
-    # float32 products are four times faster, and exact to about 5e-4 px on a 2000 px frame,
-    # a hundredth of what the cubics may err.
-    knot_xy = knot_px.astype(np.float32).reshape(n_views, n, n, 2)
-    # Columns ordered (x or y, view, knot column): one product along the view's height...
-    rows = catmull_rom_matrix(height_px, knots) @ knot_xy.transpose(1, 3, 0, 2).reshape(n, 2 * n_views * n)
-    # ...and one along its width, each (x or y, view)'s rows stacked below the last.
-    stacked = rows.reshape(height_px, 2 * n_views, n).transpose(1, 0, 2).reshape(-1, n)
-    both = (stacked @ catmull_rom_matrix(width_px, knots).T).reshape(2 * n_views, height_px, width_px)
-    map_x, map_y = both[:n_views], both[n_views:]
-
+    grid = _KnotGrid.of(camera, views, config, scale=1.0)
+    shape = (len(views), grid.height_px, grid.width_px)
+    map_x, map_y = np.empty(shape, np.float32), np.empty(shape, np.float32)
+    fill_float_maps(grid.knots, *grid.height_cells, grid.width_weights_T, map_x, map_y)
     for k, view in enumerate(views):
-        if exact[k]:
+        if grid.exact[k]:
             uv = exact_source_map(camera, view)
             map_x[k], map_y[k] = uv[..., 0], uv[..., 1]
-        # Only views that reach near the rim need the per-pixel test: no pixel lies more than a
-        # knot spacing's angle further out than its nearest knots.
-        elif knot_theta[k].max() > camera.theta_max_rad - 2.0 * math.radians(step_deg):
+        elif grid.near_rim[k]:
             outside = view_cos_theta(view) < math.cos(camera.theta_max_rad)
             map_x[k][outside] = OUTSIDE_PX
             map_y[k][outside] = OUTSIDE_PX
     return map_x, map_y
+
+
+def fixed_point_maps(camera: FisheyeCamera, views: Sequence[VirtualView],
+                     config: RenderConfig = RenderConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`source_maps` in OpenCV's fixed-point form, as ``cv2.convertMaps(map_x, map_y,
+    CV_16SC2)`` makes it but without the float maps in between: (V, H, W, 2) int16 integer
+    pixels and (V, H, W) uint16 sub-pixel steps (1/32 px), which ``cv2.remap`` samples a colour
+    frame faster from than from float maps."""
+    grid = _KnotGrid.of(camera, views, config, scale=float(INTER_TAB_SIZE))
+    shape = (len(views), grid.height_px, grid.width_px)
+    map_xy, map_frac = np.empty((*shape, 2), np.int16), np.empty(shape, np.uint16)
+    fill_fixed_maps(grid.knots, *grid.height_cells, grid.width_weights_T, map_xy.view(np.int32).reshape(shape), map_frac)
+    for k, view in enumerate(views):
+        if grid.exact[k]:
+            uv = exact_source_map(camera, view).astype(np.float32)
+            map_xy[k], map_frac[k] = cv2.convertMaps(uv[..., 0], uv[..., 1], cv2.CV_16SC2)
+        elif grid.near_rim[k]:
+            outside = view_cos_theta(view) < math.cos(camera.theta_max_rad)
+            map_xy[k][outside] = OUTSIDE_PX
+            map_frac[k][outside] = 0
+    return map_xy, map_frac
+
+
+@dataclass(frozen=True, eq=False)
+class _KnotGrid:
+    """The views' projected knots and the cubics' weights, what both map forms are made from."""
+
+    width_px: int
+    height_px: int
+    knots: np.ndarray  # (V, 2, n, n) float32 knot pixels (x, y) times the map's scale
+    height_cells: tuple[np.ndarray, np.ndarray]  # catmull_rom_cells along the height
+    width_weights_T: np.ndarray  # (n, W) the Catmull-Rom matrix along the width, transposed
+    exact: tuple[bool, ...]  # the view is too wide for the cubics: it takes the exact map
+    near_rim: tuple[bool, ...]  # the view reaches near the valid field's edge: test each pixel
+
+    @staticmethod
+    def of(camera: FisheyeCamera, views: Sequence[VirtualView], config: RenderConfig, scale: float) -> _KnotGrid:
+        if not views:
+            raise ValueError("source maps need at least one view")
+        width_px, height_px = views[0].width_px, views[0].height_px
+        if any((v.width_px, v.height_px) != (width_px, height_px) for v in views):
+            raise ValueError("source maps take views of one size; group the views by size")
+        step_deg = config.map_knot_step_deg
+        exact = tuple(v.focal_px < config.exact_map_min_focal_px for v in views)
+        n_knots = max([knots_for_view(v, step_deg) for v, e in zip(views, exact) if not e], default=4)
+        n = n_knots + 2
+        knots = np.empty((len(views), 2, n, n), np.float32)
+        theta_max = np.empty(len(views))
+        project_knots(camera.K, camera.D, knot_offsets(width_px, height_px, n_knots),
+                      ray_matrices(views), scale, knots, theta_max)
+        # No pixel lies more than a knot spacing's angle further out than its nearest knots.
+        near_rim = tuple(theta_max > camera.theta_max_rad - 2.0 * math.radians(step_deg))
+        return _KnotGrid(width_px, height_px, knots, catmull_rom_cells(height_px, n_knots),
+                         catmull_rom_matrix_T(width_px, n_knots), exact, near_rim)
 
 
 def view_cos_theta(view: VirtualView) -> np.ndarray:

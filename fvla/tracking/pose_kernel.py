@@ -13,16 +13,7 @@ import math
 import numba
 import numpy as np
 
-
-@numba.njit(cache=True, inline="always")
-def _radial(x: float, y: float, z: float, D: np.ndarray) -> tuple[float, float, float, float]:
-    """r² = x² + y² (floored at 1e-24, so that s takes its limit on the axis), r, θ = atan2(r, z)
-    and s = θd / r: the model's pixel is (fx x + k01 y, fy y) s + (cx, cy)."""
-    r2 = max(x * x + y * y, 1e-24)
-    r = math.sqrt(r2)
-    theta = math.atan2(r, z)
-    t2 = theta * theta
-    return r2, r, theta, theta * (1.0 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3])))) / r
+from fvla.calibrate.camera_kernel import radial
 
 
 @numba.njit(cache=True, nogil=True)
@@ -38,7 +29,7 @@ def _residuals(points: np.ndarray, uv: np.ndarray, weights: np.ndarray, R: np.nd
         y = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
         z = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
         p[i, 0], p[i, 1], p[i, 2] = x, y, z
-        r2, _, theta, s = _radial(x, y, z, D)
+        r2, _, theta, s = radial(x, y, z, D)
         rho2 = r2 + z * z
         t2 = theta * theta
         dtd = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
@@ -171,7 +162,7 @@ def tag_rms(poses: np.ndarray, points: np.ndarray, uv: np.ndarray, centres: np.n
                 x = R[0, 0] * X[0] + R[0, 1] * X[1] + R[0, 2] * X[2] + t[0]
                 y = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
                 z = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
-                _, _, theta, s = _radial(x, y, z, D)
+                _, _, theta, s = radial(x, y, z, D)
                 u = (fx * x + k01 * y) * s + cx
                 v = fy * y * s + cy
                 if not (theta <= theta_max + 1e-12 and (x * x + y * y > 0.0 or z > 0.0)
