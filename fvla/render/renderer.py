@@ -130,6 +130,16 @@ class Renderer:
             rays[1:], valid[1:] = self.views_token_rays(views)
         return Observation(global_image, local_images, tuple(views), rays, valid)
 
+    def warm_up(self) -> None:
+        """Render a blank frame's observation in grey and colour: compiles the map kernels (numba;
+        after the first run on a machine, loaded from its cache in a fraction of a second) and
+        fills the caches, so that a real-time loop's first tick does not pay for them."""
+        size = self.config.view_size_px
+        view = VirtualView.from_fov(np.array([0.0, 0.0, 1.0]), self.config.nominal_fov_deg, size, size)
+        shape = (self.camera.height, self.camera.width)
+        for frame in (np.zeros(shape, np.uint8), np.zeros((*shape, 3), np.uint8)):
+            self.observe(frame, [view])
+
     def check_image(self, image: np.ndarray) -> None:
         if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
             raise FvlaError(f"expected an image array (H, W) or (H, W, C), got {type(image).__name__}")

@@ -66,6 +66,7 @@ class ObservationBuilder:
             raise FvlaError(f"the policy's arm slots {', '.join(missing)} are not in arms.json "
                             f"(it has {', '.join(mounts)}); name the arms as the training data did")
         self.renderer = Renderer(camera, render_config)
+        self.renderer.warm_up()  # before the loop: its first tick must not compile the map kernels
         self.mounts, self.slots, self.normaliser, self.instruction = mounts, slots, normaliser, instruction
         self.trackers = [KalmanLead(camera, render_config, config.kalman_accel_sigma) if config.velocity == "kalman"
                          else FocalTracker(camera, render_config) for _ in slots]
