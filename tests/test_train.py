@@ -20,6 +20,7 @@ from fvla.dataset.shards import TarWriter, encode_image, npy_bytes
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
 from fvla.train.config import ModelConfig, TrainConfig
+from fvla.train.evaluate import evaluate
 from fvla.train.policy import FisheyeVLA
 from fvla.train.rays import RayEncoding, fourier_features
 from fvla.train.trainer import train
@@ -148,8 +149,9 @@ def test_a_handful_of_samples_is_overfitted():
 # -- training on shards -------------------------------------------------------------------------
 
 def fake_shards(root: Path, episodes: int = 2, frames: int = 20, domain: str = "human",
-                slots: tuple[str, str] = ("left", "right")) -> Path:
-    """A dataset folder written by the dataset stage's own writer from made-up samples."""
+                slots: tuple[str, str] = ("left", "right"), velocity_mps: np.ndarray | None = None) -> Path:
+    """A dataset folder written by the dataset stage's own writer from made-up samples; with
+    ``velocity_mps``, both tool points move at that constant velocity (state and chunks alike)."""
     rng = np.random.default_rng(0)
     work = root / "work"
     summaries = {}
@@ -163,9 +165,15 @@ def fake_shards(root: Path, episodes: int = 2, frames: int = 20, domain: str = "
                 files["rays.npy"] = npy_bytes(rays / np.linalg.norm(rays, axis=-1, keepdims=True))
                 files["token_valid.npy"] = npy_bytes(np.ones((3, 256), bool))
                 files["views.npy"] = npy_bytes(np.zeros((2, 5), np.float32))
-                files["state.npy"] = npy_bytes(rng.normal(size=20).astype(np.float32))
+                state, actions = rng.normal(size=20), rng.normal(size=(30, 14)) * 0.01
+                if velocity_mps is not None:  # frames 33 ms apart, chunk steps at 30 Hz
+                    for slot in (0, 10):
+                        state[slot:slot + 3] = 0.3 + velocity_mps * t * 0.033
+                    for slot in (0, 7):
+                        actions[:, slot:slot + 3] = velocity_mps * np.arange(1, 31)[:, None] / 30.0
+                files["state.npy"] = npy_bytes(state.astype(np.float32))
                 files["state_mask.npy"] = npy_bytes(np.ones(20, bool))
-                files["actions.npy"] = npy_bytes((rng.normal(size=(30, 14)) * 0.01).astype(np.float32))
+                files["actions.npy"] = npy_bytes(actions.astype(np.float32))
                 files["action_mask.npy"] = npy_bytes(np.ones((30, 14), bool))
                 files["json"] = json.dumps({"episode": name, "frame": t, "t_ns": t * 33_000_000, "domain": domain,
                                             "instruction": "pick", "image_format": "jpg",
@@ -179,6 +187,18 @@ def fake_shards(root: Path, episodes: int = 2, frames: int = 20, domain: str = "
                     RenderConfig(), camera,
                     {"camera": json_digest(camera.to_dict()), "grippers": {}, "arms": None})
     return root / "dataset"
+
+
+def test_evaluation_sets_the_policy_against_no_motion_and_constant_velocity(tmp_path):
+    velocity = np.array([0.05, -0.02, 0.01])
+    shards = fake_shards(tmp_path, velocity_mps=velocity)
+    train(shards, tmp_path / "run", TINY, TrainConfig(steps=2, batch_size=8, workers=0, warmup_steps=1, shuffle_buffer=16))
+    result = evaluate(tmp_path / "run", shards, split="train")
+    assert result["samples"] == 40 and result["episodes"] == 2 and result["endpoint_error_mm"] > 0
+    moved_mm = 1000 * np.linalg.norm(velocity)  # in the chunk's 1 s
+    assert result["no_motion_mm"] == pytest.approx(moved_mm, rel=1e-4)
+    # exact but for each episode's first sample, which has no previous frame and predicts no motion
+    assert result["constant_velocity_mm"] == pytest.approx(moved_mm * 2 / 40, rel=1e-3)
 
 
 def test_a_resumed_run_takes_the_uninterrupted_runs_next_steps(tmp_path):

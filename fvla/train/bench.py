@@ -36,7 +36,7 @@ from fvla.dataset.pipeline import CONFIGS, PipelineInputs, run_pipeline
 from fvla.files import write_bytes_atomic, write_text_atomic
 from fvla.render.config import RenderConfig
 from fvla.train.config import ModelConfig, TrainConfig
-from fvla.train.evaluate import episode_errors, paired_difference, summarise
+from fvla.train.evaluate import episode_errors, paired_difference, reference_errors, summarise
 from fvla.train.trainer import train
 
 BENCH_MODEL = ModelConfig(width=64, vit_depth=2, vit_heads=4, expert_depth=2, ray_hidden=64)
@@ -142,11 +142,12 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
         for kind, n in (("draw", 1), ("expected", draws)):
             errors = {}
             for condition, run in zip(CONDITIONS, ("finetune", "scratch", "no-rays")):
-                errors[condition], still, count = episode_errors(runs / run, robot_shards, "val", seed=seed, chunk_samples=n)
-                result = {**summarise(errors[condition], seed), "no_motion_mm": summarise(still, seed)["endpoint_error_mm"]}
+                errors[condition], references, count = episode_errors(runs / run, robot_shards, "val", seed=seed,
+                                                                      chunk_samples=n)
+                result = {**summarise(errors[condition], seed), **reference_errors(references, seed)}
                 per[condition][kind].append(result)
                 emit({"bench": "train-run", "seed": seed, "chunk": kind, "chunk_samples": n, "condition": condition,
-                      **result, "samples": count, "episodes": len(still)})
+                      **result, "samples": count, "episodes": len(errors[condition])})
             for gain, (worse, better) in GAINS.items():
                 g = paired_difference(errors[worse], errors[better], seed)
                 gains[gain][kind].append(g)
@@ -160,6 +161,7 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
                                "every_seed_interval_above_zero": all(x["ci95_mm"][0] > 0 for x in xs)}
                         for kind, xs in v.items()} for g, v in gains.items()}
     line = {"bench": "train", "seeds": seeds, "no_motion_mm": per[CONDITIONS[0]]["draw"][0]["no_motion_mm"],
+            "constant_velocity_mm": per[CONDITIONS[0]]["draw"][0]["constant_velocity_mm"],
             "pretrain_steps": pretrain_steps, "robot_steps": robot_steps, "expected_chunk_draws": draws,
             "model": "width 64, 2+2 layers", "conditions": summary, "gains": gain_summary,
             "seconds": round(time.perf_counter() - started, 1)}

@@ -5,7 +5,10 @@ statistics undone) against the recorded one: per present arm slot, the distance 
 the predicted and the true tool-point displacement at the chunk's last real step (in ``per_step``
 mode the steps' sum). The mean comes with an episode-clustered bootstrap 95% interval: episodes,
 not frames, are resampled, since frames of one episode are far from independent. For scale, the
-error of predicting no motion at all (``no_motion_mm``).
+error of predicting no motion at all (``no_motion_mm``) and of carrying each tool point on at its
+current velocity (``constant_velocity_mm``: the backward difference of the sample's state and the
+previous frame's, no motion where the previous frame has no sample): a policy that beats the
+first but not the second has not learned even the hands' momentum.
 
 A flow-matching policy draws its chunk from a distribution: one draw (``chunk_samples=1``, what a
 deployed policy executes) scatters around the policy's expected chunk, and that scatter alone
@@ -23,7 +26,7 @@ import numpy as np
 import torch
 
 from fvla.collect.raw import DOMAINS
-from fvla.dataset.actions import ACTION_PER_SLOT
+from fvla.dataset.actions import ACTION_PER_SLOT, STATE_PER_SLOT
 from fvla.dataset.config import LoaderConfig
 from fvla.dataset.loader import ShardDataset, make_loader
 from fvla.dataset.stats import Normaliser
@@ -71,9 +74,10 @@ def paired_difference(a: dict[str, list[float]], b: dict[str, list[float]], seed
 
 def episode_errors(run: str | Path, shards: str | Path, split: str = "val", batch_size: int = 32,
                    workers: int = 0, seed: int = 0, chunk_samples: int = 1) -> tuple[dict, dict, int]:
-    """Per episode, the endpoint errors (mm) of the policy's chunks and of predicting no motion,
-    in the split's fixed order; and the number of samples. With ``chunk_samples`` > 1 the chunk is
-    the mean of that many draws (the policy's expected chunk rather than one draw of it)."""
+    """Per episode, the endpoint errors (mm) of the policy's chunks, in the split's fixed order;
+    the same of the references (``no_motion`` and ``constant_velocity``, see the module's
+    docstring); and the number of samples. With ``chunk_samples`` > 1 the chunk is the mean of
+    that many draws (the policy's expected chunk rather than one draw of it)."""
     policy = load_policy(run)
     data = ShardDataset(shards, split, LoaderConfig(shuffle_buffer=0))
     if not len(data):
@@ -81,20 +85,41 @@ def episode_errors(run: str | Path, shards: str | Path, split: str = "val", batc
     if chunk_samples < 1:
         raise FvlaError(f"chunk_samples must be at least 1, got {chunk_samples}")
     normaliser = Normaliser(data.manifest["stats"], data.config.normalisation)
-    mode = data.manifest["layout"]["action_mode"]
+    layout = data.manifest["layout"]
+    mode, step_s = layout["action_mode"], 1.0 / layout["action_rate_hz"]
     generator = torch.Generator().manual_seed(seed)
     errors: dict[str, list[float]] = {}
-    still: dict[str, list[float]] = {}  # the reference a policy must beat: predicting no motion at all
+    references: dict[str, dict[str, list[float]]] = {"no_motion": {}, "constant_velocity": {}}
+    previous: dict[str, tuple[int, int, np.ndarray]] = {}  # episode -> the last sample's frame, t_ns, state
     for batch in make_loader(data, batch_size, workers):
         predicted = policy.sample_action_draws(batch, chunk_samples, generator).mean(0).numpy()
         for k in range(len(batch["frame"])):
-            domain = DOMAINS[int(batch["domain"][k])]
+            domain, episode = DOMAINS[int(batch["domain"][k])], batch["episode"][k]
+            frame, t_ns = int(batch["frame"][k]), int(batch["t_ns"][k])
             p = normaliser.unnormalise(domain, "actions", predicted[k])
             t = normaliser.unnormalise(domain, "actions", batch["actions"][k].numpy())
             m = batch["action_mask"][k].numpy()
-            errors.setdefault(batch["episode"][k], []).extend(endpoint_errors_mm(p, t, m, mode))
-            still.setdefault(batch["episode"][k], []).extend(endpoint_errors_mm(np.zeros_like(t), t, m, mode))
-    return errors, still, len(data)
+            state = normaliser.unnormalise(domain, "state", batch["state"][k].numpy())
+            last = previous.get(episode)
+            velocity = ((state - last[2]) / ((t_ns - last[1]) * 1e-9) if last is not None and last[0] == frame - 1
+                        else np.zeros_like(state))
+            errors.setdefault(episode, []).extend(endpoint_errors_mm(p, t, m, mode))
+            for name, chunk in (("no_motion", np.zeros_like(t)),
+                                ("constant_velocity", constant_velocity_chunk(velocity, t.shape, step_s, mode))):
+                references[name].setdefault(episode, []).extend(endpoint_errors_mm(chunk, t, m, mode))
+            previous[episode] = (frame, t_ns, state)
+    return errors, references, len(data)
+
+
+def constant_velocity_chunk(state_velocity: np.ndarray, shape: tuple[int, int], step_s: float, mode: str) -> np.ndarray:
+    """(H, 14) actions that carry every slot's tool point on at its velocity (from the state's
+    rate of change, per second), steps ``step_s`` apart; no rotation, gripper 0."""
+    chunk = np.zeros(shape)
+    steps = np.arange(1, shape[0] + 1)[:, None] if mode == "relative" else np.ones((shape[0], 1))
+    for s in range(shape[1] // ACTION_PER_SLOT):
+        v = state_velocity[s * STATE_PER_SLOT: s * STATE_PER_SLOT + 3]
+        chunk[:, s * ACTION_PER_SLOT: s * ACTION_PER_SLOT + 3] = v * step_s * steps
+    return chunk
 
 
 def summarise(errors: dict[str, list[float]], seed: int = 0) -> dict:
@@ -105,6 +130,11 @@ def summarise(errors: dict[str, list[float]], seed: int = 0) -> dict:
 
 def evaluate(run: str | Path, shards: str | Path, split: str = "val", batch_size: int = 32, workers: int = 0,
              seed: int = 0, chunk_samples: int = 1) -> dict:
-    errors, still, n = episode_errors(run, shards, split, batch_size, workers, seed, chunk_samples)
+    errors, references, n = episode_errors(run, shards, split, batch_size, workers, seed, chunk_samples)
     return {"run": str(run), "split": split, "samples": n, "episodes": len(errors), "chunk_samples": chunk_samples,
-            **summarise(errors, seed), "no_motion_mm": summarise(still, seed)["endpoint_error_mm"]}
+            **summarise(errors, seed), **reference_errors(references, seed)}
+
+
+def reference_errors(references: dict[str, dict[str, list[float]]], seed: int = 0) -> dict[str, float]:
+    """``no_motion_mm`` and ``constant_velocity_mm``: the references' mean endpoint errors."""
+    return {f"{name}_mm": summarise(e, seed)["endpoint_error_mm"] for name, e in references.items()}
