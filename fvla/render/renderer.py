@@ -19,6 +19,7 @@ import numpy as np
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
+from fvla.render.rays_kernel import token_rays
 from fvla.render.views import GlobalLayout, VirtualView, centred_pixels, ray_matrices, token_centres_px
 from fvla.render.warp import fixed_point_maps, source_maps
 
@@ -102,11 +103,9 @@ class Renderer:
 
     def views_token_rays(self, views: Sequence[VirtualView]) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`local_token_rays` of views of one size, (V, T, 3) and (V, T), in one pass."""
-        width, height = views[0].width_px, views[0].height_px
-        centres = token_centres_px(width, height, self.config.patch_px)
-        rays = centred_pixels(centres, width, height) @ ray_matrices(views).transpose(0, 2, 1)
-        rays /= np.sqrt(np.einsum("vti,vti->vt", rays, rays))[..., None]
-        valid = rays[..., 2] >= self._cos_theta_max  # unit rays: z = cos θ
+        offsets = token_offsets(views[0].width_px, views[0].height_px, self.config.patch_px)
+        rays, valid = np.empty((len(views), len(offsets), 3)), np.empty((len(views), len(offsets)), bool)
+        token_rays(offsets, ray_matrices(views), self._cos_theta_max, rays, valid)
         if not self._field_inside_image:  # the sensor crops the image circle: rays off it see nothing
             valid &= self.camera.in_image(self.camera.project(rays)[0])
         return rays, valid
@@ -144,6 +143,14 @@ class Renderer:
         if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
             raise FvlaError(f"expected an image array (H, W) or (H, W, C), got {type(image).__name__}")
         self.camera.check_image_size(image.shape[1], image.shape[0])
+
+
+@lru_cache(maxsize=16)
+def token_offsets(width_px: int, height_px: int, patch_px: int) -> np.ndarray:
+    """(T, 3) a view's token centres as (u - cx, v - cy, 1), for :func:`ray_matrices`; read-only."""
+    offsets = centred_pixels(token_centres_px(width_px, height_px, patch_px), width_px, height_px)
+    offsets.setflags(write=False)
+    return offsets
 
 
 def _channels(image: np.ndarray) -> int:

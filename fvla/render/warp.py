@@ -131,6 +131,7 @@ def fixed_point_maps(camera: FisheyeCamera, views: Sequence[VirtualView],
     grid = _KnotGrid.of(camera, views, config, scale=float(INTER_TAB_SIZE))
     shape = (len(views), grid.height_px, grid.width_px)
     map_xy, map_frac = np.empty((*shape, 2), np.int16), np.empty(shape, np.uint16)
+    # each pixel's two int16 as one int32 (little-endian, as on every platform numba runs on)
     fill_fixed_maps(grid.knots, *grid.height_cells, grid.width_weights_T, map_xy.view(np.int32).reshape(shape), map_frac)
     for k, view in enumerate(views):
         if grid.exact[k]:
@@ -149,7 +150,9 @@ class _KnotGrid:
 
     width_px: int
     height_px: int
-    knots: np.ndarray  # (V, 2, n, n) float32 knot pixels (x, y) times the map's scale
+    # (V, 2, n, n) float32 knot pixels (x, y) times the map's scale: exact to about 5e-4 px on a
+    # 2000 px frame, a hundredth of what the cubics may err
+    knots: np.ndarray
     height_cells: tuple[np.ndarray, np.ndarray]  # catmull_rom_cells along the height
     width_weights_T: np.ndarray  # (n, W) the Catmull-Rom matrix along the width, transposed
     exact: tuple[bool, ...]  # the view is too wide for the cubics: it takes the exact map

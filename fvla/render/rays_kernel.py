@@ -1,0 +1,28 @@
+"""The local views' token rays, compiled by numba: one call where numpy took a dozen, each of
+which costs several times its arithmetic on a core that has waited a control period (0.35 to
+0.21 ms for an observation's two views there, measured after 30 ms asleep)."""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def token_rays(offsets: np.ndarray, ray_matrices: np.ndarray, cos_theta_max: float,
+               rays: np.ndarray, valid: np.ndarray) -> None:
+    """Fills rays (V, T, 3) with the unit rays of the tokens at ``offsets`` (T, 3: (u - cx,
+    v - cy, 1)) in each view (ray_matrices (V, 3, 3)), and valid (V, T) with whether each lies
+    inside the valid field (z = cos θ >= cos θmax)."""
+    for v in range(ray_matrices.shape[0]):
+        M = ray_matrices[v]
+        for t in range(offsets.shape[0]):
+            a, b, c = offsets[t, 0], offsets[t, 1], offsets[t, 2]
+            x = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c
+            y = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c
+            z = M[2, 0] * a + M[2, 1] * b + M[2, 2] * c
+            norm = math.sqrt(x * x + y * y + z * z)
+            rays[v, t, 0], rays[v, t, 1], rays[v, t, 2] = x / norm, y / norm, z / norm
+            valid[v, t] = z / norm >= cos_theta_max
