@@ -76,7 +76,7 @@ def episode_errors(run: str | Path, shards: str | Path, split: str = "val", batc
                    workers: int = 0, seed: int = 0, chunk_samples: int = 1) -> tuple[dict, dict, int]:
     """Per episode, the endpoint errors (mm) of the policy's chunks, in the split's fixed order;
     the same of the references (``no_motion`` and ``constant_velocity``, see the module's
-    docstring); and the number of samples. With ``chunk_samples`` > 1 the chunk is the mean of
+    docstring), in frame order; and the number of samples. With ``chunk_samples`` > 1 the chunk is the mean of
     that many draws (the policy's expected chunk rather than one draw of it)."""
     policy = load_policy(run)
     data = ShardDataset(shards, split, LoaderConfig(shuffle_buffer=0))
@@ -89,25 +89,27 @@ def episode_errors(run: str | Path, shards: str | Path, split: str = "val", batc
     mode, step_s = layout["action_mode"], 1.0 / layout["action_rate_hz"]
     generator = torch.Generator().manual_seed(seed)
     errors: dict[str, list[float]] = {}
-    references: dict[str, dict[str, list[float]]] = {"no_motion": {}, "constant_velocity": {}}
-    previous: dict[str, tuple[int, int, np.ndarray]] = {}  # episode -> the last sample's frame, t_ns, state
+    truths: dict[str, list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]] = {}  # frame, t_ns, state, chunk, mask
     for batch in make_loader(data, batch_size, workers):
         predicted = policy.sample_action_draws(batch, chunk_samples, generator).mean(0).numpy()
         for k in range(len(batch["frame"])):
             domain, episode = DOMAINS[int(batch["domain"][k])], batch["episode"][k]
-            frame, t_ns = int(batch["frame"][k]), int(batch["t_ns"][k])
             p = normaliser.unnormalise(domain, "actions", predicted[k])
             t = normaliser.unnormalise(domain, "actions", batch["actions"][k].numpy())
             m = batch["action_mask"][k].numpy()
-            state = normaliser.unnormalise(domain, "state", batch["state"][k].numpy())
-            last = previous.get(episode)
-            velocity = ((state - last[2]) / ((t_ns - last[1]) * 1e-9) if last is not None and last[0] == frame - 1
-                        else np.zeros_like(state))
             errors.setdefault(episode, []).extend(endpoint_errors_mm(p, t, m, mode))
+            state = normaliser.unnormalise(domain, "state", batch["state"][k].numpy())
+            truths.setdefault(episode, []).append((int(batch["frame"][k]), int(batch["t_ns"][k]), state, t, m))
+    references: dict[str, dict[str, list[float]]] = {"no_motion": {}, "constant_velocity": {}}
+    for episode, samples in truths.items():
+        samples.sort(key=lambda sample: sample[0])
+        for j, (frame, t_ns, state, t, m) in enumerate(samples):
+            before = samples[j - 1] if j else None
+            velocity = ((state - before[2]) / ((t_ns - before[1]) * 1e-9) if before is not None and before[0] == frame - 1
+                        else np.zeros_like(state))
             for name, chunk in (("no_motion", np.zeros_like(t)),
                                 ("constant_velocity", constant_velocity_chunk(velocity, t.shape, step_s, mode))):
                 references[name].setdefault(episode, []).extend(endpoint_errors_mm(chunk, t, m, mode))
-            previous[episode] = (frame, t_ns, state)
     return errors, references, len(data)
 
 
