@@ -28,7 +28,7 @@ from fvla.render.config import RenderConfig
 from fvla.render.focal import lead_view
 from fvla.render.renderer import Renderer
 from fvla.render.views import VirtualView
-from fvla.render.warp import exact_source_map, fixed_point_maps, source_map
+from fvla.render.warp import exact_source_map, fixed_point_maps, source_map, source_maps
 
 # Two tool points over the table and their velocities (m, m/s, camera frame): one hand
 # reaching at the reference speed, one nearly still.
@@ -70,10 +70,11 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
     """Time the observation, one local view and the OpenCV baseline; one result dict."""
     renderer = Renderer(camera, config)
     views = bench_views(camera, config)
-    # The floor any map-then-sample route shares: cv2.remap alone with the maps made beforehand.
-    # (grey frames are sampled from float maps, colour ones from fixed-point maps, as the renderer does)
-    maps = source_map(camera, views[0], config) if image.ndim == 2 else \
-        tuple(m[0] for m in fixed_point_maps(camera, views[:1], config))
+    # The floor any map-then-sample route shares: cv2.remap alone with the maps made beforehand;
+    # and making those maps alone (grey frames are sampled from float maps, colour ones from
+    # fixed-point maps, as the renderer does).
+    make_maps = source_maps if image.ndim == 2 else fixed_point_maps
+    maps = tuple(m[0] for m in make_maps(camera, views[:1], config))
     with threadpool_limits(limits=1):
         cv2.setNumThreads(1)
         ms = _interleaved_median_ms({
@@ -83,6 +84,7 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
             "baseline_float": lambda: opencv_local_view(camera, image, views[0], cv2.CV_32FC1),
             "global": lambda: renderer.global_view(image),
             "sampling": lambda: cv2.remap(image, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+            "map": lambda: make_maps(camera, views[:1], config),
         }, repeats)
     obs_ms, local_ms, global_ms, sample_ms = (ms[k] for k in ("observation", "local", "global", "sampling"))
     base_ms = min(ms["baseline_fixed"], ms["baseline_float"])
@@ -99,7 +101,7 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
         "global_view_ms": round(global_ms, 4), "opencv_baseline_ms": round(base_ms, 4),
         "opencv_fixed_maps_ms": round(ms["baseline_fixed"], 4), "opencv_float_maps_ms": round(ms["baseline_float"], 4),
         "speedup_vs_opencv": round(base_ms / local_ms, 2),
-        "sampling_only_ms": round(sample_ms, 4),
+        "sampling_only_ms": round(sample_ms, 4), "map_only_ms": round(ms["map"], 4),
         "speedup_bound_free_map": round(base_ms / sample_ms, 2),
         "map_error_px_max": round(map_error, 4),
         "targets": {"observation_ms": 1.3, "speedup_vs_opencv": 4.0, "map_error_px_max": 0.05},
