@@ -22,3 +22,10 @@ def radial(x: float, y: float, z: float, D: np.ndarray) -> tuple[float, float, f
     theta = math.atan2(r, z)
     t2 = theta * theta
     return r2, r, theta, theta * (1.0 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3])))) / r
+
+
+@numba.njit(cache=True, inline="always")
+def pixel(x: float, y: float, z: float, K: np.ndarray, D: np.ndarray) -> tuple[float, float, float]:
+    """The model's pixel (u, v) of the camera-frame point (x, y, z), and its angle θ from the axis."""
+    _, _, theta, s = radial(x, y, z, D)
+    return (K[0, 0] * x + K[0, 1] * y) * s + K[0, 2], K[1, 1] * y * s + K[1, 2], theta

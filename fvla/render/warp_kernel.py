@@ -13,7 +13,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from fvla.calibrate.camera_kernel import radial
+from fvla.calibrate.camera_kernel import pixel
 
 # OpenCV's fixed-point remap tables (INTER_BITS, INTER_TAB_SIZE): 1/32 px sub-pixel steps.
 INTER_BITS = 5
@@ -27,7 +27,6 @@ def project_knots(K: np.ndarray, D: np.ndarray, offsets: np.ndarray, ray_matrice
     knot row) times ``scale``, and theta_max (V,) with the widest knot angle from the axis.
     offsets (n * n, 3) are the knots as (u - cx, v - cy, 1), ray_matrices (V, 3, 3) take them
     to rays (unnormalised: the projection depends on direction only)."""
-    fx, k01, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
     n = knots.shape[3]
     for v in range(ray_matrices.shape[0]):
         M = ray_matrices[v]
@@ -37,9 +36,9 @@ def project_knots(K: np.ndarray, D: np.ndarray, offsets: np.ndarray, ray_matrice
             x = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c
             y = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c
             z = M[2, 0] * a + M[2, 1] * b + M[2, 2] * c
-            _, _, theta, s = radial(x, y, z, D)
-            knots[v, 0, p // n, p % n] = ((fx * x + k01 * y) * s + cx) * scale
-            knots[v, 1, p // n, p % n] = (fy * y * s + cy) * scale
+            u, w, theta = pixel(x, y, z, K, D)
+            knots[v, 0, p // n, p % n] = u * scale
+            knots[v, 1, p // n, p % n] = w * scale
             widest = max(widest, theta)
         theta_max[v] = widest
 

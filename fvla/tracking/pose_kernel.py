@@ -13,7 +13,7 @@ import math
 import numba
 import numpy as np
 
-from fvla.calibrate.camera_kernel import radial
+from fvla.calibrate.camera_kernel import pixel, radial
 
 
 @numba.njit(cache=True, nogil=True)
@@ -145,7 +145,6 @@ def tag_rms(poses: np.ndarray, points: np.ndarray, uv: np.ndarray, centres: np.n
     field (θ > ``theta_max``) or off to infinity, or whose front faces away from the lens."""
     n = centres.shape[0]
     out = np.empty((poses.shape[0], n))
-    fx, k01, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
     for c in range(poses.shape[0]):
         R = poses[c, :3, :3]
         t = poses[c, :3, 3]
@@ -162,9 +161,7 @@ def tag_rms(poses: np.ndarray, points: np.ndarray, uv: np.ndarray, centres: np.n
                 x = R[0, 0] * X[0] + R[0, 1] * X[1] + R[0, 2] * X[2] + t[0]
                 y = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
                 z = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
-                _, _, theta, s = radial(x, y, z, D)
-                u = (fx * x + k01 * y) * s + cx
-                v = fy * y * s + cy
+                u, v, theta = pixel(x, y, z, K, D)
                 if not (theta <= theta_max + 1e-12 and (x * x + y * y > 0.0 or z > 0.0)
                         and math.isfinite(u) and math.isfinite(v)):
                     bad = True
