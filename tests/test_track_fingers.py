@@ -150,3 +150,41 @@ def test_run_without_a_state_model_takes_the_state_from_the_finger_tags(tmp_path
     assert track_main(["state", str(raw), "--camera", str(raw / "camera.json"), "--gripper",
                        str(tmp_path / "plain.gripper.json"), "--out", str(work)]) != 0
     assert "or declare finger_tags in the gripper.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("object_m", [0.0, 0.03, 0.049, 0.06])
+def test_a_measured_change_lands_where_the_command_crosses_half_way_or_the_fingers_meet_the_object(object_m):
+    """A jaw closing on an object (none, narrower than half the travel, about half, wider) and
+    opening again, its width measured every frame: the decoded changes lie within a frame of
+    where the command crosses half-way, or (an object wider than that) where the fingers meet
+    it and leave it; with the first pass's threshold above every object alone, a change is early."""
+    from fvla.collect.motion import min_jerk
+    from fvla.tracking.config import StateConfig
+    from fvla.tracking.fingers import FingerWidth
+    from fvla.tracking.state import decode_gripper
+
+    jaw, fps, jaw_s = FINGERED.jaw, 30.0, 0.35
+    t_s = np.arange(0, 6.0, 1 / fps)
+    s_close, s_open = np.clip((t_s - 2.0) / jaw_s, 0, 1), np.clip((t_s - 4.0) / jaw_s, 0, 1)
+    command = 1.0 - min_jerk(s_close) + min_jerk(s_open)
+    width = np.maximum(jaw.width_m(command), object_m)
+    rng = np.random.default_rng(3)
+    fitted = {k: FingerWidth(float(w + rng.normal(0, 0.0005)), 0.001, (12, 13), 0.3) for k, w in enumerate(width)}
+    truth = command >= 0.5
+    if object_m > jaw.width_m(0.5):  # closed from contact to release
+        truth = width > object_m + 1e-9
+    t_ns = (t_s * 1e9).astype(np.int64)
+    weights = np.ones(len(t_s) - 1)
+    config = StateConfig()
+    decoded, _ = decode_gripper(t_ns, np.full(len(t_s), np.nan), fitted, FINGERED, config, weights)
+    first, _ = decode_gripper(t_ns, np.full(len(t_s), np.nan), fitted, FINGERED,
+                              replace(config, finger_closed_fraction=config.finger_open_fraction,
+                                      finger_hold_margin_sigma=100.0), weights)
+    for got in (decoded, first):
+        assert len(transitions(got)) == 2
+    errors = transitions(decoded) - transitions(truth)
+    assert np.abs(errors).max() <= 1, errors
+    first_errors = transitions(first) - transitions(truth)
+    assert np.abs(errors).sum() <= np.abs(first_errors).sum()
+    if object_m < jaw.width_m(0.6):  # where the 75% threshold is two frames early
+        assert first_errors[0] <= -2, first_errors

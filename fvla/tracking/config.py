@@ -150,8 +150,11 @@ class StateConfig:
     batch_frames: int = 256  # views classified together
 
     # -- finger tags (gripper.json's finger_tags): the opening measured, used where they are seen --
-    finger_open_fraction: float = 0.75  # the jaw counts as open above this share of its travel
-    # (closed_width_m to open_width_m): above the widest object it holds, which keeps it that far open
+    finger_open_fraction: float = 0.75  # the first decoding counts the jaw open above this share of
+    # its travel (closed_width_m to open_width_m): above the widest object it holds, which keeps it that far open
+    finger_closed_fraction: float = 0.5  # the second: closed below this share of the travel (the
+    # half-way mark a command crosses), or resting on what it holds, ...
+    finger_hold_margin_sigma: float = 3.0  # ... up to this many standard errors above its held width
     finger_max_rms_px: float = 1.5  # a finger tag's corners must fit the measured width this well
     finger_noise_px: float = 0.5  # the least corner noise assumed for the width's standard error
     finger_sigma_floor_m: float = 0.001  # ... and the least standard error (the body pose's own error)
@@ -173,6 +176,9 @@ class StateConfig:
             raise ValueError("switch_per_s must be positive and p_floor in (0, 0.5)")
         if self.still_switch_boost < 0 or not self.still_speed_mps > 0 or not self.speed_window_s > 0:
             raise ValueError("still_switch_boost must be >= 0, still_speed_mps and speed_window_s positive")
+        if not 0 < self.finger_closed_fraction <= self.finger_open_fraction < 1 or self.finger_hold_margin_sigma < 0:
+            raise ValueError("need 0 < finger_closed_fraction <= finger_open_fraction < 1 and "
+                             "finger_hold_margin_sigma >= 0")
         if not 0 < self.finger_open_fraction < 1 or min(self.finger_max_rms_px, self.finger_noise_px,
                                                          self.finger_sigma_floor_m) <= 0 or self.finger_slack_m < 0:
             raise ValueError("finger_open_fraction must lie in (0, 1), the finger tolerances be positive and "

@@ -10,8 +10,13 @@ width outside the jaw's travel is no measurement.
 
 The width becomes evidence for the open/closed decoder as ``P(open) = Φ((w - w_open) / σ_w)``,
 where ``w_open`` is the width above which the jaw counts as open and σ_w the fit's standard
-error: an object held between the fingers keeps them apart, so ``w_open`` sits above the widest
-object's share of the travel (``StateConfig.finger_open_fraction``).
+error: an object held between the fingers keeps them apart, so ``w_open`` first sits above the widest
+object's share of the travel (``StateConfig.finger_open_fraction``). That places a change where
+the fingers cross it, early for a closing jaw and late for an opening one; once a first decoding
+has found the closed stretches, each stretch's ``w_open`` comes down to where the change really
+is (:func:`held_thresholds`): half the travel, or just above the width the fingers rest at
+when they hold something wider than that, so the change lands where the fingers meet the object
+or leave it.
 """
 
 from __future__ import annotations
@@ -102,6 +107,44 @@ def measure_width(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.nda
         return together
     alone = [m for m in (attempt([f]) for f in seen) if m is not None]  # one of them is wrong
     return min(alone, key=lambda m: m.rms_px) if alone else None
+
+
+def held_thresholds(is_open: np.ndarray, width_m: np.ndarray, sigma_m: np.ndarray, closed_below_m: float,
+                    open_above_m: float, margin_sigma: float) -> np.ndarray:
+    """(N,) per frame, the opening above which the jaw counts as open, from a first decoding's
+    states ``is_open`` (N,) and the measured widths ``width_m`` with their standard errors
+    ``sigma_m`` (NaN where none was measured). The jaw is closed below ``closed_below_m`` (half
+    its travel) or resting on what it holds: each closed stretch's threshold is its held width
+    (the median measured in it) plus ``margin_sigma`` standard errors, at least
+    ``closed_below_m`` and at most ``open_above_m``. It applies to the measured frames that an
+    unbroken run of measured frames joins to one where that stretch's fingers were seen at rest
+    (at or below it): where the fingers were lost from sight while moving, the frames they were
+    not seen in cannot say when they stopped, and the first threshold stays. Elsewhere
+    ``open_above_m``."""
+    closed = ~np.asarray(is_open, dtype=bool)
+    width_m, sigma_m = np.asarray(width_m, dtype=np.float64), np.asarray(sigma_m, dtype=np.float64)
+    out = np.full(len(closed), float(open_above_m))
+    seen = np.isfinite(width_m)
+    held_at, centres = [], []
+    for a, b in _runs(closed):
+        if seen[a:b].any():
+            held = float(np.median(width_m[a:b][seen[a:b]])) + margin_sigma * float(np.median(sigma_m[a:b][seen[a:b]]))
+            held_at.append((a, b, min(max(held, closed_below_m), open_above_m)))
+            centres.append((a + b - 1) / 2)
+    for a, b in _runs(seen):  # each unbroken run of measured frames
+        joined = [j for j, (c, d, level) in enumerate(held_at)
+                  if (width_m[max(a, c):min(b, d)] <= level).any()]
+        if joined:
+            k = np.arange(a, b)
+            nearest = np.array(joined)[np.argmin(np.abs(k[:, None] - np.array(centres)[joined][None, :]), axis=1)]
+            out[a:b] = np.array([held_at[j][2] for j in nearest])
+    return out
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each run of True in ``mask``."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], np.asarray(mask, dtype=np.int8), [0]])))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
 
 
 def open_probability(width: FingerWidth, open_above_m: float) -> float:

@@ -39,14 +39,15 @@ from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose
 from fvla.tracking import stage_state
 from fvla.tracking.config import StateConfig
 from fvla.tracking.detections import read_tags
-from fvla.tracking.fingers import FingerWidth, measure_width, open_probability
+from fvla.tracking.fingers import FingerWidth, held_thresholds, measure_width, open_probability
 from fvla.tracking.jaw import JawRenderer
 from fvla.tracking.sight import jaw_can_show
 from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import StateModel
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 4  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws
+VERSION = 5  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
+# 5: the finger tags' held thresholds
 
 
 @dataclass
@@ -151,6 +152,31 @@ def finger_widths(folder: Path, rows: list[dict[str, str]], measured: dict[int, 
     return out
 
 
+def decode_gripper(t_ns: np.ndarray, p_open: np.ndarray, fitted: dict[int, FingerWidth], gripper: Gripper,
+                   config: StateConfig, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(states, posterior) of one gripper's frames at ``t_ns`` from the jaw views' ``p_open``
+    (NaN where none spoke) and the finger tags' widths ``fitted`` (row index -> width), which
+    fill ``p_open`` in place. Decoded twice where widths were measured: first with the jaw open
+    above ``finger_open_fraction`` of its travel, then with each closed stretch's own threshold
+    (:func:`fvla.tracking.fingers.held_thresholds`), so a change lands where the fingers meet
+    what they hold or leave it, not where they cross a threshold set above every object."""
+    jaw = gripper.jaw
+    open_above = jaw.width_m(config.finger_open_fraction)
+    for k, m in fitted.items():
+        p_open[k] = open_probability(m, open_above)
+    is_open, posterior = decode_states(t_ns, p_open, config.switch_per_s, config.p_floor, weights)
+    if not fitted:
+        return is_open, posterior
+    width, sigma = np.full(len(p_open), np.nan), np.full(len(p_open), np.nan)
+    for k, m in fitted.items():
+        width[k], sigma[k] = m.width_m, m.sigma_m
+    thresholds = held_thresholds(is_open, width, sigma, jaw.width_m(config.finger_closed_fraction), open_above,
+                                 config.finger_hold_margin_sigma)
+    for k, m in fitted.items():
+        p_open[k] = open_probability(m, thresholds[k])
+    return decode_states(t_ns, p_open, config.switch_per_s, config.p_floor, weights)
+
+
 def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: list[Gripper],
                      models: dict[str, StateModel], config: StateConfig, timer: ViewTimer
                      ) -> tuple[list[dict[str, str]], dict[str, GripperState]]:
@@ -193,19 +219,17 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             p[seen] = models[name].predict(np.concatenate([r.views[int(frames[k])] for k in seen]), config.batch_frames)
             timer.classify_s += time.perf_counter() - started
             source[seen] = "image"
-        open_above = g.jaw.width_m(config.finger_open_fraction)
-        for k, f in enumerate(frames):
-            m = widths.get(name, {}).get(int(f))
-            if m is not None:
-                width[k], p[k], source[k] = m.width_m, open_probability(m, open_above), "fingers"
-        if not np.isfinite(p).any():
+        fitted = {k: widths[name][int(f)] for k, f in enumerate(frames) if int(f) in widths.get(name, {})}
+        for k, m in fitted.items():
+            width[k], source[k] = m.width_m, "fingers"
+        if not np.isfinite(p).any() and not fitted:
             states[name] = GripperState(frames, t_ns, p, width, source, np.full(len(own), np.nan),
                                         np.zeros(len(own), bool))
             continue
         positions = np.array([row_pose(row)[:3, 3] if row["status"] != "lost" else np.full(3, np.nan) for row in own])
         weights = still_weights(t_ns, positions.reshape(-1, 3), config.speed_window_s, config.still_speed_mps,
                                 config.still_switch_boost)
-        is_open, posterior = decode_states(t_ns, p, config.switch_per_s, config.p_floor, weights)
+        is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, weights)
         states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open)
     return rows, states
 
