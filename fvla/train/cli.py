@@ -5,6 +5,7 @@
     fvla-train eval RUN SHARDS [--split val] [--chunk-samples N]
     fvla-train diagnose SHARDS --work WORK --camera camera.json --out DIAG [--set name=value ...]
     fvla-train bench [--seeds 3] [--pretrain-steps N] [--robot-steps N]
+    fvla-train bench-ablations [--seeds 3] [--steps N] [--configs NAMES]
     fvla-train diagnose-bench [--episodes 12] [--steps 1600]
     fvla-train deploy-bench [--seconds 10]
     fvla-train deploy --policy RUN|reach --robot sim|flexiv:left=SERIAL,right=SERIAL --out ROLLOUT [...]
@@ -54,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=float, default=6.0)
     b.add_argument("--cache", type=Path, default=Path("out/bench-train"))
     b.add_argument("--plot", type=Path, default=Path("docs/bench-train.png"))
+    a = sub.add_parser("bench-ablations", help="the paper's interface ablations as offline endpoint error; JSON")
+    a.add_argument("--seeds", type=int, default=3)
+    a.add_argument("--steps", type=int, default=300, help="robot training steps per configuration")
+    a.add_argument("--draws", type=int, default=4, help="chunks averaged for the expected chunk's error")
+    a.add_argument("--configs", default=",".join(NAMED), help="named configurations, comma-separated")
+    a.add_argument("--cache", type=Path, default=Path("out/bench-train"), help="shared with fvla-train bench")
     d = sub.add_parser("diagnose", help="the placement diagnostic: where local crops help, measured by re-rendering")
     d.add_argument("shards", type=Path, help="a dataset folder (fvla-dataset build) with a validation split")
     d.add_argument("--work", type=Path, required=True, help="the work folder the dataset was built from (its frames)")
@@ -94,6 +101,12 @@ def run(args: argparse.Namespace) -> None:
 
         main_bench(args.seeds, args.pretrain_steps, args.robot_steps, args.human_episodes, args.robot_episodes,
                    args.seconds, args.cache, args.plot, args.draws)
+        return
+    if args.command == "bench-ablations":
+        from fvla.train.bench_ablations import main_bench_ablations
+
+        main_bench_ablations(args.seeds, args.steps, args.cache, args.draws,
+                             names=tuple(n.strip() for n in args.configs.split(",") if n.strip()))
         return
     if args.command == "deploy-bench":
         from fvla.train.deploy.bench import main_bench as deploy_bench
