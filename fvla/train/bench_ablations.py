@@ -15,11 +15,11 @@ every seed's value and the mean, as JSON lines.
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from dataclasses import fields, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -37,7 +37,8 @@ from fvla.train.trainer import train
 REFERENCE = "fisheye-vla"
 
 
-def ablation_shards(cache: Path, robot_shards: Path, name: str, named: Named, log) -> Path:
+def ablation_shards(cache: Path, robot_shards: Path, name: str, named: Named,
+                    log: Callable[[str], None]) -> Path:
     """The robot shards ``named`` needs: the bench's own where they were built so, else the
     bench's robot episodes rebuilt with its shard settings into ``cache / ablations / name``."""
     manifest = read_manifest(robot_shards)
