@@ -10,6 +10,14 @@ import numba
 import numpy as np
 
 
+@numba.njit(cache=True, inline="always")
+def ray(M: np.ndarray, offsets: np.ndarray, p: int) -> tuple[float, float, float]:
+    """The (unnormalised) ray M @ offsets[p] of pixel offset p, (u - cx, v - cy, 1), in a view."""
+    a, b, c = offsets[p, 0], offsets[p, 1], offsets[p, 2]
+    return (M[0, 0] * a + M[0, 1] * b + M[0, 2] * c, M[1, 0] * a + M[1, 1] * b + M[1, 2] * c,
+            M[2, 0] * a + M[2, 1] * b + M[2, 2] * c)
+
+
 @numba.njit(cache=True, nogil=True)
 def token_rays(offsets: np.ndarray, ray_matrices: np.ndarray, cos_theta_max: float,
                rays: np.ndarray, valid: np.ndarray) -> None:
@@ -19,10 +27,7 @@ def token_rays(offsets: np.ndarray, ray_matrices: np.ndarray, cos_theta_max: flo
     for v in range(ray_matrices.shape[0]):
         M = ray_matrices[v]
         for t in range(offsets.shape[0]):
-            a, b, c = offsets[t, 0], offsets[t, 1], offsets[t, 2]
-            x = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c
-            y = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c
-            z = M[2, 0] * a + M[2, 1] * b + M[2, 2] * c
+            x, y, z = ray(M, offsets, t)
             norm = math.sqrt(x * x + y * y + z * z)
             rays[v, t, 0], rays[v, t, 1], rays[v, t, 2] = x / norm, y / norm, z / norm
             valid[v, t] = z / norm >= cos_theta_max

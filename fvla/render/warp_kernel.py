@@ -14,6 +14,7 @@ import numba
 import numpy as np
 
 from fvla.calibrate.camera_kernel import pixel
+from fvla.render.rays_kernel import ray
 
 # OpenCV's fixed-point remap tables (INTER_BITS, INTER_TAB_SIZE): 1/32 px sub-pixel steps.
 INTER_BITS = 5
@@ -32,10 +33,7 @@ def project_knots(K: np.ndarray, D: np.ndarray, offsets: np.ndarray, ray_matrice
         M = ray_matrices[v]
         widest = 0.0
         for p in range(offsets.shape[0]):
-            a, b, c = offsets[p, 0], offsets[p, 1], offsets[p, 2]
-            x = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c
-            y = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c
-            z = M[2, 0] * a + M[2, 1] * b + M[2, 2] * c
+            x, y, z = ray(M, offsets, p)
             u, w, theta = pixel(x, y, z, K, D)
             knots[v, 0, p // n, p % n] = u * scale
             knots[v, 1, p // n, p % n] = w * scale
