@@ -24,6 +24,7 @@ from typing import Callable
 import numpy as np
 
 from fvla.calibrate.camera import load_camera
+from fvla.config import changed_settings
 from fvla.dataset.build import build
 from fvla.dataset.config import DatasetConfig
 from fvla.dataset.manifest import read_manifest
@@ -97,7 +98,7 @@ def main_bench_ablations(seeds: int, steps: int, cache: Path, draws: int = 4, hu
         errors = {}
         for name in names:
             named = NAMED[name]
-            model = replace(BENCH_MODEL, ray_encoding=named.model.ray_encoding, views=named.model.views)
+            model = replace(BENCH_MODEL, **changed_settings(named.model))  # its changes, at the bench's size
             run = runs_root / f"seed{seed}" / name
             t0 = time.perf_counter()
             trained = train(shards[name], run, model, config)
