@@ -11,6 +11,17 @@ import numpy as np
 
 
 @numba.njit(cache=True, inline="always")
+def ray_matrix(rotation: np.ndarray, focal_px: float, M: np.ndarray) -> None:
+    """Fills M (3, 3) with U diag(1/f, 1/f, 1), U the view's rotation: it takes a pixel's
+    offset from the principal point, (u - cx, v - cy, 1), to the pixel's ray."""
+    inverse_focal = 1.0 / focal_px
+    for i in range(3):
+        M[i, 0] = rotation[i, 0] * inverse_focal
+        M[i, 1] = rotation[i, 1] * inverse_focal
+        M[i, 2] = rotation[i, 2]
+
+
+@numba.njit(cache=True, inline="always")
 def ray(M: np.ndarray, offsets: np.ndarray, p: int) -> tuple[float, float, float]:
     """The (unnormalised) ray M @ offsets[p] of pixel offset p, (u - cx, v - cy, 1), in a view."""
     a, b, c = offsets[p, 0], offsets[p, 1], offsets[p, 2]
@@ -19,13 +30,14 @@ def ray(M: np.ndarray, offsets: np.ndarray, p: int) -> tuple[float, float, float
 
 
 @numba.njit(cache=True, nogil=True)
-def token_rays(offsets: np.ndarray, ray_matrices: np.ndarray, cos_theta_max: float,
+def token_rays(offsets: np.ndarray, rotations: np.ndarray, focals_px: np.ndarray, cos_theta_max: float,
                rays: np.ndarray, valid: np.ndarray) -> None:
     """Fills rays (V, T, 3) with the unit rays of the tokens at ``offsets`` (T, 3: (u - cx,
-    v - cy, 1)) in each view (ray_matrices (V, 3, 3)), and valid (V, T) with whether each lies
-    inside the valid field (z = cos θ >= cos θmax)."""
-    for v in range(ray_matrices.shape[0]):
-        M = ray_matrices[v]
+    v - cy, 1)) in each view (rotations (V, 3, 3) and focals (V,), ``views.view_frames``), and
+    valid (V, T) with whether each lies inside the valid field (z = cos θ >= cos θmax)."""
+    M = np.empty((3, 3))
+    for v in range(rotations.shape[0]):
+        ray_matrix(rotations[v], focals_px[v], M)
         for t in range(offsets.shape[0]):
             x, y, z = ray(M, offsets, t)
             norm = math.sqrt(x * x + y * y + z * z)

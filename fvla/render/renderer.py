@@ -20,7 +20,7 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
 from fvla.render.rays_kernel import token_rays
-from fvla.render.views import GlobalLayout, VirtualView, centred_pixels, ray_matrices, token_centres_px
+from fvla.render.views import GlobalLayout, VirtualView, centred_pixels, token_centres_px, view_frames
 from fvla.render.warp import fixed_point_maps, source_maps
 
 
@@ -105,7 +105,7 @@ class Renderer:
         """:meth:`local_token_rays` of views of one size, (V, T, 3) and (V, T), in one pass."""
         offsets = token_offsets(views[0].width_px, views[0].height_px, self.config.patch_px)
         rays, valid = np.empty((len(views), len(offsets), 3)), np.empty((len(views), len(offsets)), bool)
-        token_rays(offsets, ray_matrices(views), self._cos_theta_max, rays, valid)
+        token_rays(offsets, *view_frames(views), self._cos_theta_max, rays, valid)
         if not self._field_inside_image:  # the sensor crops the image circle: rays off it see nothing
             valid &= self.camera.in_image(self.camera.project(rays)[0])
         return rays, valid
@@ -147,7 +147,7 @@ class Renderer:
 
 @lru_cache(maxsize=16)
 def token_offsets(width_px: int, height_px: int, patch_px: int) -> np.ndarray:
-    """(T, 3) a view's token centres as (u - cx, v - cy, 1), for :func:`ray_matrices`; read-only."""
+    """(T, 3) a view's token centres as (u - cx, v - cy, 1), for :func:`~fvla.render.rays_kernel.ray`; read-only."""
     offsets = centred_pixels(token_centres_px(width_px, height_px, patch_px), width_px, height_px)
     offsets.setflags(write=False)
     return offsets

@@ -96,15 +96,16 @@ class VirtualView:
         return uv, in_front
 
 
-def ray_matrices(views: Sequence[VirtualView]) -> np.ndarray:
-    """(V, 3, 3) U diag(1/f, 1/f, 1) of each view: it takes a pixel's offset from the principal
-    point, (u - cx, v - cy, 1), to the pixel's ray in the camera frame (not normalised)."""
-    return np.stack([v.R_cam_view * [1.0 / v.focal_px, 1.0 / v.focal_px, 1.0] for v in views])
+def view_frames(views: Sequence[VirtualView]) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3, 3) U and (V,) f of each view: the compiled kernels take a pixel's offset from the
+    principal point, (u - cx, v - cy, 1), to its ray U diag(1/f, 1/f, 1) (u - cx, v - cy, 1)
+    (``rays_kernel.ray``)."""
+    return np.array([v.R_cam_view for v in views]), np.array([v.focal_px for v in views])
 
 
 def centred_pixels(uv_px: np.ndarray, width_px: int, height_px: int) -> np.ndarray:
     """Pixels (..., 2) of a view of this size as (u - cx, v - cy, 1), (..., 3), for
-    :func:`ray_matrices`."""
+    :func:`view_frames`."""
     uv = np.asarray(uv_px, dtype=np.float64) - [(width_px - 1) / 2.0, (height_px - 1) / 2.0]
     return np.concatenate((uv, np.ones((*uv.shape[:-1], 1))), axis=-1)
 

@@ -12,7 +12,6 @@ and ``fvla-render bench`` measure it); wider views use the exact map.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from functools import lru_cache
 from typing import Sequence
 
@@ -21,8 +20,8 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.render.config import RenderConfig
-from fvla.render.views import VirtualView, centred_pixels, pixel_grid, ray_matrices
-from fvla.render.warp_kernel import INTER_TAB_SIZE, fill_fixed_maps, fill_float_maps, project_knots
+from fvla.render.views import VirtualView, centred_pixels, pixel_grid, view_frames
+from fvla.render.warp_kernel import INTER_TAB_SIZE, fill_maps
 
 # Where a ray falls outside the valid field the map points here: off the image, so the
 # sampler's constant border (black) fills the pixel.
@@ -38,7 +37,7 @@ def knot_coordinates(n_px: int, knots: int) -> np.ndarray:
 @lru_cache(maxsize=64)
 def knot_offsets(width_px: int, height_px: int, knots: int) -> np.ndarray:
     """(n * n, 3) knots as (u - cx, v - cy, 1), row by row, for a view of this size (n =
-    knots + 2): :func:`~fvla.render.views.ray_matrices` takes them to their rays."""
+    knots + 2), as the compiled kernels take them to their rays (``rays_kernel.ray``)."""
     u, v = np.meshgrid(knot_coordinates(width_px, knots), knot_coordinates(height_px, knots))
     offsets = centred_pixels(np.stack((u, v), axis=-1), width_px, height_px).reshape(-1, 3)
     offsets.setflags(write=False)
@@ -99,23 +98,22 @@ def source_map(camera: FisheyeCamera, view: VirtualView,
 def source_maps(camera: FisheyeCamera, views: Sequence[VirtualView],
                 config: RenderConfig = RenderConfig()) -> tuple[np.ndarray, np.ndarray]:
     """The maps of several views of one size, (V, H, W) float32 x and y, in one pass: their
-    knots are projected together and filled in by one compiled loop, so a second view costs
-    its arithmetic, not a second round of calls (which cost more than the arithmetic on a core
+    knots are projected and filled in by one compiled call, so a second view costs its
+    arithmetic, not a second round of calls (which cost more than the arithmetic on a core
     that has just woken, as a control loop's does every period).
 
     The views share the knot grid the widest of them needs (a finer grid only lowers the
     error). Views wider than about 86° (f < ``config.exact_map_min_focal_px`` at 224 px) bend
     the map too hard at their corners for the cubics, and get the exact per-pixel map instead.
     """
-    grid = _KnotGrid.of(camera, views, config, scale=1.0)
-    shape = (len(views), grid.height_px, grid.width_px)
+    shape = _maps_shape(views)
     map_x, map_y = np.empty(shape, np.float32), np.empty(shape, np.float32)
-    fill_float_maps(grid.knots, *grid.height_cells, grid.width_weights_T, map_x, map_y)
+    exact, near_rim = _fill_coarse_maps(camera, views, config, map_x, map_y, fixed=False)
     for k, view in enumerate(views):
-        if grid.exact[k]:
+        if exact[k]:
             uv = exact_source_map(camera, view)
             map_x[k], map_y[k] = uv[..., 0], uv[..., 1]
-        elif grid.near_rim[k]:
+        elif near_rim[k]:
             outside = view_cos_theta(view) < math.cos(camera.theta_max_rad)
             map_x[k][outside] = OUTSIDE_PX
             map_y[k][outside] = OUTSIDE_PX
@@ -128,55 +126,50 @@ def fixed_point_maps(camera: FisheyeCamera, views: Sequence[VirtualView],
     CV_16SC2)`` makes it but without the float maps in between: (V, H, W, 2) int16 integer
     pixels and (V, H, W) uint16 sub-pixel steps (1/32 px), which ``cv2.remap`` samples a colour
     frame faster from than from float maps."""
-    grid = _KnotGrid.of(camera, views, config, scale=float(INTER_TAB_SIZE))
-    shape = (len(views), grid.height_px, grid.width_px)
+    shape = _maps_shape(views)
     map_xy, map_frac = np.empty((*shape, 2), np.int16), np.empty(shape, np.uint16)
     # each pixel's two int16 as one int32 (little-endian, as on every platform numba runs on)
-    fill_fixed_maps(grid.knots, *grid.height_cells, grid.width_weights_T, map_xy.view(np.int32).reshape(shape), map_frac)
+    exact, near_rim = _fill_coarse_maps(camera, views, config, map_xy.view(np.int32).reshape(shape), map_frac,
+                                        fixed=True)
     for k, view in enumerate(views):
-        if grid.exact[k]:
+        if exact[k]:
             uv = exact_source_map(camera, view).astype(np.float32)
             map_xy[k], map_frac[k] = cv2.convertMaps(uv[..., 0], uv[..., 1], cv2.CV_16SC2)
-        elif grid.near_rim[k]:
+        elif near_rim[k]:
             outside = view_cos_theta(view) < math.cos(camera.theta_max_rad)
             map_xy[k][outside] = OUTSIDE_PX
             map_frac[k][outside] = 0
     return map_xy, map_frac
 
 
-@dataclass(frozen=True, eq=False)
-class _KnotGrid:
-    """The views' projected knots and the cubics' weights, what both map forms are made from."""
+def _maps_shape(views: Sequence[VirtualView]) -> tuple[int, int, int]:
+    if not views:
+        raise ValueError("source maps need at least one view")
+    width_px, height_px = views[0].width_px, views[0].height_px
+    if any((v.width_px, v.height_px) != (width_px, height_px) for v in views):
+        raise ValueError("source maps take views of one size; group the views by size")
+    return len(views), height_px, width_px
 
-    width_px: int
-    height_px: int
-    # (V, 2, n, n) float32 knot pixels (x, y) times the map's scale: exact to about 5e-4 px on a
-    # 2000 px frame, a hundredth of what the cubics may err
-    knots: np.ndarray
-    height_cells: tuple[np.ndarray, np.ndarray]  # catmull_rom_cells along the height
-    width_weights_T: np.ndarray  # (n, W) the Catmull-Rom matrix along the width, transposed
-    exact: tuple[bool, ...]  # the view is too wide for the cubics: it takes the exact map
-    near_rim: tuple[bool, ...]  # the view reaches near the valid field's edge: test each pixel
 
-    @staticmethod
-    def of(camera: FisheyeCamera, views: Sequence[VirtualView], config: RenderConfig, scale: float) -> _KnotGrid:
-        if not views:
-            raise ValueError("source maps need at least one view")
-        width_px, height_px = views[0].width_px, views[0].height_px
-        if any((v.width_px, v.height_px) != (width_px, height_px) for v in views):
-            raise ValueError("source maps take views of one size; group the views by size")
-        step_deg = config.map_knot_step_deg
-        exact = tuple(v.focal_px < config.exact_map_min_focal_px for v in views)
-        n_knots = max([knots_for_view(v, step_deg) for v, e in zip(views, exact) if not e], default=4)
-        n = n_knots + 2
-        knots = np.empty((len(views), 2, n, n), np.float32)
-        theta_max = np.empty(len(views))
-        project_knots(camera.K, camera.D, knot_offsets(width_px, height_px, n_knots),
-                      ray_matrices(views), scale, knots, theta_max)
-        # No pixel lies more than a knot spacing's angle further out than its nearest knots.
-        near_rim = tuple(theta_max > camera.theta_max_rad - 2.0 * math.radians(step_deg))
-        return _KnotGrid(width_px, height_px, knots, catmull_rom_cells(height_px, n_knots),
-                         catmull_rom_matrix_T(width_px, n_knots), exact, near_rim)
+def _fill_coarse_maps(camera: FisheyeCamera, views: Sequence[VirtualView], config: RenderConfig,
+                      out_a: np.ndarray, out_b: np.ndarray, fixed: bool) -> tuple[list[bool], np.ndarray]:
+    """Fills out_a, out_b (``warp_kernel.fill_maps``'s float or fixed-point form) with the views'
+    coarse maps; returns which views are too wide for the cubics (their maps are to be replaced
+    by the exact one) and which reach near the valid field's edge (their pixels are to be
+    tested one by one)."""
+    step_deg = config.map_knot_step_deg
+    exact = [v.focal_px < config.exact_map_min_focal_px for v in views]
+    n_knots = max([knots_for_view(v, step_deg) for v, e in zip(views, exact) if not e], default=4)
+    width_px, height_px = views[0].width_px, views[0].height_px
+    theta_max = np.empty(len(views))
+    # knot pixels in float32 are exact to about 5e-4 px on a 2000 px frame, a hundredth of
+    # what the cubics may err
+    fill_maps(camera.K, camera.D, knot_offsets(width_px, height_px, n_knots), *view_frames(views),
+              float(INTER_TAB_SIZE) if fixed else 1.0, *catmull_rom_cells(height_px, n_knots),
+              catmull_rom_matrix_T(width_px, n_knots), out_a, out_b, fixed, theta_max)
+    # No pixel lies more than a knot spacing's angle further out than its nearest knots.
+    near_rim = theta_max > camera.theta_max_rad - 2.0 * math.radians(step_deg)
+    return exact, near_rim
 
 
 def view_cos_theta(view: VirtualView) -> np.ndarray:
