@@ -20,7 +20,7 @@ from fvla.dataset.shards import TarWriter, encode_image, npy_bytes
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
 from fvla.train.config import ModelConfig, TrainConfig
-from fvla.train.evaluate import evaluate
+from fvla.train.evaluate import episode_errors, episode_errors_by_draws, evaluate
 from fvla.train.policy import FisheyeVLA
 from fvla.train.rays import RayEncoding, fourier_features
 from fvla.train.trainer import train
@@ -126,6 +126,28 @@ def test_shapes_and_masks_end_to_end():
         assert FisheyeVLA(config).sample_actions(batch).shape == (3, 30, 14)
 
 
+def test_with_and_without_the_ray_encoding_a_policy_starts_as_the_same_function():
+    # What a paired no-rays ablation needs: the rest of the policy draws the same initial weights,
+    # so that the two differ by what the rays add once trained, not by their initialisations.
+    torch.manual_seed(0)
+    with_rays = FisheyeVLA(TINY)
+    torch.manual_seed(0)
+    without = FisheyeVLA(replace(TINY, ray_encoding=False))
+    shared = without.state_dict()
+    assert set(shared) < set(with_rays.state_dict())
+    for name, value in shared.items():
+        torch.testing.assert_close(with_rays.state_dict()[name], value, rtol=0, atol=0)
+    batch = fake_batch(2)
+    noise = torch.randn(1, 2, 30, 14, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(with_rays.sample_action_draws(batch, 1, noise=noise),
+                               without.sample_action_draws(batch, 1, noise=noise), rtol=0, atol=0)
+    # Once W2 moves, the rays change the chunk.
+    with torch.no_grad():
+        with_rays.rays.w2.weight.normal_()
+    assert not torch.allclose(with_rays.sample_action_draws(batch, 1, noise=noise),
+                              without.sample_action_draws(batch, 1, noise=noise))
+
+
 def test_a_handful_of_samples_is_overfitted():
     torch.manual_seed(0)
     policy = FisheyeVLA(TINY)
@@ -199,6 +221,13 @@ def test_evaluation_sets_the_policy_against_no_motion_and_constant_velocity(tmp_
     assert result["no_motion_mm"] == pytest.approx(moved_mm, rel=1e-4)
     # exact but for each episode's first sample, which has no previous frame and predicts no motion
     assert result["constant_velocity_mm"] == pytest.approx(moved_mm * 2 / 40, rel=1e-3)
+    # One pass for several chunk sizes: the same errors as a pass for each (the first n of the
+    # same draws), and the expected chunk errs less than a single draw of it.
+    by_draws, _, _ = episode_errors_by_draws(tmp_path / "run", shards, (1, 4), split="train", seed=3)
+    assert by_draws[4] == episode_errors(tmp_path / "run", shards, split="train", seed=3, chunk_samples=4)[0]
+    one = [v for vs in by_draws[1].values() for v in vs]
+    four = [v for vs in by_draws[4].values() for v in vs]
+    assert len(one) == len(four) == 40 * 2 and np.mean(four) < np.mean(one)
 
 
 def test_a_resumed_run_takes_the_uninterrupted_runs_next_steps(tmp_path):

@@ -6,16 +6,21 @@ runs here; each through ``fvla-dataset run`` (the robot's arms from the world's 
 
 - ``pretrain+finetune``: ``pretrain_steps`` on the human shards, then ``robot_steps`` on the
   robot shards' train split;
+- ``pretrain+finetune-no-rays``: the same without the ray residual (the paper's "w/o ray
+  encoding": its policy is the pretrained one, fine-tuned);
 - ``robot-only``: ``robot_steps`` on the robot shards from scratch;
-- ``robot-only, no ray encoding``: the same without the ray residual.
+- ``robot-only-no-rays``: the same without the ray residual.
 
 Each is evaluated on the robot shards' held-out episodes (endpoint error in mm with an
 episode-clustered bootstrap 95% interval), both for one drawn chunk (what a deployed policy
-executes) and for the mean of ``draws`` chunks (the policy's expected chunk: a single draw's
-scatter alone can exceed predicting no motion). The two effects are paired differences on the
-same samples and noise, with their episode-clustered intervals: ``pretraining`` = robot-only
-minus pretrain+finetune, ``ray_encoding`` = no rays minus rays. Across seeds: the mean and every
-seed's value, as JSON lines and a bar chart of the expected chunks' errors (``bench-train.png``).
+executes: the first of the draws) and for the mean of ``draws`` chunks (the policy's expected
+chunk: a single draw's scatter alone can exceed predicting no motion). The effects are paired differences on the same
+samples and noise, with their episode-clustered intervals: ``pretraining`` = robot-only minus
+pretrain+finetune, ``ray_encoding`` = no rays minus rays after pretraining, and
+``ray_encoding_robot_only`` the same from scratch (the ray residual's output layer starts at zero
+and grows by about the learning rate a step, so a short robot-only run barely uses it). Across
+seeds: the mean and every seed's value, as JSON lines and a bar chart of the expected chunks'
+errors (``bench-train.png``).
 """
 
 from __future__ import annotations
@@ -36,13 +41,18 @@ from fvla.dataset.pipeline import CONFIGS, PipelineInputs, run_pipeline
 from fvla.files import write_bytes_atomic, write_text_atomic
 from fvla.render.config import RenderConfig
 from fvla.train.config import ModelConfig, TrainConfig
-from fvla.train.evaluate import episode_errors, paired_difference, reference_errors, summarise
+from fvla.train.evaluate import episode_errors_by_draws, paired_difference, reference_errors, summarise
 from fvla.train.trainer import train
 
 BENCH_MODEL = ModelConfig(width=64, vit_depth=2, vit_heads=4, expert_depth=2, ray_hidden=64)
-CONDITIONS = ("pretrain+finetune", "robot-only", "robot-only-no-rays")
+# condition: (run folder, the run it starts from, with the ray encoding)
+CONDITIONS = {"pretrain+finetune": ("finetune", "human", True),
+              "pretrain+finetune-no-rays": ("finetune-no-rays", "human-no-rays", False),
+              "robot-only": ("scratch", None, True), "robot-only-no-rays": ("no-rays", None, False)}
 # paired gains: the error of the first condition minus the second's, on the same samples and noise
-GAINS = {"pretraining": ("robot-only", "pretrain+finetune"), "ray_encoding": ("robot-only-no-rays", "robot-only")}
+GAINS = {"pretraining": ("robot-only", "pretrain+finetune"),
+         "ray_encoding": ("pretrain+finetune-no-rays", "pretrain+finetune"),
+         "ray_encoding_robot_only": ("robot-only-no-rays", "robot-only")}
 
 
 def emit(line: dict) -> None:
@@ -89,18 +99,22 @@ def _split_ok(raw: Path, val_fraction: float, salt: str) -> bool:
 def bar_chart(results: dict[str, dict], path: Path, reference_mm: float) -> None:
     """Mean endpoint error per condition with the seeds' spread (min..max) as whiskers, and the
     no-motion reference as a dashed line."""
-    width, height, margin = 720, 420, 60
+    height, margin = 420, 60
+    width = 2 * margin + 190 * len(results)
     image = np.full((height, width, 3), 255, np.uint8)
     top = max(max(max(r["seed_means_mm"]) for r in results.values()), reference_mm) * 1.15
-    colours = [(235, 110, 60), (60, 60, 230), (150, 150, 150)]  # BGR
+    colours = [(235, 110, 60), (240, 190, 150), (60, 60, 230), (150, 150, 230)]  # BGR; no rays: lighter
     slot = (width - 2 * margin) // len(results)
     for k, (name, r) in enumerate(results.items()):
         x0 = margin + k * slot + slot // 4
         y = lambda v: int(height - margin - (height - 2 * margin) * v / top)  # noqa: E731
-        cv2.rectangle(image, (x0, y(r["endpoint_error_mm"])), (x0 + slot // 2, y(0)), colours[k % 3], -1)
+        cv2.rectangle(image, (x0, y(r["endpoint_error_mm"])), (x0 + slot // 2, y(0)), colours[k % len(colours)], -1)
         cx = x0 + slot // 4
         cv2.line(image, (cx, y(min(r["seed_means_mm"]))), (cx, y(max(r["seed_means_mm"]))), (0, 0, 0), 2)
-        cv2.putText(image, name, (x0 - slot // 6, height - margin + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        for row, text in enumerate(name.replace("-no-rays", "\nno rays").split("\n")):  # centred below the bar
+            (w, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+            cv2.putText(image, text, (cx - w // 2, height - margin + 22 + 18 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                        (0, 0, 0), 1)
         cv2.putText(image, f"{r['endpoint_error_mm']:.1f} mm", (x0 + slot // 2 + 4, y(r["endpoint_error_mm"]) + 14),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     level = int(height - margin - (height - 2 * margin) * reference_mm / top)
@@ -129,27 +143,32 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
                              checkpoint_every=10**6, shuffle_buffer=256, ema_decay=0.99)
         runs = cache / "runs" / f"seed{seed}"
         t0 = time.perf_counter()
-        pre = train(human_shards, runs / "human", BENCH_MODEL, replace(config, steps=pretrain_steps))
-        fine = train(robot_shards, runs / "finetune", BENCH_MODEL, replace(config, steps=robot_steps), init=runs / "human")
-        scratch = train(robot_shards, runs / "scratch", BENCH_MODEL, replace(config, steps=robot_steps))
-        plain = replace(BENCH_MODEL, ray_encoding=False)
-        no_rays = train(robot_shards, runs / "no-rays", plain, replace(config, steps=robot_steps))
+        final_losses = {}
+        for rays in (True, False):
+            model, suffix = replace(BENCH_MODEL, ray_encoding=rays), "" if rays else "-no-rays"
+            final_losses[f"pretrain{suffix}"] = train(human_shards, runs / f"human{suffix}", model,
+                                                      replace(config, steps=pretrain_steps))["final_loss"]
+        for condition, (run, init, rays) in CONDITIONS.items():
+            model = replace(BENCH_MODEL, ray_encoding=rays)
+            final_losses[condition] = train(robot_shards, runs / run, model, replace(config, steps=robot_steps),
+                                            init=runs / init if init else None)["final_loss"]
         train_s = time.perf_counter() - t0
-        samples = 8 * (pretrain_steps + 3 * robot_steps)
+        samples = 8 * (2 * pretrain_steps + len(CONDITIONS) * robot_steps)
         emit({"bench": "train-throughput", "seed": seed, "samples_per_s": round(samples / train_s, 1),
-              "final_losses": {"pretrain": pre["final_loss"], "finetune": fine["final_loss"],
-                               "robot-only": scratch["final_loss"], "no-rays": no_rays["final_loss"]}})
-        for kind, n in (("draw", 1), ("expected", draws)):
-            errors = {}
-            for condition, run in zip(CONDITIONS, ("finetune", "scratch", "no-rays")):
-                errors[condition], references, count = episode_errors(runs / run, robot_shards, "val", seed=seed,
-                                                                      chunk_samples=n)
-                result = {**summarise(errors[condition], seed), **reference_errors(references, seed)}
+              "final_losses": final_losses})
+        kinds = {"draw": 1, "expected": draws}
+        errors = {}  # condition -> {chunk size: per-episode errors}, both from one pass of the same draws
+        for condition, (run, _, _) in CONDITIONS.items():
+            errors[condition], references, count = episode_errors_by_draws(runs / run, robot_shards, tuple(kinds.values()),
+                                                                           "val", seed=seed)
+        for kind, n in kinds.items():
+            for condition in CONDITIONS:
+                result = {**summarise(errors[condition][n], seed), **reference_errors(references, seed)}
                 per[condition][kind].append(result)
                 emit({"bench": "train-run", "seed": seed, "chunk": kind, "chunk_samples": n, "condition": condition,
-                      **result, "samples": count, "episodes": len(errors[condition])})
+                      **result, "samples": count, "episodes": len(errors[condition][n])})
             for gain, (worse, better) in GAINS.items():
-                g = paired_difference(errors[worse], errors[better], seed)
+                g = paired_difference(errors[worse][n], errors[better][n], seed)
                 gains[gain][kind].append(g)
                 emit({"bench": "train-gain", "seed": seed, "chunk": kind, "gain": gain, **g})
     summary = {c: {kind: {"endpoint_error_mm": round(float(np.mean([r["endpoint_error_mm"] for r in rs])), 3),
@@ -160,8 +179,9 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
                                "every_seed_positive": all(x["mean_mm"] > 0 for x in xs),
                                "every_seed_interval_above_zero": all(x["ci95_mm"][0] > 0 for x in xs)}
                         for kind, xs in v.items()} for g, v in gains.items()}
-    line = {"bench": "train", "seeds": seeds, "no_motion_mm": per[CONDITIONS[0]]["draw"][0]["no_motion_mm"],
-            "constant_velocity_mm": per[CONDITIONS[0]]["draw"][0]["constant_velocity_mm"],
+    first = per["pretrain+finetune"]["draw"][0]
+    line = {"bench": "train", "seeds": seeds, "no_motion_mm": first["no_motion_mm"],
+            "constant_velocity_mm": first["constant_velocity_mm"],
             "pretrain_steps": pretrain_steps, "robot_steps": robot_steps, "expected_chunk_draws": draws,
             "model": "width 64, 2+2 layers", "conditions": summary, "gains": gain_summary,
             "seconds": round(time.perf_counter() - started, 1)}

@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
         add_config_arguments(p, "ModelConfig and TrainConfig")
     b = sub.add_parser("bench", help="handheld pretraining and the ray encoding against robot-only training; JSON")
     b.add_argument("--seeds", type=int, default=3)
-    b.add_argument("--pretrain-steps", type=int, default=400)
+    b.add_argument("--pretrain-steps", type=int, default=800)
     b.add_argument("--robot-steps", type=int, default=200)
     b.add_argument("--human-episodes", type=int, default=8)
     b.add_argument("--robot-episodes", type=int, default=9)

@@ -21,6 +21,7 @@ pair: :func:`paired_difference` gives the mean difference with its episode-clust
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -78,26 +79,36 @@ def episode_errors(run: str | Path, shards: str | Path, split: str = "val", batc
     the same of the references (``no_motion`` and ``constant_velocity``, see the module's
     docstring), in frame order; and the number of samples. With ``chunk_samples`` > 1 the chunk is the mean of
     that many draws (the policy's expected chunk rather than one draw of it)."""
+    errors, references, count = episode_errors_by_draws(run, shards, (chunk_samples,), split, batch_size, workers, seed)
+    return errors[chunk_samples], references, count
+
+
+def episode_errors_by_draws(run: str | Path, shards: str | Path, draws: Sequence[int], split: str = "val",
+                            batch_size: int = 32, workers: int = 0, seed: int = 0) -> tuple[dict, dict, int]:
+    """:func:`episode_errors` for several chunk sizes in one pass: for each n of ``draws``, the
+    errors of the mean of the first n of the same max(draws) draws ({n: per-episode errors})."""
+    if not draws or min(draws) < 1:
+        raise FvlaError(f"chunk_samples must be at least 1, got {min(draws, default=0)}")
     policy = load_policy(run)
     data = ShardDataset(shards, split, LoaderConfig(shuffle_buffer=0))
     if not len(data):
         raise FvlaError(f"{shards}: the {split} split holds no samples; build with val_fraction > 0 or pass --split")
-    if chunk_samples < 1:
-        raise FvlaError(f"chunk_samples must be at least 1, got {chunk_samples}")
     normaliser = Normaliser(data.manifest["stats"], data.config.normalisation)
     layout = data.manifest["layout"]
     mode, step_s = layout["action_mode"], 1.0 / layout["action_rate_hz"]
     generator = torch.Generator().manual_seed(seed)
-    errors: dict[str, list[float]] = {}
+    errors: dict[int, dict[str, list[float]]] = {n: {} for n in draws}
     truths: dict[str, list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]] = {}  # frame, t_ns, state, chunk, mask
     for batch in make_loader(data, batch_size, workers):
-        predicted = policy.sample_action_draws(batch, chunk_samples, generator).mean(0).numpy()
+        chunks = policy.sample_action_draws(batch, max(draws), generator)
+        predicted = {n: chunks[:n].mean(0).numpy() for n in draws}
         for k in range(len(batch["frame"])):
             domain, episode = DOMAINS[int(batch["domain"][k])], batch["episode"][k]
-            p = normaliser.unnormalise(domain, "actions", predicted[k])
             t = normaliser.unnormalise(domain, "actions", batch["actions"][k].numpy())
             m = batch["action_mask"][k].numpy()
-            errors.setdefault(episode, []).extend(endpoint_errors_mm(p, t, m, mode))
+            for n in draws:
+                p = normaliser.unnormalise(domain, "actions", predicted[n][k])
+                errors[n].setdefault(episode, []).extend(endpoint_errors_mm(p, t, m, mode))
             state = normaliser.unnormalise(domain, "state", batch["state"][k].numpy())
             truths.setdefault(episode, []).append((int(batch["frame"][k]), int(batch["t_ns"][k]), state, t, m))
     references: dict[str, dict[str, list[float]]] = {"no_motion": {}, "constant_velocity": {}}

@@ -86,7 +86,6 @@ class FisheyeVLA(Policy):
         if config.vit_checkpoint:
             load_vision_weights(self.vision, Path(config.vit_checkpoint))
         self.view_type = nn.Embedding(len(VIEW_NAMES), d)
-        self.rays = RayEncoding(d, config.ray_bands, config.ray_hidden) if config.ray_encoding else None
         self.text = nn.Embedding(VOCAB, d)
         self.text_position = nn.Parameter(torch.randn(1, config.text_tokens, d) * 0.02)
         self.state_in = nn.Linear(2 * config.state_dim, d)
@@ -97,6 +96,10 @@ class FisheyeVLA(Policy):
                                            batch_first=True, norm_first=True)
         self.expert = nn.TransformerDecoder(layer, config.expert_depth)
         self.action_out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, config.action_dim))
+        # Made last, so that the rest of the policy draws the same initial weights with or
+        # without it; with W2 = 0 the two start as one function, and a paired ablation
+        # measures what the rays add, not two initialisations.
+        self.rays = RayEncoding(d, config.ray_bands, config.ray_hidden) if config.ray_encoding else None
 
     # -- the context ---------------------------------------------------------------------
 
