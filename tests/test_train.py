@@ -20,7 +20,7 @@ from fvla.dataset.shards import TarWriter, encode_image, npy_bytes
 from fvla.errors import FvlaError
 from fvla.render.config import RenderConfig
 from fvla.train.config import ModelConfig, TrainConfig
-from fvla.train.evaluate import episode_errors, episode_errors_by_draws, evaluate
+from fvla.train.evaluate import episode_errors, episode_errors_by_draws, evaluate, paired_difference, seed_averaged
 from fvla.train.policy import FisheyeVLA
 from fvla.train.rays import RayEncoding, fourier_features
 from fvla.train.trainer import train
@@ -228,6 +228,19 @@ def test_evaluation_sets_the_policy_against_no_motion_and_constant_velocity(tmp_
     one = [v for vs in by_draws[1].values() for v in vs]
     four = [v for vs in by_draws[4].values() for v in vs]
     assert len(one) == len(four) == 40 * 2 and np.mean(four) < np.mean(one)
+
+
+def test_a_gain_pooled_over_seeds_is_the_mean_of_the_seeds_paired_gains():
+    rng = np.random.default_rng(0)
+    runs = [{e: list(rng.uniform(50, 150, n)) for e, n in (("ep0", 30), ("ep1", 20), ("ep2", 25))} for _ in range(6)]
+    worse, better = runs[:3], runs[3:]
+    pooled = paired_difference(seed_averaged(worse), seed_averaged(better))
+    per_seed = [paired_difference(w, b)["mean_mm"] for w, b in zip(worse, better)]
+    assert pooled["mean_mm"] == pytest.approx(np.mean(per_seed), abs=2e-3)
+    low, high = pooled["ci95_mm"]
+    assert low <= pooled["mean_mm"] <= high
+    with pytest.raises(FvlaError, match="same samples"):
+        seed_averaged([runs[0], {**runs[1], "ep2": runs[1]["ep2"][:-1]}])
 
 
 def test_a_resumed_run_takes_the_uninterrupted_runs_next_steps(tmp_path):

@@ -14,13 +14,14 @@ runs here; each through ``fvla-dataset run`` (the robot's arms from the world's 
 Each is evaluated on the robot shards' held-out episodes (endpoint error in mm with an
 episode-clustered bootstrap 95% interval), both for one drawn chunk (what a deployed policy
 executes: the first of the draws) and for the mean of ``draws`` chunks (the policy's expected
-chunk: a single draw's scatter alone can exceed predicting no motion). The effects are paired differences on the same
-samples and noise, with their episode-clustered intervals: ``pretraining`` = robot-only minus
-pretrain+finetune, ``ray_encoding`` = no rays minus rays after pretraining, and
-``ray_encoding_robot_only`` the same from scratch (the ray residual's output layer starts at zero
-and grows by about the learning rate a step, so a short robot-only run barely uses it). Across
-seeds: the mean and every seed's value, as JSON lines and a bar chart of the expected chunks'
-errors (``bench-train.png``).
+chunk: a single draw's scatter alone can exceed predicting no motion). The effects are paired
+differences on the same samples and noise, with their episode-clustered intervals, per seed and
+pooled over the seeds (the difference of the seeds' mean errors, sample by sample):
+``pretraining`` = robot-only minus pretrain+finetune, ``ray_encoding`` = no rays minus rays after
+pretraining, and ``ray_encoding_robot_only`` the same from scratch (the ray residual's output
+layer starts at zero and grows by about the learning rate a step, so a short robot-only run
+barely uses it). Every line is JSON; the expected chunks' errors also as a bar chart
+(``bench-train.png``).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from fvla.dataset.pipeline import CONFIGS, PipelineInputs, run_pipeline
 from fvla.files import write_bytes_atomic, write_text_atomic
 from fvla.render.config import RenderConfig
 from fvla.train.config import ModelConfig, TrainConfig
-from fvla.train.evaluate import episode_errors_by_draws, paired_difference, reference_errors, summarise
+from fvla.train.evaluate import episode_errors_by_draws, paired_difference, reference_errors, seed_averaged, summarise
 from fvla.train.trainer import train
 
 BENCH_MODEL = ModelConfig(width=64, vit_depth=2, vit_heads=4, expert_depth=2, ray_hidden=64)
@@ -138,6 +139,7 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
     shutil.rmtree(cache / "runs", ignore_errors=True)  # every run trains from the start
     per: dict[str, dict[str, list[dict]]] = {c: {"draw": [], "expected": []} for c in CONDITIONS}
     gains: dict[str, dict[str, list[dict]]] = {g: {"draw": [], "expected": []} for g in GAINS}
+    seeds_errors: dict[str, dict[str, list[dict]]] = {c: {"draw": [], "expected": []} for c in CONDITIONS}
     for seed in range(seeds):
         config = TrainConfig(batch_size=8, lr=1e-3, warmup_steps=20, workers=0, seed=seed, log_every=50,
                              checkpoint_every=10**6, shuffle_buffer=256, ema_decay=0.99)
@@ -165,6 +167,7 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
             for condition in CONDITIONS:
                 result = {**summarise(errors[condition][n], seed), **reference_errors(references, seed)}
                 per[condition][kind].append(result)
+                seeds_errors[condition][kind].append(errors[condition][n])
                 emit({"bench": "train-run", "seed": seed, "chunk": kind, "chunk_samples": n, "condition": condition,
                       **result, "samples": count, "episodes": len(errors[condition][n])})
             for gain, (worse, better) in GAINS.items():
@@ -177,7 +180,9 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
     gain_summary = {g: {kind: {"mean_mm": round(float(np.mean([x["mean_mm"] for x in xs])), 3),
                                "seed_means_mm": [x["mean_mm"] for x in xs], "seed_ci95_mm": [x["ci95_mm"] for x in xs],
                                "every_seed_positive": all(x["mean_mm"] > 0 for x in xs),
-                               "every_seed_interval_above_zero": all(x["ci95_mm"][0] > 0 for x in xs)}
+                               "every_seed_interval_above_zero": all(x["ci95_mm"][0] > 0 for x in xs),
+                               "seeds_pooled": paired_difference(seed_averaged(seeds_errors[GAINS[g][0]][kind]),
+                                                                 seed_averaged(seeds_errors[GAINS[g][1]][kind]))}
                         for kind, xs in v.items()} for g, v in gains.items()}
     first = per["pretrain+finetune"]["draw"][0]
     line = {"bench": "train", "seeds": seeds, "no_motion_mm": first["no_motion_mm"],

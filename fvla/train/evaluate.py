@@ -73,6 +73,16 @@ def paired_difference(a: dict[str, list[float]], b: dict[str, list[float]], seed
     return {"mean_mm": round(mean, 3), "ci95_mm": [round(low, 3), round(high, 3)]}
 
 
+def seed_averaged(errors: Sequence[dict[str, list[float]]]) -> dict[str, list[float]]:
+    """Per sample, the mean of several runs' errors (seeds) on the same samples in the same order:
+    a paired difference of two conditions' seed averages is the gain over the seeds, with an
+    interval from its episodes."""
+    first = errors[0]
+    if any(e.keys() != first.keys() or any(len(e[k]) != len(first[k]) for k in first) for e in errors):
+        raise FvlaError("seed-averaged errors must come from the same samples of the same episodes")
+    return {k: [float(v) for v in np.mean([e[k] for e in errors], axis=0)] for k in first}
+
+
 def episode_errors(run: str | Path, shards: str | Path, split: str = "val", batch_size: int = 32,
                    workers: int = 0, seed: int = 0, chunk_samples: int = 1) -> tuple[dict, dict, int]:
     """Per episode, the endpoint errors (mm) of the policy's chunks, in the split's fixed order;
