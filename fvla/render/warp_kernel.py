@@ -4,8 +4,8 @@ model, then the Catmull-Rom cubics filled in and written in the form ``cv2.remap
 In numpy the same work was a projection, two matrix products and ``cv2.convertMaps``: a dozen
 calls whose overheads cost about what the arithmetic did. Here it is one call: the knots are
 projected, then the map is filled pixel row by pixel row, each row a sum of four knot rows
-already interpolated along the width, a loop the compiler vectorises. Plain IEEE arithmetic (no fastmath): the fixed-point map is exactly the
-float map rounded to OpenCV's 1/32 px table.
+already interpolated along the width, a loop the compiler vectorises. Plain IEEE arithmetic (no
+fastmath): the fixed-point map is exactly the float map rounded to OpenCV's 1/32 px table.
 """
 
 from __future__ import annotations
