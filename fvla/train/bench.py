@@ -161,8 +161,8 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
         kinds = {"draw": 1, "expected": draws}
         errors = {}  # condition -> {chunk size: per-episode errors}, both from one pass of the same draws
         for condition, (run, _, _) in CONDITIONS.items():
-            errors[condition], references, count = episode_errors_by_draws(runs / run, robot_shards, tuple(kinds.values()),
-                                                                           "val", seed=seed)
+            errors[condition], references, count = episode_errors_by_draws(
+                runs / run, robot_shards, tuple(kinds.values()), "val", seed=seed)
         for kind, n in kinds.items():
             for condition in CONDITIONS:
                 result = {**summarise(errors[condition][n], seed), **reference_errors(references, seed)}
