@@ -147,7 +147,8 @@ class Renderer:
 
 @lru_cache(maxsize=16)
 def token_offsets(width_px: int, height_px: int, patch_px: int) -> np.ndarray:
-    """(T, 3) a view's token centres as (u - cx, v - cy, 1), for :func:`~fvla.render.rays_kernel.ray`; read-only."""
+    """(T, 3) a view's token centres as (u - cx, v - cy, 1), for
+    :func:`~fvla.render.rays_kernel.ray`; read-only."""
     offsets = centred_pixels(token_centres_px(width_px, height_px, patch_px), width_px, height_px)
     offsets.setflags(write=False)
     return offsets

@@ -146,16 +146,17 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
         runs = cache / "runs" / f"seed{seed}"
         t0 = time.perf_counter()
         final_losses = {}
-        for rays in (True, False):
-            model, suffix = replace(BENCH_MODEL, ray_encoding=rays), "" if rays else "-no-rays"
-            final_losses[f"pretrain{suffix}"] = train(human_shards, runs / f"human{suffix}", model,
-                                                      replace(config, steps=pretrain_steps))["final_loss"]
+        pretrained = {init: rays for _, init, rays in CONDITIONS.values() if init}  # the human runs to start from
+        for init, rays in pretrained.items():
+            final_losses["pretrain" if rays else "pretrain-no-rays"] = train(
+                human_shards, runs / init, replace(BENCH_MODEL, ray_encoding=rays),
+                replace(config, steps=pretrain_steps))["final_loss"]
         for condition, (run, init, rays) in CONDITIONS.items():
             model = replace(BENCH_MODEL, ray_encoding=rays)
             final_losses[condition] = train(robot_shards, runs / run, model, replace(config, steps=robot_steps),
                                             init=runs / init if init else None)["final_loss"]
         train_s = time.perf_counter() - t0
-        samples = 8 * (2 * pretrain_steps + len(CONDITIONS) * robot_steps)
+        samples = config.batch_size * (len(pretrained) * pretrain_steps + len(CONDITIONS) * robot_steps)
         emit({"bench": "train-throughput", "seed": seed, "samples_per_s": round(samples / train_s, 1),
               "final_losses": final_losses})
         kinds = {"draw": 1, "expected": draws}
@@ -163,9 +164,10 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
         for condition, (run, _, _) in CONDITIONS.items():
             errors[condition], references, count = episode_errors_by_draws(
                 runs / run, robot_shards, tuple(kinds.values()), "val", seed=seed)
+        references_mm = reference_errors(references, seed)  # the same samples for every condition
         for kind, n in kinds.items():
             for condition in CONDITIONS:
-                result = {**summarise(errors[condition][n], seed), **reference_errors(references, seed)}
+                result = {**summarise(errors[condition][n], seed), **references_mm}
                 per[condition][kind].append(result)
                 seeds_errors[condition][kind].append(errors[condition][n])
                 emit({"bench": "train-run", "seed": seed, "chunk": kind, "chunk_samples": n, "condition": condition,
