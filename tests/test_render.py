@@ -351,3 +351,19 @@ def test_real_checkerboard_is_straight_in_a_rendered_view(cam_real):
     assert found
     # Fisheye1's OpenCV calibration reprojects with 0.39 px RMS in the source image.
     assert _worst_line_residual_px(corners, 6, 8) < 0.4
+
+
+def test_the_render_bench_line_holds_its_own_ratios(cam_small):
+    """A few repeats of ``fvla-render bench``: each ratio is what its own timings give, the
+    fastest repeat is no slower than the median, and the map stays within its error target."""
+    from fvla.render.bench import run_bench
+
+    image = np.random.default_rng(0).integers(0, 256, (cam_small.height, cam_small.width, 3), dtype=np.uint8)
+    r = run_bench(cam_small, image, repeats=5)
+    assert r["speedup_vs_opencv"] == pytest.approx(r["opencv_baseline_ms"] / r["local_view_ms"], abs=0.011)
+    assert r["opencv_baseline_ms"] == min(r["opencv_fixed_maps_ms"], r["opencv_float_maps_ms"])
+    fastest = r["fastest_ms"]
+    assert r["speedup_vs_opencv_fastest"] == pytest.approx(
+        min(fastest["baseline_fixed"], fastest["baseline_float"]) / fastest["local"], abs=0.011)
+    assert fastest["local"] <= r["local_view_ms"] and fastest["observation"] <= r["observation_ms"]
+    assert r["map_error_px_max"] < r["targets"]["map_error_px_max"]

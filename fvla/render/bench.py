@@ -7,7 +7,9 @@ one local view:
 ``cv2.remap``, with fixed-point maps (``CV_16SC2``, OpenCV's usual advice) and with float maps
 (``CV_32FC1``), the faster of the two counting as the baseline. Maps are recomputed every frame,
 as they are when the views follow moving hands.
-Prints one JSON line.
+Prints one JSON line: the medians (the targets' figures) and, beside them, the fastest repeat of
+each, what it costs when nothing else on the machine competes for its caches and memory (as
+``timeit`` advises for noisy machines; this one's shared memory swings the medians 2-5x).
 """
 
 from __future__ import annotations
@@ -36,11 +38,11 @@ BENCH_TOOLS = (((-0.25, 0.10, 0.60), (0.15, 0.10, -0.05)), ((0.35, -0.05, 0.62),
 
 
 def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    return _interleaved_median_ms({"fn": fn}, repeats)["fn"]
+    return statistics.median(_interleaved_ms({"fn": fn}, repeats)["fn"])
 
 
-def _interleaved_median_ms(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
-    """Median ms of each function, timed in turn within every repeat, so that the machine's
+def _interleaved_ms(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
+    """Each function's times (ms), timed in turn within every repeat, so that the machine's
     drift (other load, clock changes) falls on all of them alike and their ratios hold."""
     for fn in fns.values():
         fn()  # warm caches and lazy initialisation
@@ -49,8 +51,8 @@ def _interleaved_median_ms(fns: dict[str, Callable[[], object]], repeats: int) -
         for name, fn in fns.items():
             t0 = time.perf_counter()
             fn()
-            times[name].append(time.perf_counter() - t0)
-    return {name: statistics.median(t) * 1e3 for name, t in times.items()}
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return times
 
 
 def opencv_local_view(camera: FisheyeCamera, image: np.ndarray, view: VirtualView,
@@ -77,7 +79,7 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
     maps = tuple(m[0] for m in make_maps(camera, views[:1], config))
     with threadpool_limits(limits=1):
         cv2.setNumThreads(1)
-        ms = _interleaved_median_ms({
+        times = _interleaved_ms({
             "observation": lambda: renderer.observe(image, views),
             "local": lambda: renderer.local_view(image, views[0]),
             "baseline_fixed": lambda: opencv_local_view(camera, image, views[0], cv2.CV_16SC2),
@@ -86,6 +88,7 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
             "sampling": lambda: cv2.remap(image, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
             "map": lambda: make_maps(camera, views[:1], config),
         }, repeats)
+    ms = {name: statistics.median(t) for name, t in times.items()}
     obs_ms, local_ms, global_ms, sample_ms = (ms[k] for k in ("observation", "local", "global", "sampling"))
     base_ms = min(ms["baseline_fixed"], ms["baseline_float"])
     map_error = 0.0
@@ -104,6 +107,12 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
         "sampling_only_ms": round(sample_ms, 4), "map_only_ms": round(ms["map"], 4),
         "speedup_bound_free_map": round(base_ms / sample_ms, 2),
         "map_error_px_max": round(map_error, 4),
+        # the fastest repeat: what each costs when nothing else on the machine competes for
+        # its caches and memory (the median is the target's figure)
+        "fastest_ms": {k: round(min(times[k]), 4) for k in ("observation", "local", "baseline_fixed", "baseline_float",
+                                                            "sampling")},
+        "speedup_vs_opencv_fastest": round(min(min(times["baseline_fixed"]), min(times["baseline_float"]))
+                                           / min(times["local"]), 2),
         "targets": {"observation_ms": 1.3, "speedup_vs_opencv": 4.0, "map_error_px_max": 0.05},
     }
     if torch_device:
