@@ -13,6 +13,10 @@ carries a tag on each finger (a fin above the body, facing back): there "ours" u
 they measure where they are seen and the jaw classifier elsewhere, and the bench adds the two
 parts alone (``fingers_only``, ``jaw_only``) and the measured opening's error against the true
 one.
+Beside them, ``oracle``: the true state as the evidence of every tracked frame whose image could
+show it (either state's fingers in sight at the true pose, by ray casting), none elsewhere,
+decoded by the same HMM: the most any per-frame classifier of the fingers could give the decoder,
+so that what the method loses and what no image holds are told apart.
 
 Reported per method: frame accuracy of the decoded state on tracked frames (a pose in track.csv)
 and on every frame; the tracked frames and their errors by the state's source (``image``,
@@ -37,7 +41,7 @@ import numpy as np
 
 from fvla.calibrate.gripper import BoxBody, Gripper
 from fvla.collect.actors import HandheldGripper
-from fvla.collect.ingest import read_index
+from fvla.collect.ingest import episode_dir, read_index
 from fvla.errors import FvlaError
 from fvla.files import read_csv_rows
 from fvla.trackfile import read_track, row_pose
@@ -45,8 +49,8 @@ from fvla.tracking.bench import SETUPS, Setup, detected_session
 from fvla.tracking.config import StateConfig
 from fvla.tracking.smooth import smooth
 from fvla.tracking.smoother import SmoothConfig
-from fvla.tracking.state import ViewTimer, classify_episode
-from fvla.tracking.state_decode import transitions
+from fvla.tracking.state import GripperState, ViewTimer, classify_episode, track_switch_weights
+from fvla.tracking.state_decode import decode_states, transitions
 from fvla.tracking.state_train import train_state_model
 
 SEED = 13  # neither the default session's nor the tracking benches'
@@ -120,17 +124,61 @@ def _rate(hits: list[bool]) -> float | None:
 
 def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: list[Gripper], models: dict,
              config: StateConfig, visible: dict) -> dict:
+    """One method: classify and decode the test episodes, score them against the truth, and time it."""
     timer = ViewTimer()
-    tracked, every, raw, seen_ok, seen_raw, errors, width_mm = [], [], [], [], [], [], []
-    by_source: dict[str, list[int]] = {}  # source -> [tracked frames, errors among them]
-    misses = spurious = 0
+    decoded, width_mm = {}, []
     for ep in episodes:
-        truth = truth_states(folder, ep)
-        rows, states = classify_episode(work, ep, camera, grippers, models, config, timer)
+        decoded[ep] = classify_episode(work, ep, camera, grippers, models, config, timer)
         if any(g.finger_tags for g in grippers):
             gaps = truth_widths(folder, ep)
-            width_mm += [1e3 * abs(w - gaps[(name, int(f))]) for name, s in states.items()
+            width_mm += [1e3 * abs(w - gaps[(name, int(f))]) for name, s in decoded[ep][1].items()
                          for f, w in zip(s.frames, s.width_m) if np.isfinite(w)]
+
+    def per_frame_ms(render_s: float) -> float:  # per frame with evidence: a view or a finger-tag fit
+        return round(1e3 * (render_s + timer.classify_s + timer.fingers_s) / max(timer.views + timer.widths, 1), 3)
+
+    return {**score(folder, decoded, visible),
+            **({"frames_from_fingers": len(width_mm),
+                "width_error_mm": {"median": round(float(np.median(width_mm)), 3),
+                                   "p95": round(float(np.percentile(width_mm, 95)), 3),
+                                   "max": round(float(np.max(width_mm)), 3)}} if width_mm else {}),
+            **timer.ms_per_view(),
+            "ms_per_frame": per_frame_ms(timer.render_s), "ms_per_frame_wall": per_frame_ms(timer.render_wall_s)}
+
+
+def oracle(folder: Path, work: Path, episodes: list[str], grippers: list[Gripper], config: StateConfig,
+           visible: dict, showable: dict) -> dict:
+    """The most any per-frame classifier could give the decoder: the true state as the evidence of
+    every tracked frame whose image could show it (``showable``: either state's fingers in sight
+    at the true pose), none elsewhere, decoded by the same HMM with the same switch weights."""
+    decoded = {}
+    for ep in episodes:
+        truth = truth_states(folder, ep)
+        rows = read_track(episode_dir(work, ep) / "track.csv")
+        states = {}
+        for g in grippers:
+            own = [r for r in rows if r["gripper"] == g.name]
+            frames = np.array([int(r["frame"]) for r in own], dtype=np.int64)
+            t_ns = np.array([int(r["t_ns"]) for r in own], dtype=np.int64)
+            tracked = np.array([r["status"] != "lost" for r in own], dtype=bool)
+            shows = tracked & np.array([showable[(ep, g.name, int(f))] for f in frames], dtype=bool)
+            p = np.where(shows, [float(truth[g.name][int(f)][0]) for f in frames], np.nan)
+            source = np.where(shows, "image", np.where(tracked, "hidden", "decoded")).astype(object)
+            is_open, posterior = decode_states(t_ns, p, config.switch_per_s, config.p_floor,
+                                               track_switch_weights(own, t_ns, config))
+            states[g.name] = GripperState(frames, t_ns, p, np.full(len(own), np.nan), source, posterior, is_open)
+        decoded[ep] = (rows, states)
+    return score(folder, decoded, visible)
+
+
+def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str, GripperState]]],
+          visible: dict) -> dict:
+    """Accuracy and transitions of each test episode's ``(track rows, decoded states)`` against the truth."""
+    tracked, every, raw, seen_ok, seen_raw, errors = [], [], [], [], [], []
+    by_source: dict[str, list[int]] = {}  # source -> [tracked frames, errors among them]
+    misses = spurious = 0
+    for ep, (rows, states) in decoded.items():
+        truth = truth_states(folder, ep)
         status = {(r["gripper"], int(r["frame"])): r["status"] for r in rows}
         for name, s in states.items():
             if not np.isfinite(s.p_open).any():
@@ -157,10 +205,6 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
             misses += m
             spurious += sp
     abs_e = np.abs(errors) if errors else np.zeros(0)
-
-    def per_frame_ms(render_s: float) -> float:  # per frame with evidence: a view or a finger-tag fit
-        return round(1e3 * (render_s + timer.classify_s + timer.fingers_s) / max(timer.views + timer.widths, 1), 3)
-
     return {"accuracy_tracked": _rate(tracked), "accuracy_all_frames": _rate(every), "frames_tracked": len(tracked),
             "frame_errors_tracked": int(len(tracked) - sum(tracked)),
             "frames_and_errors_by_source": {k: by_source[k] for k in sorted(by_source)},
@@ -168,13 +212,7 @@ def evaluate(folder: Path, work: Path, episodes: list[str], camera, grippers: li
             "classifier_accuracy_jaw_visible": _rate(seen_raw), "frames_jaw_visible": len(seen_ok),
             "transitions": len(errors) + misses, "transition_errors_frames": sorted(errors, key=abs),
             "transitions_within_2": _rate([bool(a <= 2) for a in abs_e] + [False] * misses),
-            "transitions_missed": misses, "spurious_transitions": spurious,
-            **({"frames_from_fingers": len(width_mm),
-                "width_error_mm": {"median": round(float(np.median(width_mm)), 3),
-                                   "p95": round(float(np.percentile(width_mm, 95)), 3),
-                                   "max": round(float(np.max(width_mm)), 3)}} if width_mm else {}),
-            **timer.ms_per_view(),
-            "ms_per_frame": per_frame_ms(timer.render_s), "ms_per_frame_wall": per_frame_ms(timer.render_wall_s)}
+            "transitions_missed": misses, "spurious_transitions": spurious}
 
 
 def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,
@@ -208,12 +246,13 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
                 continue
             training[f"{method}/{g.name}"] = {**models[method][g.name].summary,
                                               "seconds": round(time.perf_counter() - started, 1)}
-    visible = {}
+    visible, showable = {}, {}  # the true state's fingers in sight; either state's
     for ep in tests:
         for name, frames in truth_states(d.folder, ep).items():
             g = next(g for g in d.grippers if g.name == name)
             for k, (is_open, T) in frames.items():
                 visible[(ep, name, k)] = jaw_visible(g, T, is_open)
+                showable[(ep, name, k)] = visible[(ep, name, k)] or jaw_visible(g, T, 1 - is_open)
     result = {"video": f"{d.camera.width}x{d.camera.height}", "tag_mm": setup.tag_mm, "clip": clip,
               "test_episodes": tests, "jaw_visible_fraction": _rate(list(visible.values())), "training": training}
     bare = [replace(g, finger_tags=()) for g in d.grippers]  # what the classifiers see alone
@@ -223,6 +262,7 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
         runs.update({"fingers_only": (d.grippers, {}), "jaw_only": (bare, models["ours"])})
     for method, (grippers, chosen) in runs.items():
         result[method] = evaluate(d.folder, d.work, tests, d.camera, grippers, chosen, config, visible)
+    result["oracle"] = oracle(d.folder, d.work, tests, d.grippers, config, visible, showable)
     o, b = result["ours"], result["baseline"]
     result["frame_errors_ratio_baseline_to_ours"] = round(b["frame_errors_tracked"] / max(o["frame_errors_tracked"], 1), 2)
     return result

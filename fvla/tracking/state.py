@@ -152,6 +152,14 @@ def finger_widths(folder: Path, rows: list[dict[str, str]], measured: dict[int, 
     return out
 
 
+def track_switch_weights(rows: list[dict[str, str]], t_ns: np.ndarray, config: StateConfig) -> np.ndarray:
+    """The HMM's switch-rate weights between one gripper's track.csv ``rows`` (at ``t_ns``) from
+    its tracked speed (:func:`~fvla.tracking.state_decode.still_weights`)."""
+    positions = np.array([row_pose(r)[:3, 3] if r["status"] != "lost" else np.full(3, np.nan) for r in rows])
+    return still_weights(t_ns, positions.reshape(-1, 3), config.speed_window_s, config.still_speed_mps,
+                         config.still_switch_boost)
+
+
 def decode_gripper(t_ns: np.ndarray, p_open: np.ndarray, fitted: dict[int, FingerWidth], gripper: Gripper,
                    config: StateConfig, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(states, posterior) of one gripper's frames at ``t_ns`` from the jaw views' ``p_open``
@@ -226,10 +234,7 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             states[name] = GripperState(frames, t_ns, p, width, source, np.full(len(own), np.nan),
                                         np.zeros(len(own), bool))
             continue
-        positions = np.array([row_pose(row)[:3, 3] if row["status"] != "lost" else np.full(3, np.nan) for row in own])
-        weights = still_weights(t_ns, positions.reshape(-1, 3), config.speed_window_s, config.still_speed_mps,
-                                config.still_switch_boost)
-        is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, weights)
+        is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, track_switch_weights(own, t_ns, config))
         states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open)
     return rows, states
 
