@@ -48,8 +48,9 @@ def percentiles(values_s: list[float]) -> dict:
     if not values_s:
         return {"count": 0}
     v = np.array(values_s) * 1000
-    return {"count": len(v), "p50_ms": round(float(np.percentile(v, 50)), 3), "p90_ms": round(float(np.percentile(v, 90)), 3),
-            "p99_ms": round(float(np.percentile(v, 99)), 3), "max_ms": round(float(v.max()), 3)}
+    return {"count": len(v), "min_ms": round(float(v.min()), 3), "p50_ms": round(float(np.percentile(v, 50)), 3),
+            "p90_ms": round(float(np.percentile(v, 90)), 3), "p99_ms": round(float(np.percentile(v, 99)), 3),
+            "max_ms": round(float(v.max()), 3)}
 
 
 def run_loop(policy: PolicyFn, robot: Robot, camera: Camera, clock: Clock, builder: ObservationBuilder,
