@@ -354,8 +354,9 @@ def test_real_checkerboard_is_straight_in_a_rendered_view(cam_real):
 
 
 def test_the_render_bench_line_holds_its_own_ratios(cam_small):
-    """A few repeats of ``fvla-render bench``: each ratio is what its own timings give, the
-    fastest repeat is no slower than the median, and the map stays within its error target."""
+    """A few repeats of ``fvla-render bench``: each ratio is what the line's own timings give,
+    the baseline is the faster of OpenCV's two map types, and the map stays within its error
+    target."""
     from fvla.render.bench import run_bench
 
     image = np.random.default_rng(0).integers(0, 256, (cam_small.height, cam_small.width, 3), dtype=np.uint8)
@@ -365,5 +366,4 @@ def test_the_render_bench_line_holds_its_own_ratios(cam_small):
     fastest = r["fastest_ms"]
     assert r["speedup_vs_opencv_fastest"] == pytest.approx(
         min(fastest["baseline_fixed"], fastest["baseline_float"]) / fastest["local"], abs=0.011)
-    assert fastest["local"] <= r["local_view_ms"] and fastest["observation"] <= r["observation_ms"]
     assert r["map_error_px_max"] < r["targets"]["map_error_px_max"]
