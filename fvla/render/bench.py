@@ -89,6 +89,9 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
             "map": lambda: make_maps(camera, views[:1], config),
         }, repeats)
     ms = {name: statistics.median(t) for name, t in times.items()}
+    # the fastest repeat: what each costs when nothing else on the machine competes for its
+    # caches and memory (the median is the target's figure)
+    fastest = {name: min(t) for name, t in times.items()}
     obs_ms, local_ms, global_ms, sample_ms = (ms[k] for k in ("observation", "local", "global", "sampling"))
     base_ms = min(ms["baseline_fixed"], ms["baseline_float"])
     map_error = 0.0
@@ -107,12 +110,9 @@ def run_bench(camera: FisheyeCamera, image: np.ndarray, config: RenderConfig = R
         "sampling_only_ms": round(sample_ms, 4), "map_only_ms": round(ms["map"], 4),
         "speedup_bound_free_map": round(base_ms / sample_ms, 2),
         "map_error_px_max": round(map_error, 4),
-        # the fastest repeat: what each costs when nothing else on the machine competes for
-        # its caches and memory (the median is the target's figure)
-        "fastest_ms": {k: round(min(times[k]), 4) for k in ("observation", "local", "baseline_fixed", "baseline_float",
-                                                            "sampling")},
-        "speedup_vs_opencv_fastest": round(min(min(times["baseline_fixed"]), min(times["baseline_float"]))
-                                           / min(times["local"]), 2),
+        "fastest_ms": {k: round(fastest[k], 4) for k in ("observation", "local", "baseline_fixed", "baseline_float",
+                                                         "sampling")},
+        "speedup_vs_opencv_fastest": round(min(fastest["baseline_fixed"], fastest["baseline_float"]) / fastest["local"], 2),
         "targets": {"observation_ms": 1.3, "speedup_vs_opencv": 4.0, "map_error_px_max": 0.05},
     }
     if torch_device:

@@ -140,13 +140,13 @@ def main_bench(seeds: int, pretrain_steps: int, robot_steps: int, human: int, ro
     per: dict[str, dict[str, list[dict]]] = {c: {"draw": [], "expected": []} for c in CONDITIONS}
     gains: dict[str, dict[str, list[dict]]] = {g: {"draw": [], "expected": []} for g in GAINS}
     seeds_errors: dict[str, dict[str, list[dict]]] = {c: {"draw": [], "expected": []} for c in CONDITIONS}
+    pretrained = {init: rays for _, init, rays in CONDITIONS.values() if init}  # the human runs to start from
     for seed in range(seeds):
         config = TrainConfig(batch_size=8, lr=1e-3, warmup_steps=20, workers=0, seed=seed, log_every=50,
                              checkpoint_every=10**6, shuffle_buffer=256, ema_decay=0.99)
         runs = cache / "runs" / f"seed{seed}"
         t0 = time.perf_counter()
         final_losses = {}
-        pretrained = {init: rays for _, init, rays in CONDITIONS.values() if init}  # the human runs to start from
         for init, rays in pretrained.items():
             final_losses["pretrain" if rays else "pretrain-no-rays"] = train(
                 human_shards, runs / init, replace(BENCH_MODEL, ray_encoding=rays),
