@@ -184,6 +184,33 @@ def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
         load_state_model(tmp_path / "junk.state")
 
 
+def test_the_classifier_reads_what_fills_the_fingers_places_not_where_they_fall_in_the_view():
+    """The head pools the features inside each finger channel's place and outside them all:
+    moving the whole view by one feature cell (4 px) leaves P(open) as it was, and what fills
+    the open fingers' place is what changes it."""
+    torch = pytest.importorskip("torch")
+    net = JawNet(channels=3).eval()
+    for module in net.modules():  # a trained network's statistics, not the identity of a fresh one
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+
+    def view(dx: int, filled: bool) -> np.ndarray:
+        v = np.zeros((3, 48, 48), np.float32)
+        v[0] = 0.4  # the masked background
+        y, x = slice(14, 30), slice(14 + dx, 22 + dx)  # the open fingers' place ...
+        v[2, y, x] = 1.0
+        v[1, 22:30, 24 + dx:28 + dx] = 1.0  # ... and the closed ones'
+        v[0, y, x] = 0.1 if filled else 0.4  # a dark finger there, or nothing
+        v[0, 22:30, 24 + dx:28 + dx] = 0.7
+        return v
+
+    p = net(torch.from_numpy(np.stack([view(0, True), view(4, True), view(0, False), view(4, False)])))
+    p = p.detach().numpy()
+    assert abs(p[0] - p[1]) < 1e-4 and abs(p[2] - p[3]) < 1e-4
+    assert abs(p[0] - p[2]) > 100 * abs(p[0] - p[1])
+
+
 # -- the commands on synthetic episodes -----------------------------------------------------------
 
 @pytest.fixture(scope="module")

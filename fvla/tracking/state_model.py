@@ -25,24 +25,33 @@ from fvla.tracking.config import StateConfig
 from fvla.tracking.jaw import JawViewConfig
 
 FORMAT = "fvla-state"
-VERSION = 3  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels
+VERSION = 4  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels;
+# 4: features pooled inside those places
 
 
 class JawNet(nn.Module):
-    """Three conv blocks and a small head: P(open) from one jaw view, its grey image then any
-    geometric channels (where the fingers would show). The grey image is standardised first, so
-    exposure and gain do not matter."""
+    """P(open) from one jaw view: its grey image, then the geometric channels (where the closed
+    and the open fingers would show). Three conv blocks give features on a 12x12 grid; the head
+    sees them pooled (mean and max, and the area) inside each geometric region and outside them
+    all, never where those regions fall in the view. So it learns what fills the place the open
+    fingers would take, and the closed ones', which the pose sets, not a layout of the viewpoints
+    the labelled clip happened to have (pooling the grid itself, the network's errors on the
+    bench swung with the training seed). Without geometric channels
+    (the plain crops) the one region is the whole view. The grey image is standardised first,
+    so exposure and gain do not matter."""
 
     def __init__(self, width: int = 16, channels: int = 1) -> None:
         super().__init__()
         w = width
 
-        def block(c_in: int, c_out: int) -> nn.Sequential:
-            return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.BatchNorm2d(c_out), nn.ReLU(),
-                                 nn.MaxPool2d(2))
+        def conv(c_in: int, c_out: int) -> nn.Sequential:
+            return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.BatchNorm2d(c_out), nn.ReLU())
 
-        self.features = nn.Sequential(block(channels, w), block(w, 2 * w), block(2 * w, 2 * w), nn.AdaptiveAvgPool2d(4))
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(2 * w * 16, 32), nn.ReLU(), nn.Dropout(0.2),
+        self.pool = 4  # the features' grid is the view's size over this
+        self.features = nn.Sequential(conv(channels, w), nn.MaxPool2d(2), conv(w, 2 * w), nn.MaxPool2d(2),
+                                      conv(2 * w, 2 * w))
+        regions = channels  # one per geometric channel, and the rest
+        self.head = nn.Sequential(nn.Linear(regions * (2 * 2 * w + 1), 32), nn.ReLU(), nn.Dropout(0.2),
                                   nn.Linear(32, 1))
 
     def forward(self, views: torch.Tensor) -> torch.Tensor:
@@ -50,7 +59,21 @@ class JawNet(nn.Module):
         grey = views[:, :1]
         mean = grey.mean(dim=(2, 3), keepdim=True)
         std = grey.std(dim=(2, 3), keepdim=True).clamp_min(0.02)
-        return self.head(self.features(torch.cat(((grey - mean) / std, views[:, 1:]), dim=1)))[:, 0]
+        f = self.features(torch.cat(((grey - mean) / std, views[:, 1:]), dim=1))  # (N, F, G, G), >= 0
+        places = views[:, 1:]
+        if places.shape[1]:
+            shares = nn.functional.avg_pool2d(places, self.pool)  # each cell's share of each place
+            regions = [*shares.split(1, dim=1), 1.0 - shares.amax(dim=1, keepdim=True)]
+        else:
+            regions = [torch.ones_like(f[:, :1])]
+        pooled = []
+        for r in regions:
+            area = r.sum(dim=(2, 3))
+            pooled += [(f * r).sum(dim=(2, 3)) / area.clamp_min(1.0),
+                       # the max over the cells wholly inside the region (0 for an empty one)
+                       (f * r - (1.0 - r) * 1e3).amax(dim=(2, 3)).clamp_min(0.0) * (area > 0),
+                       area / r[0].numel()]
+        return self.head(torch.cat(pooled, dim=1))[:, 0]
 
 
 @dataclass(frozen=True, eq=False)
