@@ -36,9 +36,9 @@ class JawNet(nn.Module):
     all, never where those regions fall in the view. So it learns what fills the place the open
     fingers would take, and the closed ones', which the pose sets, not a layout of the viewpoints
     the labelled clip happened to have (pooling the grid itself, the network's errors on the
-    bench swung with the training seed). Without geometric channels
-    (the plain crops) the one region is the whole view. The grey image is standardised first,
-    so exposure and gain do not matter."""
+    bench swung with the training seed). Without geometric channels (the plain crops) the one
+    region is the whole view. The grey image is standardised first, so exposure and gain do not
+    matter."""
 
     def __init__(self, width: int = 16, channels: int = 1) -> None:
         super().__init__()
@@ -47,7 +47,7 @@ class JawNet(nn.Module):
         def conv(c_in: int, c_out: int) -> nn.Sequential:
             return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.BatchNorm2d(c_out), nn.ReLU())
 
-        self.pool = 4  # the features' grid is the view's size over this
+        self.pool = 2 * 2  # the two max-pools: the features' grid is the view's size over this
         self.features = nn.Sequential(conv(channels, w), nn.MaxPool2d(2), conv(w, 2 * w), nn.MaxPool2d(2),
                                       conv(2 * w, 2 * w))
         regions = channels  # one per geometric channel, and the rest
