@@ -11,6 +11,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from fvla.calibrate import se3
 from fvla.calibrate.camera import paper_camera
@@ -188,7 +189,6 @@ def test_the_classifier_reads_what_fills_the_fingers_places_not_where_they_fall_
     """The head pools the features inside each finger channel's place and outside them all:
     moving the whole view by one feature cell (4 px) leaves P(open) as it was, and what fills
     the open fingers' place is what changes it."""
-    torch = pytest.importorskip("torch")
     net = JawNet(channels=3).eval()
     for module in net.modules():  # a trained network's statistics, not the identity of a fresh one
         if isinstance(module, torch.nn.BatchNorm2d):

@@ -59,8 +59,8 @@ class JawNet(nn.Module):
         grey = views[:, :1]
         mean = grey.mean(dim=(2, 3), keepdim=True)
         std = grey.std(dim=(2, 3), keepdim=True).clamp_min(0.02)
-        f = self.features(torch.cat(((grey - mean) / std, views[:, 1:]), dim=1))  # (N, F, G, G), >= 0
         places = views[:, 1:]
+        f = self.features(torch.cat(((grey - mean) / std, places), dim=1))  # (N, F, G, G), >= 0
         if places.shape[1]:
             shares = nn.functional.avg_pool2d(places, self.pool)  # each cell's share of each place
             regions = [*shares.split(1, dim=1), 1.0 - shares.amax(dim=1, keepdim=True)]
