@@ -18,6 +18,7 @@ from fvla.calibrate.camera import paper_camera
 from fvla.calibrate.cli import main as calibrate_main
 from fvla.calibrate.gripper import BodyBounds, BoxBody, Jaw, box_tag_layout
 from fvla.collect.actors import HandheldGripper
+from fvla.collect.motion import min_jerk
 from fvla.collect.synth import SynthConfig, scaled_camera, synth
 from fvla.collect.world import World
 from fvla.errors import FvlaError
@@ -284,6 +285,26 @@ def test_a_clip_where_the_gripper_is_never_tracked_is_refused(session, capsys):
     assert f"gripper {other!r} is never tracked in the clip" in capsys.readouterr().err
 
 
+def test_a_hidden_change_goes_to_the_pause_not_to_where_a_reach_slows_to_zero_between_two_moves():
+    fps = 30.0
+    t = (np.arange(150) / fps * 1e9).astype(np.int64)
+    x = np.zeros(150)
+    # Five reaches of 15 cm, each from rest to rest (minimum jerk, 1 s: 0.28 m/s at the peak),
+    # one after another, and one pause of 0.4 s (frames 80-91) between the third and the fourth.
+    for n, (a, b) in enumerate(((0, 20), (20, 50), (50, 80), (92, 122), (122, 149))):
+        k = np.arange(a, b + 1)
+        x[a:b + 1] = 0.15 * (n + min_jerk((k - a) / (b - a)))
+    x[80:92] = x[80]
+    positions = np.column_stack([x, np.zeros(150), np.zeros(150)])
+    p = np.full(150, np.nan)
+    p[:15], p[135:] = 0.95, 0.05  # open, then the jaw hidden through three stops and the pause, then closed
+    config = StateConfig()
+    weights = still_weights(t, positions, config.speed_window_s, config.still_speed_mps, config.still_switch_boost)
+    assert weights[[20, 50, 122]].max() < 1 + config.still_switch_boost / 2 < weights[84:88].min()
+    states, _ = decode_states(t, p, config.switch_per_s, config.p_floor, weights)
+    assert len(transitions(states)) == 1 and 80 <= transitions(states)[0] <= 92
+
+
 def test_a_change_no_frame_shows_is_placed_where_the_hand_is_still_and_one_bad_still_frame_flips_nothing():
     t = np.arange(120) * 33_333_333
     p = np.full(120, np.nan)
@@ -293,7 +314,8 @@ def test_a_change_no_frame_shows_is_placed_where_the_hand_is_still_and_one_bad_s
     positions[70:, 0] = positions[70, 0]  # ... until the hand stops at frame 70
     config = StateConfig()
     weights = still_weights(t, positions, config.speed_window_s, config.still_speed_mps, config.still_switch_boost)
-    assert weights[:60].max() < 1.01 and weights[75:].min() > 9.9
+    still_from = 70 + int(np.ceil(config.speed_window_s / 2 * 30))  # half a speed window after the stop
+    assert weights[:60].max() < 1.01 and weights[still_from:].min() > 9.9
     states, posterior = decode_states(t, p, config.switch_per_s, config.p_floor, weights)
     assert len(transitions(states)) == 1 and 70 <= transitions(states)[0] <= 90  # in the still stretch
     assert posterior[75] < posterior[65] < posterior[35]  # the stretch is uncertain, less so where still

@@ -144,7 +144,8 @@ class StateConfig:
     still_switch_boost: float = 9.0  # ... and 1 + this times it while the hand is still (the jaw
     # works while the hand pauses: where the jaw cannot be seen, a change is placed there)
     still_speed_mps: float = 0.05  # the TCP speed below which the hand counts as still
-    speed_window_s: float = 0.2  # the speed is the displacement over this long
+    speed_window_s: float = 0.5  # the speed is the displacement over this long: about the jaw's travel, so that
+    # a pause to work the jaw reads as still and the instant a reach slows to zero between two moves does not
     p_floor: float = 0.02  # a frame's probability is clipped to [p_floor, 1 - p_floor]: no
     # single frame is certain enough to outweigh its neighbours
     batch_frames: int = 256  # views classified together

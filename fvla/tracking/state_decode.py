@@ -5,11 +5,11 @@ The state switches at a prior rate ``switch_per_s`` (the switch probability over
 interval dt is ``1 - exp(-rate dt)``, so irregular stamps are handled), scaled per interval by a
 weight: a person (or a robot) holds the hand still while the jaw works, so the tracker's TCP
 speed makes a change likelier where the hand is still (:func:`still_weights`), and a change that
-no frame shows (the jaw hidden) is placed at the stillest moment of the hidden stretch. A frame's
-P(open) is its emission, clipped to ``[p_floor, 1 - p_floor]`` so that no single frame outweighs
-its neighbours (one blurred frame cannot flip the state, a few consistent ones can); a frame with
-no evidence (jaw hidden, tags lost) emits nothing. Viterbi gives the states, forward-backward
-the posterior P(open) per frame.
+no frame shows (the jaw hidden) is placed in the hidden stretch's pause, not where a reach slows
+to zero between two moves. A frame's P(open) is its emission, clipped to
+``[p_floor, 1 - p_floor]`` so that no single frame outweighs its neighbours (one blurred frame
+cannot flip the state, a few consistent ones can); a frame with no evidence (jaw hidden, tags
+lost) emits nothing. Viterbi gives the states, forward-backward the posterior P(open) per frame.
 """
 
 from __future__ import annotations
@@ -82,9 +82,11 @@ def still_weights(t_ns: np.ndarray, positions_m: np.ndarray, window_s: float, st
                   boost: float) -> np.ndarray:
     """(N-1,) switch-rate weights from the TCP's speed: ``1 + boost`` where the hand is still,
     falling to 1 as its speed passes ``still_mps`` (``1 + boost · exp(-(v / still_mps)²)``). The
-    speed is the displacement over about ``window_s`` around each interval (so the tracker's
-    millimetre noise does not read as motion); ``positions_m`` (N, 3) is NaN where the track is
-    lost, and an interval without a speed (the track lost) keeps the plain rate."""
+    speed is the displacement over about ``window_s`` around each interval, so the tracker's
+    millimetre noise does not read as motion, and, with a window about as long as the jaw takes
+    to move, neither does the moment a hand's reach slows to zero between two moves: only a pause
+    that long does. ``positions_m`` (N, 3) is NaN where the track is lost, and an interval
+    without a speed (the track lost) keeps the plain rate."""
     t = np.asarray(t_ns, dtype=np.float64) * 1e-9
     p = np.asarray(positions_m, dtype=np.float64)
     n = len(t)
