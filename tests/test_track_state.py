@@ -25,6 +25,7 @@ from fvla.errors import FvlaError
 from fvla.trackfile import read_track
 from fvla.tracking.cli import main as track_main
 from fvla.tracking.config import StateConfig
+from fvla.tracking.coverage import ClipViews, view_direction_gripper
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, jaw_centre_gripper, jaw_span_m, jaw_view
 from fvla.tracking.state import STATE_COLUMNS
 from fvla.tracking.state_decode import decode_states, still_weights, transitions
@@ -168,13 +169,17 @@ def test_labels_are_read_per_frame_and_bad_ranges_are_refused(tmp_path):
 
 
 def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
-    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawNet(channels=JawViewConfig().channels), {"note": 1})
+    seen = ClipViews(np.array([[0.6, 0.0, -0.8]]), np.array([[0.0, 0.6, -0.8], [0.8, 0.0, -0.6]]))
+    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawNet(channels=JawViewConfig().channels), {"note": 1},
+                                   seen)
     path = tmp_path / "left.state"
     model.save(path)
     back = load_state_model(path)
     views = np.random.default_rng(0).random((5, 3, 48, 48), dtype=np.float32)
     np.testing.assert_allclose(back.predict(views), model.predict(views), atol=1e-6)
     assert back.gripper == "left" and back.view == JawViewConfig() and back.summary == {"note": 1}
+    np.testing.assert_allclose(back.clip_views.closed, seen.closed)
+    np.testing.assert_allclose(back.clip_views.open, seen.open)
     back.check_gripper(LEFT)
     with pytest.raises(FvlaError, match="trained for gripper 'left'.*not for 'right'"):
         back.check_gripper(RIGHT)
@@ -184,6 +189,39 @@ def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
     (tmp_path / "junk.state").write_bytes(b"not a model")
     with pytest.raises(FvlaError, match="not a state model"):
         load_state_model(tmp_path / "junk.state")
+
+
+def test_a_frame_is_outside_the_clips_views_when_one_state_was_never_labelled_from_near_its_side():
+    """The clip saw the closed jaw from behind and above, the open one from there and from the
+    side: a frame from behind is inside, one from the side is outside (the closed state was never
+    seen from there), its mirror in x too (the training flips x), and the angle is measured from
+    the fingers' centre, not the TCP."""
+    jaw = LEFT.jaw
+
+    def seen_from(azimuth_deg: float, elevation_deg: float, distance_m: float = 0.5) -> np.ndarray:
+        """T_cam_gripper with the camera at that direction from the fingers' centre (gripper frame)."""
+        a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
+        d = np.array([np.sin(a) * np.cos(e), np.sin(e), -np.cos(a) * np.cos(e)])
+        centre = jaw_centre_gripper(jaw)
+        camera_g = centre + distance_m * d
+        z = (centre - camera_g) / distance_m  # the camera looks at the fingers
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        R_gripper_cam = np.column_stack((x, np.cross(z, x), z))
+        return np.linalg.inv(se3.transform(R_gripper_cam, camera_g))
+
+    behind = [seen_from(a, 30.0) for a in np.linspace(-10.0, 10.0, 9)]
+    side = [seen_from(80.0, 10.0)]
+    clip = ClipViews(np.array([view_direction_gripper(T, jaw) for T in behind]),
+                     np.array([view_direction_gripper(T, jaw) for T in behind + side]))
+    tests = [seen_from(4.0, 36.0), seen_from(80.0, 10.0), seen_from(-80.0, 10.0), seen_from(0.0, 30.0, 2.0)]
+    directions = np.array([view_direction_gripper(T, jaw) for T in tests])
+    nearest = clip.nearest_deg(directions)
+    assert nearest[0].max() < 7.0 and nearest[3].max() < 1e-6  # near the clip's views; farther off on the same ray
+    assert nearest[1, 1] < 1e-6 and nearest[1, 0] > 60.0  # the open jaw was seen from the side, the closed never
+    np.testing.assert_allclose(nearest[2], nearest[1], atol=1e-9)
+    assert clip.outside(directions, 10.0).tolist() == [False, True, True, False]
+    assert ClipViews(np.zeros((0, 3)), clip.open).outside(directions, 170.0).all()  # no closed frame at all
 
 
 def test_the_classifier_reads_what_fills_the_fingers_places_not_where_they_fall_in_the_view():
@@ -265,6 +303,8 @@ def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
     assert tuple(state_rows[0]) == STATE_COLUMNS and len(state_rows) == len(rows)
     assert {r["source"] for r in state_rows} <= {"image", "hidden", "decoded"}
     assert all((r["source"] == "image") == (r["p_open"] != "") for r in state_rows)
+    record = json.loads((work / "ep001" / "state.json").read_text())["summary"][name]
+    assert 0 <= record["outside_clip_views"] <= record["classified"]  # the model knows its clip's views
     # Again: nothing to do.
     assert track_main(args) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])

@@ -23,7 +23,9 @@ and on every frame; the tracked frames and their errors by the state's source (`
 ``hidden``, ``fingers``, ``decoded``); the classifier's own accuracy per classified frame (before
 the HMM); the same on frames where the jaw can be seen at all (its fingers not hidden behind the
 body or the hand, by ray casting the synthetic gripper at its true pose: from straight behind, no
-image shows the opening); every true transition's error in frames (matched to the nearest decoded
+image shows the opening), and on the frames inside and outside the clip's views (seen from
+within ``clip_views_deg`` of labelled clip frames of both states, or not: :mod:`fvla.tracking.coverage`);
+every true transition's error in frames (matched to the nearest decoded
 change of the same direction within ``match_frames``), misses and spurious changes; and the time
 per classified frame (rendering, network; the rendering thread's CPU time, and its wall time,
 which the reader decoding the next frames on the same cores inflates). Prints one JSON line.
@@ -175,6 +177,7 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
           visible: dict) -> dict:
     """Accuracy and transitions of each test episode's ``(track rows, decoded states)`` against the truth."""
     tracked, every, raw, seen_ok, seen_raw, errors = [], [], [], [], [], []
+    by_views: dict[str, list[bool]] = {}  # "inside" / "outside" the clip's views -> the classifier right
     by_source: dict[str, list[int]] = {}  # source -> [tracked frames, errors among them]
     misses = spurious = 0
     for ep, (rows, states) in decoded.items():
@@ -200,6 +203,8 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
                     raw.append(right)
                     if visible[(ep, name, int(f))]:
                         seen_raw.append(right)
+                    if s.outside_clip_views is not None:
+                        by_views.setdefault("outside" if s.outside_clip_views[k] else "inside", []).append(right)
             e, m, sp = transition_errors(t, s.open, MATCH_FRAMES)
             errors += e
             misses += m
@@ -210,6 +215,8 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
             "frames_and_errors_by_source": {k: by_source[k] for k in sorted(by_source)},
             "classifier_accuracy": _rate(raw), "accuracy_jaw_visible": _rate(seen_ok),
             "classifier_accuracy_jaw_visible": _rate(seen_raw), "frames_jaw_visible": len(seen_ok),
+            **({"classifier_frames_and_accuracy_by_clip_views": {k: [len(v), _rate(v)] for k, v in sorted(by_views.items())}}
+               if by_views else {}),
             "transitions": len(errors) + misses, "transition_errors_frames": sorted(errors, key=abs),
             "transitions_within_2": _rate([bool(a <= 2) for a in abs_e] + [False] * misses),
             "transitions_missed": misses, "spurious_transitions": spurious}

@@ -149,6 +149,8 @@ class StateConfig:
     p_floor: float = 0.02  # a frame's probability is clipped to [p_floor, 1 - p_floor]: no
     # single frame is certain enough to outweigh its neighbours
     batch_frames: int = 256  # views classified together
+    clip_views_deg: float = 10.0  # a classified frame seen from farther than this from every labelled
+    # clip frame of a state is counted as outside the clip's views (tracking/coverage.py: reported, not changed)
 
     # -- finger tags (gripper.json's finger_tags): the opening measured, used where they are seen --
     finger_open_fraction: float = 0.75  # the first decoding counts the jaw open above this share of
@@ -173,6 +175,8 @@ class StateConfig:
             raise ValueError("epochs, batch_size, min_frames_per_state, batch_frames and learning_rate must be positive")
         if self.holdout_block_frames < 1 or self.holdout_every < 0 or self.holdout_every == 1:
             raise ValueError("holdout_block_frames must be >= 1 and holdout_every 0 or >= 2")
+        if not 0 < self.clip_views_deg <= 180:
+            raise ValueError("clip_views_deg must lie in (0, 180]")
         if not self.switch_per_s > 0 or not 0 < self.p_floor < 0.5:
             raise ValueError("switch_per_s must be positive and p_floor in (0, 0.5)")
         if self.still_switch_boost < 0 or not self.still_speed_mps > 0 or not self.speed_window_s > 0:

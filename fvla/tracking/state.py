@@ -14,7 +14,9 @@ gripper in ``track.csv`` gets its ``open`` (frames without evidence the decoded 
 open,source``: the frame's evidence, empty where it has none, the measured opening in metres,
 empty where no finger tag gave one, the HMM's posterior, the state, and its source: ``fingers``,
 ``image``, ``hidden`` or ``decoded``, no measured pose), rewrites
-``track.csv`` with the ``open`` column filled, and last ``state.json``.
+``track.csv`` with the ``open`` column filled, and last ``state.json``, which also counts the
+classified frames seen from sides the model's labelled clip did not show
+(:mod:`fvla.tracking.coverage`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from fvla.files import write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose
 from fvla.tracking import stage_state
 from fvla.tracking.config import StateConfig
+from fvla.tracking.coverage import view_direction_gripper
 from fvla.tracking.detections import read_tags
 from fvla.tracking.fingers import FingerWidth, held_thresholds, measure_width, open_probability
 from fvla.tracking.jaw import JawRenderer
@@ -46,8 +49,8 @@ from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import StateModel
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 5  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
-# 5: the finger tags' held thresholds
+VERSION = 6  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
+# 5: the finger tags' held thresholds; 6: the frames outside the clip's views
 
 
 @dataclass
@@ -128,6 +131,8 @@ class GripperState:
     source: np.ndarray  # (N,) str: "fingers", "image", "hidden" (the jaw out of sight) or "decoded"
     p_decoded: np.ndarray  # (N,) the HMM's posterior
     open: np.ndarray  # (N,) bool
+    # (N,) bool: classified from a side the model's clip did not show (None: its model does not say)
+    outside_clip_views: np.ndarray | None = None
 
 
 def finger_widths(folder: Path, rows: list[dict[str, str]], measured: dict[int, np.ndarray], camera: FisheyeCamera,
@@ -222,20 +227,27 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
         source[[k for k, f in enumerate(frames) if int(f) in hidden.get(name, ())]] = "hidden"
         r = requests.get(name)
         seen = [k for k, f in enumerate(frames) if r is not None and int(f) in r.views]
+        outside = None
         if seen:
             started = time.perf_counter()
             p[seen] = models[name].predict(np.concatenate([r.views[int(frames[k])] for k in seen]), config.batch_frames)
             timer.classify_s += time.perf_counter() - started
             source[seen] = "image"
+        clip_views = models[name].clip_views if name in models else None
+        if clip_views is not None:
+            outside = np.zeros(len(own), bool)
+            if seen:
+                directions = [view_direction_gripper(measured[name][int(frames[k])], g.jaw) for k in seen]
+                outside[seen] = clip_views.outside(np.array(directions), config.clip_views_deg)
         fitted = {k: widths[name][int(f)] for k, f in enumerate(frames) if int(f) in widths.get(name, {})}
         for k, m in fitted.items():
             width[k], source[k] = m.width_m, "fingers"
         if not np.isfinite(p).any() and not fitted:
             states[name] = GripperState(frames, t_ns, p, width, source, np.full(len(own), np.nan),
-                                        np.zeros(len(own), bool))
+                                        np.zeros(len(own), bool), outside)
             continue
         is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, track_switch_weights(own, t_ns, config))
-        states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open)
+        states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open, outside)
     return rows, states
 
 
@@ -270,10 +282,19 @@ def summarise(states: dict[str, GripperState]) -> dict:
         out[name] = {"frames": len(s.frames), "classified": classified,
                      "from_fingers": int(np.sum(s.source == "fingers")),
                      "jaw_hidden": int(np.sum(s.source == "hidden")),
+                     "outside_clip_views": None if s.outside_clip_views is None else int(s.outside_clip_views.sum()),
                      "open_frames": int(s.open.sum()) if classified else None,
                      "transitions": [int(s.frames[k]) for k in transitions(s.open)] if classified else [],
                      "uncertain_frames": int(np.sum(np.abs(s.p_decoded - 0.5) < 0.4)) if classified else None}
     return out
+
+
+def _outside_note(summary: dict) -> str:
+    n = summary.get("outside_clip_views")
+    if not n:
+        return ""
+    return (f", {n} classified from sides the state model's clip did not label both states from: "
+            "label a clip seen from them too")
 
 
 def model_digest(path: Path) -> str:
@@ -314,7 +335,7 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
                         "or declare finger_tags in the gripper.json (see the README's open/closed state section)")
     decoding = {k: v for k, v in asdict(config).items()
                 if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s",
-                         "jaw_min_sight") or k.startswith("finger_")}
+                         "jaw_min_sight", "clip_views_deg") or k.startswith("finger_")}
     fingers = {g.name: [f.to_dict() for f in g.finger_tags] for g in grippers if g.finger_tags}
     timer = ViewTimer()
 
@@ -328,7 +349,7 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
 
     def describe(summary: dict) -> str:
         return "; ".join(f"{name} {s['classified']}/{s['frames']} with evidence ({s['from_fingers']} from finger tags, "
-                         f"{s['jaw_hidden']} with the jaw out of sight), "
+                         f"{s['jaw_hidden']} with the jaw out of sight{_outside_note(s)}), "
                          f"transitions at {s['transitions'] or 'none'}"
                          if s["classified"] else f"{name} never measured: no state"
                          for name, s in summary.items() if name != "timing")

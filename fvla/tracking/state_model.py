@@ -4,7 +4,8 @@ settings it was trained with, and the gripper it belongs to.
 ``G.state`` is a torch file holding only tensors and plain values (it loads with
 ``weights_only=True``): the format and version, the gripper's name, tag ids and jaw, the
 boxes (body, occluders) its views were masked with, the
-:class:`~fvla.tracking.jaw.JawViewConfig`, the network's weights and the training summary.
+:class:`~fvla.tracking.jaw.JawViewConfig`, the network's weights, the training summary and the
+directions the clip's labelled frames were seen from (:mod:`fvla.tracking.coverage`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from fvla.calibrate.gripper import Gripper
 from fvla.errors import FvlaError
 from fvla.files import write_bytes_atomic
 from fvla.tracking.config import StateConfig
+from fvla.tracking.coverage import ClipViews
 from fvla.tracking.jaw import JawViewConfig
 
 FORMAT = "fvla-state"
@@ -89,10 +91,13 @@ class StateModel:
     # The body's and the occluders' boxes the views were masked with, [[lo, hi], ...] in metres
     # (None: a model saved before they were recorded).
     blocking_m: list | None = None
+    clip_views: ClipViews | None = None  # None: a model saved before they were recorded
 
     @classmethod
-    def for_gripper(cls, gripper: Gripper, view: JawViewConfig, net: JawNet, summary: dict) -> StateModel:
-        return cls(gripper.name, tuple(gripper.tag_ids), asdict(gripper.jaw), view, net, summary, _blocking_m(gripper))
+    def for_gripper(cls, gripper: Gripper, view: JawViewConfig, net: JawNet, summary: dict,
+                    clip_views: ClipViews | None = None) -> StateModel:
+        return cls(gripper.name, tuple(gripper.tag_ids), asdict(gripper.jaw), view, net, summary, _blocking_m(gripper),
+                   clip_views)
 
     def check_gripper(self, gripper: Gripper, source: str = "the state model") -> None:
         """A clear error unless this model was trained for ``gripper``."""
@@ -123,7 +128,8 @@ class StateModel:
         buf = io.BytesIO()
         torch.save({"format": FORMAT, "version": VERSION, "gripper": self.gripper, "tag_ids": list(self.tag_ids),
                     "jaw": self.jaw, "view": asdict(self.view), "weights": self.net.state_dict(),
-                    "summary": self.summary, "blocking_m": self.blocking_m}, buf)
+                    "summary": self.summary, "blocking_m": self.blocking_m,
+                    "clip_views": self.clip_views.to_dict() if self.clip_views is not None else None}, buf)
         write_bytes_atomic(path, buf.getvalue())
 
 
@@ -143,10 +149,11 @@ def load_state_model(path: str | Path) -> StateModel:
         view = JawViewConfig(**data["view"])
         net = JawNet(channels=view.channels)
         net.load_state_dict(data["weights"])
+        clip_views = ClipViews.from_dict(data["clip_views"]) if data.get("clip_views") is not None else None
     except (RuntimeError, TypeError, ValueError, KeyError) as exc:
         raise FvlaError(f"{path}: a damaged state model ({exc}); recalibrate it") from None
     return StateModel(str(data["gripper"]), tuple(int(i) for i in data["tag_ids"]), dict(data["jaw"]), view, net,
-                      dict(data.get("summary", {})), data.get("blocking_m"))
+                      dict(data.get("summary", {})), data.get("blocking_m"), clip_views)
 
 
 def _blocking_m(gripper: Gripper) -> list:

@@ -28,6 +28,7 @@ from fvla.errors import FvlaError
 from fvla.files import read_csv_rows
 from fvla.tracking.smooth import read_sigmas
 from fvla.tracking.config import StateConfig
+from fvla.tracking.coverage import ClipViews, view_direction_gripper
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, crop_side_px
 from fvla.tracking.sight import jaw_can_show
 from fvla.tracking.state import ViewRequests, ViewTimer, episode_frames, measured_poses, render_requested
@@ -120,7 +121,9 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
     x = np.concatenate([req.views[k] for k in train])
     y = np.concatenate([np.full(len(req.views[k]), labels[k]) for k in train])
     net, summary = train_net(x, y, config)
-    model = StateModel.for_gripper(gripper, view, net, summary)
+    seen = {s: np.array([view_direction_gripper(usable[k], gripper.jaw) for k in train if labels[k] == v]).reshape(-1, 3)
+            for s, v in LABEL_STATES.items()}
+    model = StateModel.for_gripper(gripper, view, net, summary, ClipViews(seen["closed"], seen["open"]))
     if held:
         p = model.predict(np.stack([req.views[k][0] for k in held]))
         summary["holdout_frames"] = len(held)
