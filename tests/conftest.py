@@ -1,4 +1,5 @@
-"""Shared fixtures: small cameras made here, and the real data in ../shared/data when present."""
+"""Shared fixtures: small cameras made here, poses looking at a gripper, and the real data in
+../shared/data when present."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fvla.calibrate import se3
 from fvla.calibrate.camera import FisheyeCamera, load_camera, paper_camera
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -41,3 +43,12 @@ def rays_at(theta_rad: np.ndarray, phi_rad: np.ndarray) -> np.ndarray:
     """Unit rays at angle θ from the optical axis and azimuth φ."""
     s = np.sin(theta_rad)
     return np.stack((s * np.cos(phi_rad), s * np.sin(phi_rad), np.cos(theta_rad)), axis=-1)
+
+
+def looking_at(camera_gripper: np.ndarray, target_gripper: np.ndarray) -> np.ndarray:
+    """T_cam_gripper for a camera at ``camera_gripper`` whose optical axis points at ``target_gripper``."""
+    z = se3.normalize(np.asarray(target_gripper, float) - camera_gripper)
+    helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = se3.normalize(np.cross(helper, z))
+    R_gripper_cam = np.column_stack((x, np.cross(z, x), z))
+    return se3.invert(se3.transform(R_gripper_cam, camera_gripper))

@@ -11,6 +11,7 @@ import json
 import numpy as np
 import pytest
 
+from conftest import looking_at
 from fvla.calibrate import se3
 from fvla.calibrate.camera import paper_camera
 from fvla.calibrate.gripper import BodyBounds, BoxBody, Gripper, Jaw, box_tag_layout, load_gripper
@@ -24,15 +25,6 @@ from fvla.tracking.sight import JawRays, box_entry, finger_points_gripper, finge
 CAM = scaled_camera(paper_camera(), 0.4)
 LEFT = box_tag_layout("left", 0)
 WIDE = box_tag_layout("wide", 0, jaw=Jaw(open_width_m=0.13, closed_width_m=0.02, finger_length_m=0.10))
-
-
-def looking_at(camera_gripper: np.ndarray, target_gripper: np.ndarray) -> np.ndarray:
-    """T_cam_gripper for a camera at ``camera_gripper`` whose optical axis points at ``target_gripper``."""
-    z = se3.normalize(np.asarray(target_gripper, float) - camera_gripper)
-    helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = se3.normalize(np.cross(helper, z))
-    R_gripper_cam = np.column_stack((x, np.cross(z, x), z))
-    return se3.invert(se3.transform(R_gripper_cam, camera_gripper))
 
 
 def test_the_body_box_round_trips_and_old_files_fall_back_to_the_tags_box(tmp_path):

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import looking_at
 from fvla.calibrate import se3
 from fvla.calibrate.camera import paper_camera
 from fvla.calibrate.cli import main as calibrate_main
@@ -203,12 +204,7 @@ def test_a_frame_is_outside_the_clips_views_when_one_state_was_never_labelled_fr
         a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
         d = np.array([np.sin(a) * np.cos(e), np.sin(e), -np.cos(a) * np.cos(e)])
         centre = jaw_centre_gripper(jaw)
-        camera_g = centre + distance_m * d
-        z = (centre - camera_g) / distance_m  # the camera looks at the fingers
-        x = np.cross([0.0, 1.0, 0.0], z)
-        x /= np.linalg.norm(x)
-        R_gripper_cam = np.column_stack((x, np.cross(z, x), z))
-        return np.linalg.inv(se3.transform(R_gripper_cam, camera_g))
+        return looking_at(centre + distance_m * d, centre)
 
     behind = [seen_from(a, 30.0) for a in np.linspace(-10.0, 10.0, 9)]
     side = [seen_from(80.0, 10.0)]

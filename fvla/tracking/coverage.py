@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fvla.calibrate import se3
 from fvla.calibrate.gripper import Jaw
 from fvla.tracking.jaw import jaw_centre_gripper
 
@@ -25,10 +26,8 @@ from fvla.tracking.jaw import jaw_centre_gripper
 def view_direction_gripper(T_cam_gripper: np.ndarray, jaw: Jaw) -> np.ndarray:
     """(3,) the unit direction from the fingers' centre to the camera in the gripper frame,
     its x folded to ``|x|``."""
-    T = np.asarray(T_cam_gripper, dtype=np.float64)
-    camera_g = -T[:3, :3].T @ T[:3, 3]
-    d = camera_g - jaw_centre_gripper(jaw)
-    d = d / np.linalg.norm(d)
+    camera_g = se3.invert(np.asarray(T_cam_gripper, dtype=np.float64))[:3, 3]
+    d = se3.normalize(camera_g - jaw_centre_gripper(jaw))
     d[0] = abs(d[0])
     return d
 

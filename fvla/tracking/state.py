@@ -227,18 +227,16 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
         source[[k for k, f in enumerate(frames) if int(f) in hidden.get(name, ())]] = "hidden"
         r = requests.get(name)
         seen = [k for k, f in enumerate(frames) if r is not None and int(f) in r.views]
-        outside = None
         if seen:
             started = time.perf_counter()
             p[seen] = models[name].predict(np.concatenate([r.views[int(frames[k])] for k in seen]), config.batch_frames)
             timer.classify_s += time.perf_counter() - started
             source[seen] = "image"
         clip_views = models[name].clip_views if name in models else None
-        if clip_views is not None:
-            outside = np.zeros(len(own), bool)
-            if seen:
-                directions = [view_direction_gripper(measured[name][int(frames[k])], g.jaw) for k in seen]
-                outside[seen] = clip_views.outside(np.array(directions), config.clip_views_deg)
+        outside = None if clip_views is None else np.zeros(len(own), bool)
+        if outside is not None and seen:
+            directions = [view_direction_gripper(measured[name][int(frames[k])], g.jaw) for k in seen]
+            outside[seen] = clip_views.outside(np.array(directions), config.clip_views_deg)
         fitted = {k: widths[name][int(f)] for k, f in enumerate(frames) if int(f) in widths.get(name, {})}
         for k, m in fitted.items():
             width[k], source[k] = m.width_m, "fingers"
