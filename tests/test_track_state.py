@@ -15,20 +15,21 @@ import torch
 
 from conftest import looking_at
 from fvla.calibrate import se3
-from fvla.calibrate.camera import paper_camera
+from fvla.calibrate.camera import load_camera, paper_camera
 from fvla.calibrate.cli import main as calibrate_main
-from fvla.calibrate.gripper import BodyBounds, BoxBody, Jaw, box_tag_layout
+from fvla.calibrate.gripper import BodyBounds, BoxBody, Jaw, box_tag_layout, load_gripper
 from fvla.collect.actors import HandheldGripper
 from fvla.collect.motion import min_jerk
 from fvla.collect.synth import SynthConfig, scaled_camera, synth
 from fvla.collect.world import World
 from fvla.errors import FvlaError
 from fvla.trackfile import read_track
+from fvla.tracking.background import cover_mask, read_scene, scene_gain
 from fvla.tracking.cli import main as track_main
 from fvla.tracking.config import StateConfig
 from fvla.tracking.coverage import ClipViews, view_direction_gripper
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, jaw_centre_gripper, jaw_span_m, jaw_view
-from fvla.tracking.state import STATE_COLUMNS
+from fvla.tracking.state import STATE_COLUMNS, episode_frames, measured_poses
 from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import JawNet, StateModel, load_state_model
 from fvla.tracking.state_train import read_labels
@@ -301,6 +302,17 @@ def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
     assert all((r["source"] == "image") == (r["p_open"] != "") for r in state_rows)
     record = json.loads((work / "ep001" / "state.json").read_text())["summary"][name]
     assert 0 <= record["outside_clip_views"] <= record["classified"]  # the model knows its clip's views
+    # The detect stage's scene behind the grippers is the frames' own pixels wherever no gripper covers them.
+    scene = read_scene(work / "ep001")
+    assert trained["scene_threshold"] is not None and 0 <= record["open_place_empty"] <= record["classified"]
+    poses = measured_poses(work / "ep001", name)
+    camera = load_camera(raw / "camera.json")
+    grippers = [load_gripper(raw / f"{g}.gripper.json") for g in (name,)]
+    for k, grey in episode_frames(work, "ep001"):
+        if k in poses and k % 40 == 0:
+            free = ~cover_mask(camera, grippers[0], poses[k], 0.02, grey.shape) & (scene > 0)
+            diff = np.abs(grey[free] - scene_gain(grey, scene) * scene[free])  # the exposure wanders
+            assert np.median(diff) <= 2 and np.mean(diff > 20) < 0.02, k
     # Again: nothing to do.
     assert track_main(args) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])

@@ -96,6 +96,17 @@ class Renderer:
         return tuple(cv2.remap(image, a, b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
                      for a, b in maps)
 
+    def local_view_of_images(self, images: Sequence[np.ndarray], view: VirtualView) -> tuple[np.ndarray, ...]:
+        """:meth:`local_view` of several grey images of this camera (a frame and the scene behind
+        it: :mod:`fvla.tracking.background`), the view's map made once."""
+        for image in images:
+            self.check_image(image)
+            if _channels(image) != 1:
+                raise FvlaError("local_view_of_images samples grey images only")
+        a, b = next(zip(*source_maps(self.camera, [view], self.config)))
+        return tuple(cv2.remap(image, a, b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                     for image in images)
+
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
         rays, valid = self.views_token_rays([view])

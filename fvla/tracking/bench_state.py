@@ -25,6 +25,8 @@ the HMM); the same on frames where the jaw can be seen at all (its fingers not h
 body or the hand, by ray casting the synthetic gripper at its true pose: from straight behind, no
 image shows the opening), and on the frames inside and outside the clip's views (seen from
 within ``clip_views_deg`` of labelled clip frames of both states, or not: :mod:`fvla.tracking.coverage`);
+the classified frames whose open fingers' place showed the scene behind the grippers (their
+P(open) held down: :mod:`fvla.tracking.background`) and how many of them were truly closed;
 every true transition's error in frames (matched to the nearest decoded
 change of the same direction within ``match_frames``), misses and spurious changes; and the time
 per classified frame (rendering, network; the rendering thread's CPU time, and its wall time,
@@ -178,6 +180,7 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
     """Accuracy and transitions of each test episode's ``(track rows, decoded states)`` against the truth."""
     tracked, every, raw, seen_ok, seen_raw, errors = [], [], [], [], [], []
     by_views: dict[str, list[bool]] = {}  # "inside" / "outside" the clip's views -> the classifier right
+    held: list[bool] = []  # frames whose open place showed the scene (P(open) held down): truly closed
     by_source: dict[str, list[int]] = {}  # source -> [tracked frames, errors among them]
     misses = spurious = 0
     for ep, (rows, states) in decoded.items():
@@ -205,6 +208,8 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
                         seen_raw.append(right)
                     if s.outside_clip_views is not None:
                         by_views.setdefault("outside" if s.outside_clip_views[k] else "inside", []).append(right)
+                    if s.open_place_empty is not None and s.open_place_empty[k]:
+                        held.append(not t[k])
             e, m, sp = transition_errors(t, s.open, MATCH_FRAMES)
             errors += e
             misses += m
@@ -217,6 +222,7 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
             "classifier_accuracy_jaw_visible": _rate(seen_raw), "frames_jaw_visible": len(seen_ok),
             **({"classifier_frames_and_accuracy_by_clip_views": {k: [len(v), _rate(v)] for k, v in sorted(by_views.items())}}
                if by_views else {}),
+            "frames_open_place_empty_and_truly_closed": [len(held), int(sum(held))],
             "transitions": len(errors) + misses, "transition_errors_frames": sorted(errors, key=abs),
             "transitions_within_2": _rate([bool(a <= 2) for a in abs_e] + [False] * misses),
             "transitions_missed": misses, "spurious_transitions": spurious}

@@ -72,6 +72,12 @@ class DetectConfig:
     fit_outlier_scale: float = 1.0  # pixels off the model by more than this many times the residuals'
     # robust spread count less and less (Cauchy's loss): a finger over part of a tag is not fitted
 
+    # -- the scene behind the grippers (background.png, for the state stage: tracking/background.py) --
+    background_frames: int = 24  # frames sampled, spread over the episode, where every gripper was measured (0: none)
+    background_min_frames: int = 5  # fewer samples than this: no background.png
+    background_pad_m: float = 0.02  # the grippers' boxes left out of each sample are grown by this: the
+    # pose's error, and the open fingers' thickness beyond the jaw's inner faces (open_width_m)
+
     def __post_init__(self) -> None:
         if self.min_decision_margin < 0 or self.max_hamming not in (0, 1, 2):
             raise ValueError("min_decision_margin must be >= 0 and max_hamming 0, 1 or 2")
@@ -93,6 +99,8 @@ class DetectConfig:
             raise ValueError("unseen_pad_deg_per_s, unseen_grace_s and unseen_pad_max_deg must be >= 0")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")
+        if self.background_frames < 0 or self.background_min_frames < 1 or self.background_pad_m < 0:
+            raise ValueError("background_frames must be >= 0, background_min_frames >= 1 and background_pad_m >= 0")
         decimate = self.view_quad_decimate
         if not (decimate == 1.5 or (decimate >= 1 and float(decimate).is_integer())):
             raise ValueError("view_quad_decimate must be 1 (no decimation), 1.5 or a whole number: "
@@ -152,6 +160,13 @@ class StateConfig:
     clip_views_deg: float = 10.0  # a classified frame seen from farther than this from every labelled
     # clip frame of a state is counted as outside the clip's views (tracking/coverage.py: reported, not changed)
 
+    # -- the open place against the scene behind the grippers (the detect stage's background.png) --
+    scene_tolerance: float = 0.04  # a pixel within this of the scene (grey, in [0, 1]) shows the scene
+    scene_min_px: int = 20  # the open fingers' place needs this many view pixels in sight to be judged
+    scene_open_quantile: float = 0.99  # a frame whose open place shows the scene on a larger share than
+    scene_margin: float = 0.05  # this quantile of the clip's open frames' shares, plus this, is not open:
+    scene_p_open: float = 0.05  # its P(open) is held to at most this (1: the test off)
+
     # -- finger tags (gripper.json's finger_tags): the opening measured, used where they are seen --
     finger_open_fraction: float = 0.75  # the first decoding counts the jaw open above this share of
     # its travel (closed_width_m to open_width_m): above the widest object it holds, which keeps it that far open
@@ -177,6 +192,10 @@ class StateConfig:
             raise ValueError("holdout_block_frames must be >= 1 and holdout_every 0 or >= 2")
         if not 0 < self.clip_views_deg <= 180:
             raise ValueError("clip_views_deg must lie in (0, 180]")
+        if not 0 <= self.scene_tolerance < 1 or self.scene_min_px < 1 or not 0 < self.scene_open_quantile <= 1 \
+                or self.scene_margin < 0 or not 0 < self.scene_p_open <= 1:
+            raise ValueError("need scene_tolerance in [0, 1), scene_min_px >= 1, scene_open_quantile in (0, 1], "
+                             "scene_margin >= 0 and scene_p_open in (0, 1]")
         if not self.switch_per_s > 0 or not 0 < self.p_floor < 0.5:
             raise ValueError("switch_per_s must be positive and p_floor in (0, 0.5)")
         if self.still_switch_boost < 0 or not self.still_speed_mps > 0 or not self.speed_window_s > 0:

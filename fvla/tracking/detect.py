@@ -29,12 +29,13 @@ from fvla.files import write_csv_atomic
 from fvla.threads import one_thread
 from fvla.trackfile import TRACK_COLUMNS, track_row
 from fvla.tracking import stage_state
+from fvla.tracking.background import SceneSampler, write_scene
 from fvla.tracking.config import DetectConfig
 from fvla.tracking.detections import COVERAGE_COLUMNS, TAG_COLUMNS
 from fvla.tracking.tracker import REASONS, GripperFrame, GripperTracker, check_disjoint
 
-VERSION = 1
-FILES = ("tags.csv", "coverage.csv", "poses.csv", "track.csv")
+VERSION = 2  # 2: background.png
+FILES = ("tags.csv", "coverage.csv", "poses.csv", "track.csv")  # and background.png, where there are enough frames
 
 
 def fingerprint(record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gripper],
@@ -47,10 +48,12 @@ def fingerprint(record: EpisodeRecord, camera: FisheyeCamera, grippers: list[Gri
 
 def track_frames(frames: Iterable[tuple[int, int, np.ndarray]], stamps_ns: np.ndarray,
                  camera: FisheyeCamera, grippers: list[Gripper], config: DetectConfig,
-                 progress: Callable[[int], None] = lambda k: None) -> tuple[list[list[GripperFrame]], GripperTracker, str]:
+                 progress: Callable[[int], None] = lambda k: None, scene: SceneSampler | None = None
+                 ) -> tuple[list[list[GripperFrame]], GripperTracker, str]:
     """Run the tracker over ``(index, t_ns, grey)`` frames; frames the reader could not deliver
     (it failed part-way) come back as ``decode_failed``. Returns per frame the grippers'
-    results, the tracker (for its counts) and the decoding error, if any."""
+    results, the tracker (for its counts) and the decoding error, if any. ``scene`` is offered
+    every frame with its measured poses."""
     tracker = GripperTracker(camera, grippers, config)
     results: list[list[GripperFrame]] = []
     error = ""
@@ -67,6 +70,8 @@ def track_frames(frames: Iterable[tuple[int, int, np.ndarray]], stamps_ns: np.nd
         while len(results) < index:  # frames the decoder skipped
             results.append([GripperFrame(g.name, "decode_failed", None, (), ()) for g in grippers])
         results.append(tracker.process(t_ns, grey))
+        if scene is not None:
+            scene.offer(index, grey, {g.gripper: g.fit.T_cam_gripper if g.fit else None for g in results[-1]})
         progress(index)
     while len(results) < len(stamps_ns):
         results.append([GripperFrame(g.name, "decode_failed", None, (), ()) for g in grippers])
@@ -134,13 +139,20 @@ def detect_episode(work: Path, record: EpisodeRecord, camera: FisheyeCamera, gri
 
     # One thread for BLAS and OpenCV: the reader's decoder holds the other core, and the same
     # pools in a pool or Ray worker (held to its share) give the same bytes as here.
+    sampler = SceneSampler(camera, grippers, len(stamps), config.background_frames, config.background_pad_m)
     with open_episode(work, record.episode, colour="grey") as reader, one_thread():
         frames = ((f.index, f.t_ns, f.image) for f in reader)
-        results, tracker, error = track_frames(frames, stamps, camera, grippers, config, progress)
+        results, tracker, error = track_frames(frames, stamps, camera, grippers, config, progress, sampler)
+        scene_started = time.perf_counter()
+        scene = sampler.scene(config.background_min_frames)
+        scene_seconds = time.perf_counter() - scene_started
     seconds = time.perf_counter() - started
     write_outputs(folder, stamps, results)
+    write_scene(folder, scene)
     summary = {"episode": record.episode, "frames": len(stamps), "seconds": round(seconds, 2),
                "frames_per_s": round(len(stamps) / max(seconds, 1e-9), 1),
+               "background": {"samples": len(sampler.images), "written": scene is not None,
+                              "seconds": round(scene_seconds, 2)},
                "grippers": summarise(results, grippers),
                "unowned_tag_ids": {str(k): v for k, v in sorted(tracker.unowned.items())}}
     if error:

@@ -135,6 +135,21 @@ class JawRenderer:
                         - (size - 1) / 2.0).reshape(-1, 2)
 
     def render(self, grey: np.ndarray, T_cam_gripper: np.ndarray) -> np.ndarray:
+        return self._render(grey, T_cam_gripper, None)[0]
+
+    def render_with_scene(self, grey: np.ndarray, scene: np.ndarray, T_cam_gripper: np.ndarray,
+                          tolerance: float, gain: float = 1.0) -> tuple[np.ndarray, float, int]:
+        """The view (as :meth:`render`), and how much of the place where the open fingers would
+        show, in sight, shows the ``scene`` behind the grippers (:mod:`fvla.tracking.background`)
+        at the frame's exposure (``gain`` times the scene's): the share of those pixels within
+        ``tolerance`` (grey, in [0, 1]) of it, and how many pixels that place has. A "jaw" view
+        with priors only."""
+        if self.config.kind != "jaw" or not self.config.priors:
+            raise ValueError("the open place is known only in jaw views with priors")
+        return self._render(grey, T_cam_gripper, (scene, tolerance, gain))
+
+    def _render(self, grey: np.ndarray, T_cam_gripper: np.ndarray,
+                scene: tuple[np.ndarray, float, float] | None) -> tuple[np.ndarray, float, int]:
         c = self.config
         if c.kind == "crop":
             tcp, valid = self.camera.project(np.asarray(T_cam_gripper, dtype=np.float64)[:3, 3][None])
@@ -142,21 +157,30 @@ class JawRenderer:
             patch = cv2.getRectSubPix(grey, (side, side), tuple(float(v) for v in tcp[0])) if valid[0] \
                 else np.zeros((side, side), np.uint8)
             out = cv2.resize(patch, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA)
-            return out[None].astype(np.float32) / 255.0
+            return out[None].astype(np.float32) / 255.0, float("nan"), 0
         jv = jaw_view(T_cam_gripper, self.jaw, c)
-        patch = self._renderer.local_view(grey, jv.view)
-        out = cv2.resize(patch, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        images = (grey,) if scene is None else (grey, scene[0])
+        small = [cv2.resize(patch, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+                 for patch in self._renderer.local_view_of_images(images, jv.view)]
+        out = small[0]
         planes = [out]
+        empty, place_px = float("nan"), 0
         if c.mask or c.priors:
             v = jv.view
             rays_view = np.column_stack((self._out_xy / v.focal_px, np.ones(len(self._out_xy))))
             rays = JawRays.cast(rays_view @ v.R_cam_view.T, self.gripper, T_cam_gripper)
             shape = out.shape
-            if c.mask:
-                sight = rays.in_sight(c.mask_region_m).reshape(shape)
-                out[~sight] = out[sight].mean() if sight.any() else out.mean()
+            sight = rays.in_sight(c.mask_region_m).reshape(shape)
             if c.priors:
                 planes += [rays.fingers(w, c.finger_thickness_m).reshape(shape).astype(np.float32)
                            for w in (self.jaw.closed_width_m, self.jaw.open_width_m)]
+            if scene is not None:
+                # The scene's unknown pixels (0) never read as empty.
+                place = (planes[2] > 0.5) & sight
+                shows_scene = (np.abs(out - small[1] * scene[2]) <= scene[1]) & (small[1] > 0)
+                place_px = int(place.sum())
+                empty = float((shows_scene & place).sum() / place_px) if place_px else float("nan")
+            if c.mask:
+                out[~sight] = out[sight].mean() if sight.any() else out.mean()
         stack = np.stack(planes)
-        return np.ascontiguousarray(stack[:, :, ::-1]) if jv.mirrored else stack
+        return (np.ascontiguousarray(stack[:, :, ::-1]) if jv.mirrored else stack), empty, place_px

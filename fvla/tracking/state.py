@@ -39,6 +39,7 @@ from fvla.errors import FvlaError
 from fvla.files import write_csv_atomic
 from fvla.trackfile import TRACK_COLUMNS, read_track, row_pose
 from fvla.tracking import stage_state
+from fvla.tracking.background import read_scene, scene_gain
 from fvla.tracking.config import StateConfig
 from fvla.tracking.coverage import view_direction_gripper
 from fvla.tracking.detections import read_tags
@@ -49,8 +50,8 @@ from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import StateModel
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 6  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
-# 5: the finger tags' held thresholds; 6: the frames outside the clip's views
+VERSION = 7  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
+# 5: the finger tags' held thresholds; 6: the frames outside the clip's views; 7: the open place against the scene
 
 
 @dataclass
@@ -86,21 +87,33 @@ class ViewRequests:
     renderer: JawRenderer
     poses: dict[int, list[np.ndarray]]
     views: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> (copies, S, S)
+    # With the scene behind the grippers (background.png) and a tolerance: per frame, each view's
+    # share of the open place showing the scene, and that place's pixels (jaw views with priors).
+    scene: tuple[np.ndarray, float] | None = None
+    open_place: dict[int, list[tuple[float, int]]] = field(default_factory=dict)
 
 
 def render_requested(frames: Iterable[tuple[int, np.ndarray]], requests: dict[str, ViewRequests],
                      timer: ViewTimer) -> None:
     """One pass over ``(index, grey)`` frames rendering every requested view; frames nothing is
-    requested for cost only their decoding."""
+    requested for cost only their decoding. The requests' scenes, if any, are the episode's one."""
     last = max((max(r.poses, default=-1) for r in requests.values()), default=-1)
     for index, grey in frames:
         if index > last:
             break
+        gain = None  # the frame's exposure against the episode's scene
         for r in requests.values():
             poses = r.poses.get(index)
             if poses:
                 started, started_cpu = time.perf_counter(), time.thread_time()
-                r.views[index] = np.stack([r.renderer.render(grey, T) for T in poses])
+                if r.scene is None:
+                    r.views[index] = np.stack([r.renderer.render(grey, T) for T in poses])
+                else:
+                    scene, tolerance = r.scene
+                    gain = scene_gain(grey, scene) if gain is None else gain
+                    out = [r.renderer.render_with_scene(grey, scene, T, tolerance, gain) for T in poses]
+                    r.views[index] = np.stack([o[0] for o in out])
+                    r.open_place[index] = [o[1:] for o in out]
                 timer.render_s += time.thread_time() - started_cpu
                 timer.render_wall_s += time.perf_counter() - started
                 timer.views += len(poses)
@@ -133,6 +146,9 @@ class GripperState:
     open: np.ndarray  # (N,) bool
     # (N,) bool: classified from a side the model's clip did not show (None: its model does not say)
     outside_clip_views: np.ndarray | None = None
+    # (N,) bool: the open fingers' place showed the scene behind the grippers, so the frame's P(open)
+    # was held down (None: no background.png, or the model's clip gave no threshold)
+    open_place_empty: np.ndarray | None = None
 
 
 def finger_widths(folder: Path, rows: list[dict[str, str]], measured: dict[int, np.ndarray], camera: FisheyeCamera,
@@ -207,12 +223,15 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             timer.fingers_s += time.perf_counter() - started
             timer.widths += len(widths[g.name])
     requests, hidden = {}, {}
+    background = read_scene(folder)
     for g in handled:
         if g.name in models:
             poses = {k: T for k, T in measured[g.name].items() if k not in widths.get(g.name, {})}
             hidden[g.name] = {k for k, T in poses.items() if not jaw_can_show(camera, g, T, config.jaw_min_sight)}
+            judged = background is not None and models[g.name].scene_threshold is not None
             requests[g.name] = ViewRequests(JawRenderer(camera, g, models[g.name].view),
-                                            {k: [T] for k, T in poses.items() if k not in hidden[g.name]})
+                                            {k: [T] for k, T in poses.items() if k not in hidden[g.name]},
+                                            scene=(background, config.scene_tolerance) if judged else None)
     if requests:
         render_requested(episode_frames(work, episode), requests, timer)
     states = {}
@@ -232,6 +251,13 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             p[seen] = models[name].predict(np.concatenate([r.views[int(frames[k])] for k in seen]), config.batch_frames)
             timer.classify_s += time.perf_counter() - started
             source[seen] = "image"
+        empty = None
+        if r is not None and r.scene is not None:
+            empty = np.zeros(len(own), bool)
+            for k in seen:
+                share, px = r.open_place[int(frames[k])][0]
+                empty[k] = px >= config.scene_min_px and share > models[name].scene_threshold
+            p[empty] = np.minimum(p[empty], config.scene_p_open)
         clip_views = models[name].clip_views if name in models else None
         outside = None if clip_views is None else np.zeros(len(own), bool)
         if outside is not None and seen:
@@ -242,10 +268,10 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             width[k], source[k] = m.width_m, "fingers"
         if not np.isfinite(p).any() and not fitted:
             states[name] = GripperState(frames, t_ns, p, width, source, np.full(len(own), np.nan),
-                                        np.zeros(len(own), bool), outside)
+                                        np.zeros(len(own), bool), outside, empty)
             continue
         is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, track_switch_weights(own, t_ns, config))
-        states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open, outside)
+        states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open, outside, empty)
     return rows, states
 
 
@@ -281,10 +307,16 @@ def summarise(states: dict[str, GripperState]) -> dict:
                      "from_fingers": int(np.sum(s.source == "fingers")),
                      "jaw_hidden": int(np.sum(s.source == "hidden")),
                      "outside_clip_views": None if s.outside_clip_views is None else int(s.outside_clip_views.sum()),
+                     "open_place_empty": None if s.open_place_empty is None else int(s.open_place_empty.sum()),
                      "open_frames": int(s.open.sum()) if classified else None,
                      "transitions": [int(s.frames[k]) for k in transitions(s.open)] if classified else [],
                      "uncertain_frames": int(np.sum(np.abs(s.p_decoded - 0.5) < 0.4)) if classified else None}
     return out
+
+
+def _empty_note(summary: dict) -> str:
+    n = summary.get("open_place_empty")
+    return f", {n} with the open fingers' place showing the scene" if n else ""
 
 
 def _outside_note(summary: dict) -> str:
@@ -333,7 +365,7 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
                         "or declare finger_tags in the gripper.json (see the README's open/closed state section)")
     decoding = {k: v for k, v in asdict(config).items()
                 if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s",
-                         "jaw_min_sight", "clip_views_deg") or k.startswith("finger_")}
+                         "jaw_min_sight", "clip_views_deg") or k.startswith(("finger_", "scene_"))}
     fingers = {g.name: [f.to_dict() for f in g.finger_tags] for g in grippers if g.finger_tags}
     timer = ViewTimer()
 
@@ -347,7 +379,7 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
 
     def describe(summary: dict) -> str:
         return "; ".join(f"{name} {s['classified']}/{s['frames']} with evidence ({s['from_fingers']} from finger tags, "
-                         f"{s['jaw_hidden']} with the jaw out of sight{_outside_note(s)}), "
+                         f"{s['jaw_hidden']} with the jaw out of sight{_empty_note(s)}{_outside_note(s)}), "
                          f"transitions at {s['transitions'] or 'none'}"
                          if s["classified"] else f"{name} never measured: no state"
                          for name, s in summary.items() if name != "timing")

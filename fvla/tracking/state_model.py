@@ -5,7 +5,9 @@ settings it was trained with, and the gripper it belongs to.
 ``weights_only=True``): the format and version, the gripper's name, tag ids and jaw, the
 boxes (body, occluders) its views were masked with, the
 :class:`~fvla.tracking.jaw.JawViewConfig`, the network's weights, the training summary and the
-directions the clip's labelled frames were seen from (:mod:`fvla.tracking.coverage`).
+directions the clip's labelled frames were seen from (:mod:`fvla.tracking.coverage`) and the
+share of the open fingers' place showing the scene above which a frame is not open
+(:mod:`fvla.tracking.background`); models saved before those two were kept load without them.
 """
 
 from __future__ import annotations
@@ -92,12 +94,15 @@ class StateModel:
     # (None: a model saved before they were recorded).
     blocking_m: list | None = None
     clip_views: ClipViews | None = None  # None: a model saved before they were recorded
+    # A classified frame whose open fingers' place shows the scene behind the grippers on more than
+    # this share is not open (tracking/background.py; None: the clip had no background, or too few open frames)
+    scene_threshold: float | None = None
 
     @classmethod
     def for_gripper(cls, gripper: Gripper, view: JawViewConfig, net: JawNet, summary: dict,
-                    clip_views: ClipViews | None = None) -> StateModel:
+                    clip_views: ClipViews | None = None, scene_threshold: float | None = None) -> StateModel:
         return cls(gripper.name, tuple(gripper.tag_ids), asdict(gripper.jaw), view, net, summary, _blocking_m(gripper),
-                   clip_views)
+                   clip_views, scene_threshold)
 
     def check_gripper(self, gripper: Gripper, source: str = "the state model") -> None:
         """A clear error unless this model was trained for ``gripper``."""
@@ -129,7 +134,8 @@ class StateModel:
         torch.save({"format": FORMAT, "version": VERSION, "gripper": self.gripper, "tag_ids": list(self.tag_ids),
                     "jaw": self.jaw, "view": asdict(self.view), "weights": self.net.state_dict(),
                     "summary": self.summary, "blocking_m": self.blocking_m,
-                    "clip_views": self.clip_views.to_dict() if self.clip_views is not None else None}, buf)
+                    "clip_views": self.clip_views.to_dict() if self.clip_views is not None else None,
+                    "scene_threshold": self.scene_threshold}, buf)
         write_bytes_atomic(path, buf.getvalue())
 
 
@@ -150,10 +156,11 @@ def load_state_model(path: str | Path) -> StateModel:
         net = JawNet(channels=view.channels)
         net.load_state_dict(data["weights"])
         clip_views = ClipViews.from_dict(data["clip_views"]) if data.get("clip_views") is not None else None
+        scene_threshold = None if data.get("scene_threshold") is None else float(data["scene_threshold"])
     except (RuntimeError, TypeError, ValueError, KeyError) as exc:
         raise FvlaError(f"{path}: a damaged state model ({exc}); recalibrate it") from None
     return StateModel(str(data["gripper"]), tuple(int(i) for i in data["tag_ids"]), dict(data["jaw"]), view, net,
-                      dict(data.get("summary", {})), data.get("blocking_m"), clip_views)
+                      dict(data.get("summary", {})), data.get("blocking_m"), clip_views, scene_threshold)
 
 
 def _blocking_m(gripper: Gripper) -> list:

@@ -26,6 +26,7 @@ from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import Gripper
 from fvla.errors import FvlaError
 from fvla.files import read_csv_rows
+from fvla.tracking.background import read_scene
 from fvla.tracking.smooth import read_sigmas
 from fvla.tracking.config import StateConfig
 from fvla.tracking.coverage import ClipViews, view_direction_gripper
@@ -111,7 +112,9 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
         pos = max(pos_mm, config.augment_pos_mm) / 1e3
         rot = np.radians(max(rot_deg, config.augment_rot_deg))
         requests[k] = [T] + [jittered(T, pos, rot, rng) for _ in range(config.augment_copies - 1)]
-    req = ViewRequests(JawRenderer(camera, gripper, view), requests)
+    background = read_scene(folder) if view.kind == "jaw" and view.priors else None
+    req = ViewRequests(JawRenderer(camera, gripper, view), requests,
+                       scene=None if background is None else (background, config.scene_tolerance))
     render_requested(episode_frames(work, episode), {gripper.name: req}, ViewTimer())
     frames = sorted(req.views)
     held = [k for k in frames if config.holdout_every and (k // config.holdout_block_frames) % config.holdout_every
@@ -123,14 +126,35 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
     net, summary = train_net(x, y, config)
     seen = {s: np.array([view_direction_gripper(usable[k], gripper.jaw) for k in train if labels[k] == v]).reshape(-1, 3)
             for s, v in LABEL_STATES.items()}
-    model = StateModel.for_gripper(gripper, view, net, summary, ClipViews(seen["closed"], seen["open"]))
+    threshold, scene_summary = scene_threshold(req, labels, config)
+    model = StateModel.for_gripper(gripper, view, net, summary, ClipViews(seen["closed"], seen["open"]), threshold)
     if held:
         p = model.predict(np.stack([req.views[k][0] for k in held]))
         summary["holdout_frames"] = len(held)
         summary["holdout_accuracy"] = round(float(np.mean((p >= 0.5) == (labels[held] == 1))), 4)
     summary.update({"clip": episode, "labelled_tracked_frames": {s: int(n) for s, n in counts.items()},
-                    "jaw_hidden_frames": len(labelled) - len(usable), "view": kind})
+                    "jaw_hidden_frames": len(labelled) - len(usable), "view": kind, **scene_summary})
     return model
+
+
+def scene_threshold(req: ViewRequests, labels: np.ndarray, config: StateConfig) -> tuple[float | None, dict]:
+    """The share of the open fingers' place showing the scene above which a frame is not open:
+    the ``scene_open_quantile`` of the clip's labelled open frames' shares (at their tracked
+    poses) plus ``scene_margin``; None without a scene, or with fewer open frames that show
+    their place than ``min_frames_per_state``, or at 1 or more. With the share of the labelled
+    closed frames it holds down, which says how much the test adds for this gripper."""
+    if req.scene is None:
+        return None, {"scene_threshold": None}
+    shares = {v: np.array([req.open_place[k][0][0] for k in req.open_place if labels[k] == v
+                           and req.open_place[k][0][1] >= config.scene_min_px]) for v in LABEL_STATES.values()}
+    opened, closed = shares[LABEL_STATES["open"]], shares[LABEL_STATES["closed"]]
+    if len(opened) < config.min_frames_per_state:
+        return None, {"scene_threshold": None}
+    threshold = float(np.quantile(opened, config.scene_open_quantile)) + config.scene_margin
+    if threshold >= 1.0:
+        return None, {"scene_threshold": None}
+    return threshold, {"scene_threshold": round(threshold, 4),
+                       "scene_closed_frames_held": round(float(np.mean(closed > threshold)), 4) if len(closed) else None}
 
 
 def ingest_clip(clip: Path, camera: FisheyeCamera, camera_path: Path, work: Path,
