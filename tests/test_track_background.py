@@ -4,6 +4,8 @@ share of the open fingers' place that shows the scene; the threshold a clip give
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -104,9 +106,10 @@ def test_the_clips_open_frames_set_the_threshold_and_too_few_of_them_set_none():
         req.open_place[k] = [(0.6 if k < 65 else 0.1, 100)]
     req.open_place[70] = [(0.9, 5)]  # too few pixels in sight to count
     labels = np.array([1] * 50 + [0] * 21, np.int8)
-    threshold, summary = scene_threshold(req, labels, config)
+    threshold, summary = scene_threshold(req, labels, replace(config, scene_min_share=0.0))
     assert threshold == pytest.approx(np.quantile(shares, 0.99) + 0.05)
-    assert summary["scene_closed_frames_held"] == pytest.approx(15 / 20)
+    assert scene_threshold(req, labels, config)[0] == 0.4  # never below the floor
+    assert summary["scene_closed_frames_held"] == pytest.approx(15 / 20)  # 0.6 > 0.25, 0.1 not
     labels[10:] = np.where(labels[10:] == 1, -1, labels[10:])  # ten open frames: just enough
     assert scene_threshold(req, labels, config)[0] is not None
     labels[9] = -1

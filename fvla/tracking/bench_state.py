@@ -229,7 +229,7 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
 
 
 def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,
-                      label_gap: int) -> dict:
+                      label_gap: int, methods_wanted: str = "all") -> dict:
     d = detected_session(cache / jaw, setup, episodes, 0.0, "work", seed=SEED, hands=2, **JAWS[jaw])
     smooth(d.work, d.camera, d.grippers, SmoothConfig())
     names = [r.episode for r in read_index(d.work)]
@@ -243,6 +243,11 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
     if any(g.occluders for g in d.grippers):
         variants["ours_body_only"] = lambda g: replace(g, occluders=())
     methods = {"ours": "jaw", "baseline": "crop", **{name: "jaw" for name in variants}}
+    if methods_wanted != "all":
+        unknown = set(methods_wanted.split(",")) - set(methods)
+        if unknown:
+            raise FvlaError(f"no bench-state method named {', '.join(sorted(unknown))}; choose from {', '.join(methods)}")
+        methods = {m: kind for m, kind in methods.items() if m in methods_wanted.split(",")}
     models: dict[str, dict] = {m: {} for m in methods}
     training = {}
     for g in d.grippers:
@@ -269,20 +274,22 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
     result = {"video": f"{d.camera.width}x{d.camera.height}", "tag_mm": setup.tag_mm, "clip": clip,
               "test_episodes": tests, "jaw_visible_fraction": _rate(list(visible.values())), "training": training}
     bare = [replace(g, finger_tags=()) for g in d.grippers]  # what the classifiers see alone
-    runs = {"ours": (d.grippers, models["ours"]), "baseline": (bare, models["baseline"]),
-            **{name: ([vary(g) for g in d.grippers], models[name]) for name, vary in variants.items()}}
+    runs = {"ours": (d.grippers, models.get("ours")), "baseline": (bare, models.get("baseline")),
+            **{name: ([vary(g) for g in d.grippers], models.get(name)) for name, vary in variants.items()}}
     if any(g.finger_tags for g in d.grippers):
-        runs.update({"fingers_only": (d.grippers, {}), "jaw_only": (bare, models["ours"])})
+        runs.update({"fingers_only": (d.grippers, {}), "jaw_only": (bare, models.get("ours"))})
+    runs = {m: run for m, run in runs.items() if run[1] is not None}
     for method, (grippers, chosen) in runs.items():
         result[method] = evaluate(d.folder, d.work, tests, d.camera, grippers, chosen, config, visible)
     result["oracle"] = oracle(d.folder, d.work, tests, d.grippers, config, visible, showable)
-    o, b = result["ours"], result["baseline"]
-    result["frame_errors_ratio_baseline_to_ours"] = round(b["frame_errors_tracked"] / max(o["frame_errors_tracked"], 1), 2)
+    if "ours" in result and "baseline" in result:
+        o, b = result["ours"], result["baseline"]
+        result["frame_errors_ratio_baseline_to_ours"] = round(b["frame_errors_tracked"] / max(o["frame_errors_tracked"], 1), 2)
     return result
 
 
 def main_bench_state(episodes: int, cache: Path, setups: str = "1944px-220deg-30mm", jaws: str = "all",
-                     config: StateConfig = StateConfig(), label_gap: int = 2) -> dict:
+                     config: StateConfig = StateConfig(), label_gap: int = 2, methods: str = "all") -> dict:
     chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
     if not chosen:
         raise FvlaError(f"no bench setup named {setups!r}; choose from {', '.join(s.name for s in SETUPS)}")
@@ -292,7 +299,7 @@ def main_bench_state(episodes: int, cache: Path, setups: str = "1944px-220deg-30
     result = {"bench": "track-state", "cpu_cores": os.cpu_count(), "seed": SEED, "label_gap_frames": label_gap,
               "targets": {"accuracy_tracked": 0.995, "transitions_within_2": 1.0, "ms_per_frame": 3.0,
                           "fewer_errors_than_baseline": True},
-              **{f"{s.name}/{j}": bench_state_setup(s, j, episodes, cache, config, label_gap)
+              **{f"{s.name}/{j}": bench_state_setup(s, j, episodes, cache, config, label_gap, methods)
                  for s in chosen for j in jaw_names}}
     print(json.dumps(result), flush=True)
     return result

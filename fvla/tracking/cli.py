@@ -6,7 +6,7 @@
     fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K] [--camera-mbps M] [--config F] [--set name=value ...]
     fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
     fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES] [--config F] [--set name=value ...]
-    fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--config F] [--set name=value ...]
+    fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--methods NAMES] [--config F] [--set name=value ...]
     fvla-track bench-corners [--tags N] [--seed S] [--config F] [--set name=value ...]
 
 ``detect`` ingests RAW into WORK on the way (only what changed), then finds every gripper's tags
@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--setups", default="1944px-220deg-30mm", help="comma-separated camera setups, or all")
     t.add_argument("--jaws", default="all", help="comma-separated synthetic jaws (default-jaw, wide-jaw, finger-tags), or all")
     t.add_argument("--label-gap", type=int, default=2, help="clip frames left unlabelled either side of a change")
+    t.add_argument("--methods", default="all",
+                   help="comma-separated methods to train and test (ours, baseline, ours_tag_box, ours_body_only), or all; "
+                        "the oracle always runs")
     t.add_argument("--cache", type=Path, default=Path("out/bench-state"),
                    help="where the synthetic episodes are kept between runs")
     add_config_arguments(t, "StateConfig")
@@ -158,7 +161,7 @@ def run(args: argparse.Namespace) -> None:
         from fvla.tracking.config import StateConfig
 
         main_bench_state(args.episodes, args.cache, args.setups, args.jaws,
-                         load_config(StateConfig, args.config, args.set), args.label_gap)
+                         load_config(StateConfig, args.config, args.set), args.label_gap, args.methods)
     elif args.command == "bench-corners":
         from fvla.config import load_config
         from fvla.tracking.bench_corners import main_bench_corners

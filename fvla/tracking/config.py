@@ -164,7 +164,9 @@ class StateConfig:
     scene_tolerance: float = 0.04  # a pixel within this of the scene (grey, in [0, 1]) shows the scene
     scene_min_px: int = 20  # the open fingers' place needs this many view pixels in sight to be judged
     scene_open_quantile: float = 0.99  # a frame whose open place shows the scene on a larger share than
-    scene_margin: float = 0.05  # this quantile of the clip's open frames' shares, plus this, is not open:
+    scene_margin: float = 0.05  # this quantile of the clip's open frames' shares, plus this, ...
+    scene_min_share: float = 0.4  # ... and at least this (the fingers' places are boxes: around real
+    # fingers, seen from sides the clip did not show, part of them shows the scene) is not open:
     scene_p_open: float = 0.05  # its P(open) is held to at most this (1: the test off)
 
     # -- finger tags (gripper.json's finger_tags): the opening measured, used where they are seen --
@@ -193,9 +195,9 @@ class StateConfig:
         if not 0 < self.clip_views_deg <= 180:
             raise ValueError("clip_views_deg must lie in (0, 180]")
         if not 0 <= self.scene_tolerance < 1 or self.scene_min_px < 1 or not 0 < self.scene_open_quantile <= 1 \
-                or self.scene_margin < 0 or not 0 < self.scene_p_open <= 1:
+                or self.scene_margin < 0 or not 0 <= self.scene_min_share < 1 or not 0 < self.scene_p_open <= 1:
             raise ValueError("need scene_tolerance in [0, 1), scene_min_px >= 1, scene_open_quantile in (0, 1], "
-                             "scene_margin >= 0 and scene_p_open in (0, 1]")
+                             "scene_margin >= 0, scene_min_share in [0, 1) and scene_p_open in (0, 1]")
         if not self.switch_per_s > 0 or not 0 < self.p_floor < 0.5:
             raise ValueError("switch_per_s must be positive and p_floor in (0, 0.5)")
         if self.still_switch_boost < 0 or not self.still_speed_mps > 0 or not self.speed_window_s > 0:

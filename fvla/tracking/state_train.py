@@ -140,7 +140,7 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
 def scene_threshold(req: ViewRequests, labels: np.ndarray, config: StateConfig) -> tuple[float | None, dict]:
     """The share of the open fingers' place showing the scene above which a frame is not open:
     the ``scene_open_quantile`` of the clip's labelled open frames' shares (at their tracked
-    poses) plus ``scene_margin``; None without a scene, or with fewer open frames that show
+    poses) plus ``scene_margin``, at least ``scene_min_share``; None without a scene, or with fewer open frames that show
     their place than ``min_frames_per_state``, or at 1 or more. With the share of the labelled
     closed frames it holds down, which says how much the test adds for this gripper."""
     if req.scene is None:
@@ -150,7 +150,7 @@ def scene_threshold(req: ViewRequests, labels: np.ndarray, config: StateConfig) 
     opened, closed = shares[LABEL_STATES["open"]], shares[LABEL_STATES["closed"]]
     if len(opened) < config.min_frames_per_state:
         return None, {"scene_threshold": None}
-    threshold = float(np.quantile(opened, config.scene_open_quantile)) + config.scene_margin
+    threshold = max(float(np.quantile(opened, config.scene_open_quantile)) + config.scene_margin, config.scene_min_share)
     if threshold >= 1.0:
         return None, {"scene_threshold": None}
     return threshold, {"scene_threshold": round(threshold, 4),
