@@ -72,7 +72,7 @@ class SceneSampler:
 
     def __init__(self, camera: FisheyeCamera, grippers: list[Gripper], frames: int, samples: int, pad_m: float) -> None:
         self.camera, self.grippers, self.pad_m = camera, grippers, pad_m
-        self.every = max(1, frames // max(samples, 1)) if samples > 0 else 0
+        self.every = max(1, -(-frames // samples)) if samples > 0 else 0  # ceil: at most `samples`
         self.images: list[np.ndarray] = []
         self.covered: list[np.ndarray] = []
         self._due = 0
