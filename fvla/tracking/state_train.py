@@ -140,9 +140,10 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
 def scene_threshold(req: ViewRequests, labels: np.ndarray, config: StateConfig) -> tuple[float | None, dict]:
     """The share of the open fingers' place showing the scene above which a frame is not open:
     the ``scene_open_quantile`` of the clip's labelled open frames' shares (at their tracked
-    poses) plus ``scene_margin``, at least ``scene_min_share``; None without a scene, or with fewer open frames that show
-    their place than ``min_frames_per_state``, or at 1 or more. With the share of the labelled
-    closed frames it holds down, which says how much the test adds for this gripper."""
+    poses) plus ``scene_margin``, at least ``scene_min_share``; None without a scene, with
+    fewer open frames that show their place than ``min_frames_per_state``, or at 1 or more.
+    With the share of the labelled closed frames it holds down, which says how much the test
+    adds for this gripper."""
     if req.scene is None:
         return None, {"scene_threshold": None}
     shares = {v: np.array([req.open_place[k][0][0] for k in req.open_place if labels[k] == v
