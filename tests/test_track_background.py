@@ -101,10 +101,10 @@ def test_the_clips_open_frames_set_the_threshold_and_too_few_of_them_set_none():
     req = ViewRequests(renderer=None, poses={}, scene=(np.zeros((2, 2), np.uint8), 0.04))
     shares = np.linspace(0.0, 0.2, 50)
     for k, share in enumerate(shares):
-        req.open_place[k] = [(float(share), 100)]
+        req.open_place[k] = (float(share), 100)
     for k in range(50, 70):
-        req.open_place[k] = [(0.6 if k < 65 else 0.1, 100)]
-    req.open_place[70] = [(0.9, 5)]  # too few pixels in sight to count
+        req.open_place[k] = (0.6 if k < 65 else 0.1, 100)
+    req.open_place[70] = (0.9, 5)  # too few pixels in sight to count
     labels = np.array([1] * 50 + [0] * 21, np.int8)
     threshold, summary = scene_threshold(req, labels, replace(config, scene_min_share=0.0))
     assert threshold == pytest.approx(np.quantile(shares, 0.99) + 0.05)

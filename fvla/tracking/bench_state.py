@@ -228,6 +228,9 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
             "transitions_missed": misses, "spurious_transitions": spurious}
 
 
+METHODS = ("ours", "baseline", "ours_tag_box", "ours_body_only")  # what --methods may name
+
+
 def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,
                       label_gap: int, methods_wanted: str = "all") -> dict:
     d = detected_session(cache / jaw, setup, episodes, 0.0, "work", seed=SEED, hands=2, **JAWS[jaw])
@@ -244,9 +247,6 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
         variants["ours_body_only"] = lambda g: replace(g, occluders=())
     methods = {"ours": "jaw", "baseline": "crop", **{name: "jaw" for name in variants}}
     if methods_wanted != "all":
-        unknown = set(methods_wanted.split(",")) - set(methods)
-        if unknown:
-            raise FvlaError(f"no bench-state method named {', '.join(sorted(unknown))}; choose from {', '.join(methods)}")
         methods = {m: kind for m, kind in methods.items() if m in methods_wanted.split(",")}
     models: dict[str, dict] = {m: {} for m in methods}
     training = {}
@@ -293,6 +293,9 @@ def main_bench_state(episodes: int, cache: Path, setups: str = "1944px-220deg-30
     chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
     if not chosen:
         raise FvlaError(f"no bench setup named {setups!r}; choose from {', '.join(s.name for s in SETUPS)}")
+    unknown = set(methods.split(",")) - set(METHODS) if methods != "all" else set()
+    if unknown:  # before any session is made
+        raise FvlaError(f"no bench-state method named {', '.join(sorted(unknown))}; choose from {', '.join(METHODS)}")
     jaw_names = [j for j in JAWS if jaws == "all" or j in jaws.split(",")]
     if not jaw_names:
         raise FvlaError(f"no bench jaw named {jaws!r}; choose from {', '.join(JAWS)}")

@@ -87,10 +87,11 @@ class ViewRequests:
     renderer: JawRenderer
     poses: dict[int, list[np.ndarray]]
     views: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> (copies, S, S)
-    # With the scene behind the grippers (background.png) and a tolerance: per frame, each view's
-    # share of the open place showing the scene, and that place's pixels (jaw views with priors).
+    # With the scene behind the grippers (background.png) and a tolerance: per frame, the share of
+    # the open place showing the scene in the view at its first pose (the frame's own; the others
+    # are training's jittered copies), and that place's pixels (jaw views with priors).
     scene: tuple[np.ndarray, float] | None = None
-    open_place: dict[int, list[tuple[float, int]]] = field(default_factory=dict)
+    open_place: dict[int, tuple[float, int]] = field(default_factory=dict)
 
 
 def render_requested(frames: Iterable[tuple[int, np.ndarray]], requests: dict[str, ViewRequests],
@@ -111,9 +112,9 @@ def render_requested(frames: Iterable[tuple[int, np.ndarray]], requests: dict[st
                 else:
                     scene, tolerance = r.scene
                     gain = scene_gain(grey, scene) if gain is None else gain
-                    out = [r.renderer.render_with_scene(grey, scene, T, tolerance, gain) for T in poses]
-                    r.views[index] = np.stack([o[0] for o in out])
-                    r.open_place[index] = [o[1:] for o in out]
+                    first, share, px = r.renderer.render_with_scene(grey, scene, poses[0], tolerance, gain)
+                    r.views[index] = np.stack([first] + [r.renderer.render(grey, T) for T in poses[1:]])
+                    r.open_place[index] = (share, px)
                 timer.render_s += time.thread_time() - started_cpu
                 timer.render_wall_s += time.perf_counter() - started
                 timer.views += len(poses)
@@ -255,7 +256,7 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
         if r is not None and r.scene is not None:
             empty = np.zeros(len(own), bool)
             for k in seen:
-                share, px = r.open_place[int(frames[k])][0]
+                share, px = r.open_place[int(frames[k])]
                 empty[k] = px >= config.scene_min_px and share > models[name].scene_threshold
             p[empty] = np.minimum(p[empty], config.scene_p_open)
         clip_views = models[name].clip_views if name in models else None

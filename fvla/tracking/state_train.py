@@ -146,8 +146,8 @@ def scene_threshold(req: ViewRequests, labels: np.ndarray, config: StateConfig) 
     adds for this gripper."""
     if req.scene is None:
         return None, {"scene_threshold": None}
-    shares = {v: np.array([req.open_place[k][0][0] for k in req.open_place if labels[k] == v
-                           and req.open_place[k][0][1] >= config.scene_min_px]) for v in LABEL_STATES.values()}
+    shares = {v: np.array([share for k, (share, px) in req.open_place.items() if labels[k] == v
+                           and px >= config.scene_min_px]) for v in LABEL_STATES.values()}
     opened, closed = shares[LABEL_STATES["open"]], shares[LABEL_STATES["closed"]]
     if len(opened) < config.min_frames_per_state:
         return None, {"scene_threshold": None}
