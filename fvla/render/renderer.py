@@ -93,8 +93,7 @@ class Renderer:
             maps = zip(*source_maps(self.camera, views, self.config))
         else:
             maps = zip(*fixed_point_maps(self.camera, views, self.config))
-        return tuple(cv2.remap(image, a, b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                     for a, b in maps)
+        return tuple(_sample(image, a, b) for a, b in maps)
 
     def local_view_of_images(self, images: Sequence[np.ndarray], view: VirtualView) -> tuple[np.ndarray, ...]:
         """:meth:`local_view` of several grey images of this camera (a frame and the scene behind
@@ -104,8 +103,7 @@ class Renderer:
             if _channels(image) != 1:
                 raise FvlaError("local_view_of_images samples grey images only")
         a, b = next(zip(*source_maps(self.camera, [view], self.config)))
-        return tuple(cv2.remap(image, a, b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                     for image in images)
+        return tuple(_sample(image, a, b) for image in images)
 
     def local_token_rays(self, view: VirtualView) -> tuple[np.ndarray, np.ndarray]:
         """(T, 3) rays of the view's token centres and whether each is inside the valid field."""
@@ -167,6 +165,11 @@ def token_offsets(width_px: int, height_px: int, patch_px: int) -> np.ndarray:
 
 def _channels(image: np.ndarray) -> int:
     return 1 if image.ndim == 2 else image.shape[2]
+
+
+def _sample(image: np.ndarray, map_a: np.ndarray, map_b: np.ndarray) -> np.ndarray:
+    """A view sampled bilinearly through its source maps, black where they leave the image."""
+    return cv2.remap(image, map_a, map_b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def remap_grid_steps(channels: int) -> int:
