@@ -91,7 +91,7 @@ class SynthConfig:
     finger_length_m: float = 0.085
     finger_tag_size_m: float = 0.0  # > 0: the default grippers carry a tag this big on each finger
     declare_hand: bool = True  # the handheld gripper.json files declare the grip and hand as occluders ...
-    declare_rail: bool = False  # ... and (every gripper.json) the rail the fingers slide on
+    declare_rail: bool = True  # ... and (every gripper.json) the rail the fingers slide on
     # > 0: each hand carries a small light (a sphere this big, a little in front of its tool point)
     # whose colour tells which way the tool point will have moved cue_lead_s later: a world where
     # only the hand's neighbourhood carries the detail a policy needs (the placement diagnostic's)

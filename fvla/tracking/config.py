@@ -129,8 +129,10 @@ class StateConfig:
     view_mask_region_m: float = 0.02  # the fingers' sweep: this far beyond their inner faces, and deep
     view_priors: bool = True  # two more input channels: where closed and open fingers would show ...
     view_finger_thickness_m: float = 0.015  # ... were they this thick and deep
-    jaw_min_sight: float = 0.5  # a view is rendered (for training and classifying) only where this
-    # share of the fingers is in sight, closed or open (not behind the body: tracking/sight.py); 0: always
+    jaw_min_sight: float = 0.2  # a view is rendered (for training and classifying) only where this
+    # share of the fingers' sample points is in sight, closed or open (not behind the body or an
+    # occluder: tracking/sight.py); 0: always. Low, because a view shows more than the ten points
+    # down the fingers' middles: with the rail declared, 0.5 hid the default jaw's closed stretches whole
 
     # -- training ----------------------------------------------------------------------------------
     augment_copies: int = 6  # views per labelled frame, each at a pose jittered by ...
