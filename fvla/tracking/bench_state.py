@@ -190,6 +190,7 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
         for name, s in states.items():
             if not np.isfinite(s.p_open).any():
                 continue
+            scene_tested |= s.open_place_empty is not None
             t = np.array([truth[name][int(f)][0] for f in s.frames])
             ok = s.open == t.astype(bool)
             classified = np.isfinite(s.p_open)
@@ -209,7 +210,6 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
                         seen_raw.append(right)
                     if s.outside_clip_views is not None:
                         by_views.setdefault("outside" if s.outside_clip_views[k] else "inside", []).append(right)
-                    scene_tested |= s.open_place_empty is not None
                     if s.open_place_empty is not None and s.open_place_empty[k]:
                         held.append(not t[k])
             e, m, sp = transition_errors(t, s.open, MATCH_FRAMES)
