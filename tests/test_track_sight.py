@@ -20,7 +20,8 @@ from fvla.collect.synth import scaled_camera
 from fvla.errors import FvlaError
 from fvla.render.views import pixel_grid
 from fvla.tracking.jaw import JawViewConfig, jaw_view
-from fvla.tracking.sight import JawRays, box_entry, finger_points_gripper, finger_sight, jaw_can_show
+from fvla.tracking.sight import (JawRays, box_entry, finger_boxes_gripper, finger_points_gripper, finger_sight,
+                                 jaw_can_show)
 
 CAM = scaled_camera(paper_camera(), 0.4)
 LEFT = box_tag_layout("left", 0)
@@ -204,3 +205,28 @@ def test_over_random_viewpoints_each_declared_occluder_makes_the_sight_test_agre
                 wrong[name] += (finger_sight(CAM, g, T, w) >= 0.5) != seen
     assert wrong["body and hand"] < 0.7 * wrong["body only"], wrong
     assert wrong["body, rail and hand"] < 0.5 * wrong["body and hand"], wrong
+
+
+def test_the_open_fingers_place_starts_in_front_of_the_rail_they_slide_on():
+    """The fingers come out of the rail in front of the body (as the synthetic gripper's do):
+    their boxes begin at its front, so that from behind and to one side the open place does not
+    take in the rail's end, which looks as dark as a finger (where a closed jaw holds an object,
+    that read as open)."""
+    actor = HandheldGripper(LEFT, None, held_by_hand=False)
+    railed = actor.declared_gripper(hand=False, rail=True)
+    rail = railed.occluders[0]
+    w = LEFT.jaw.open_width_m
+    config = JawViewConfig()
+    right, left = finger_boxes_gripper(railed, w, config.finger_thickness_m)
+    assert right.lo_gripper[2] == left.lo_gripper[2] == rail.hi_gripper[2]
+    assert finger_boxes_gripper(LEFT, w, config.finger_thickness_m)[0].lo_gripper[2] == -LEFT.jaw.finger_length_m
+    uv = (pixel_grid(config.size_px, config.size_px) + 0.5) * config.supersample - 0.5
+    T = looking_at(np.array([0.29, 0.03, -0.54]), [0.0, 0.0, -0.05])  # behind, to the open finger's side
+    rays = jaw_view(T, LEFT.jaw, config).view.rays_cam(uv).reshape(-1, 3)
+    t = np.stack([s.hit(rays) for s in actor.shapes(T, w)[0]])
+    nearest, hit = np.argmin(t, axis=0), np.isfinite(t.min(axis=0))
+    sees_rail, sees_fingers = hit & (nearest == 1), hit & np.isin(nearest, [2, 3])
+    predicted = JawRays.cast(rays, railed, T).fingers(w, config.finger_thickness_m)
+    # (the boxes are 1.5 cm tall, the synthetic fingers 2 cm: from above, their top edge is missed)
+    assert sees_fingers.sum() > 20 and predicted[sees_fingers].mean() > 0.7
+    assert sees_rail[predicted].mean() < 0.05  # 0.25 with boxes reaching into the rail

@@ -23,13 +23,14 @@ from fvla.collect.motion import min_jerk
 from fvla.collect.synth import SynthConfig, scaled_camera, synth
 from fvla.collect.world import World
 from fvla.errors import FvlaError
-from fvla.trackfile import read_track
+from fvla.trackfile import TRACK_COLUMNS, read_track, track_row
 from fvla.tracking.background import cover_mask, read_scene, scene_gain
 from fvla.tracking.cli import main as track_main
 from fvla.tracking.config import StateConfig
 from fvla.tracking.coverage import ClipViews, view_direction_gripper
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, jaw_centre_gripper, jaw_span_m, jaw_view
-from fvla.tracking.state import STATE_COLUMNS, episode_frames, measured_poses
+from fvla.tracking.state import (STATE_COLUMNS, ViewTimer, classify_episode, episode_frames, measured_poses,
+                                 track_switch_weights)
 from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import JawNet, StateModel, load_state_model
 from fvla.tracking.state_train import read_labels
@@ -322,6 +323,28 @@ def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
                        str(raw / f"{other}.gripper.json"), "--out", str(work), "--state-model", str(model)])
     assert code != 0
     assert f"trained for gripper {name!r}, which none of the --gripper files names" in capsys.readouterr().err
+    # Frames whose track the smoother distrusts (lost) get no view, though the detect stage measured them.
+    track = work / "ep001" / "track.csv"
+    original = track.read_text()
+    with open(track, newline="") as f:
+        all_rows = list(csv.DictReader(f))
+    distrusted = sorted(poses)[20:40]
+    for r in all_rows:
+        if r["gripper"] == name and int(r["frame"]) in distrusted:
+            r.update({c: "" for c in TRACK_COLUMNS[3:10]}, status="lost")
+    with open(track, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=TRACK_COLUMNS)
+        writer.writeheader()
+        writer.writerows(all_rows)
+    try:
+        _, states = classify_episode(work, "ep001", camera, grippers, {name: load_state_model(model)}, StateConfig(),
+                                     ViewTimer())
+    finally:
+        track.write_text(original)
+    s = states[name]
+    source = dict(zip(s.frames.tolist(), s.source))
+    assert all(source[k] == "decoded" for k in distrusted)
+    assert sum(v == "image" for v in source.values()) > 20
 
 
 def test_a_clip_where_the_gripper_is_never_tracked_is_refused(session, capsys):
@@ -351,6 +374,35 @@ def test_a_hidden_change_goes_to_the_pause_not_to_where_a_reach_slows_to_zero_be
     assert weights[[20, 50, 122]].max() < 1 + config.still_switch_boost / 2 < weights[84:88].min()
     states, _ = decode_states(t, p, config.switch_per_s, config.p_floor, weights)
     assert len(transitions(states)) == 1 and 80 <= transitions(states)[0] <= 92
+
+
+def test_the_switch_rate_takes_the_measured_poses_where_the_smoother_distrusts_the_track():
+    """A hand reaches fast away from the camera to grasp, pauses, and comes back; the smoother
+    distrusts the far, fast frames (lost in track.csv) while the detect stage measured them. The
+    change no frame shows goes to the pause only when those poses give the speed there."""
+    fps, n = 30.0, 120
+    t = (np.arange(n) / fps * 1e9).astype(np.int64)
+    z = np.zeros(n)
+    z[25:46] = 0.12 * min_jerk(np.arange(21) / 20)  # out (0.34 m/s at the peak) ...
+    z[46:75] = 0.12  # ... the pause ...
+    z[75:96] = 0.12 * (1 - min_jerk(np.arange(21) / 20))  # ... and back
+    poses = [se3.transform(np.eye(3), [0.0, 0.0, 0.5 + zz]) for zz in z]
+    lost = (t >= t[38]) & (t <= t[82])
+    rows = [dict(zip(TRACK_COLUMNS, map(str, track_row(k, int(t[k]), "g", None if lost[k] else poses[k],
+                                                          "lost" if lost[k] else "measured", 4, 0.3))))
+            for k in range(n)]
+    p = np.full(n, np.nan)
+    p[:26], p[95:] = 0.95, 0.05  # open, the jaw hidden from the reach's start to its end, then closed
+    config = StateConfig()
+    measured = {k: poses[k] for k in range(n)}
+    changes = {}
+    for name, known in (("measured", measured), ("track only", {})):
+        weights = track_switch_weights(rows, t, config, known)
+        states, _ = decode_states(t, p, config.switch_per_s, config.p_floor, weights)
+        assert len(transitions(states)) == 1
+        changes[name] = int(transitions(states)[0])
+    assert 50 <= changes["measured"] <= 72, changes  # in the pause
+    assert not 46 <= changes["track only"] <= 75, changes  # the lost stretch counted as moving
 
 
 def test_a_change_no_frame_shows_is_placed_where_the_hand_is_still_and_one_bad_still_frame_flips_nothing():

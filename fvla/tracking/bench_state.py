@@ -53,7 +53,7 @@ from fvla.tracking.bench import SETUPS, Setup, detected_session
 from fvla.tracking.config import StateConfig
 from fvla.tracking.smooth import smooth
 from fvla.tracking.smoother import SmoothConfig
-from fvla.tracking.state import GripperState, ViewTimer, classify_episode, track_switch_weights
+from fvla.tracking.state import GripperState, ViewTimer, classify_episode, measured_poses, track_switch_weights
 from fvla.tracking.state_decode import decode_states, transitions
 from fvla.tracking.state_train import train_state_model
 
@@ -168,8 +168,8 @@ def oracle(folder: Path, work: Path, episodes: list[str], grippers: list[Gripper
             shows = tracked & np.array([showable[(ep, g.name, int(f))] for f in frames], dtype=bool)
             p = np.where(shows, [float(truth[g.name][int(f)][0]) for f in frames], np.nan)
             source = np.where(shows, "image", np.where(tracked, "hidden", "decoded")).astype(object)
-            is_open, posterior = decode_states(t_ns, p, config.switch_per_s, config.p_floor,
-                                               track_switch_weights(own, t_ns, config))
+            weights = track_switch_weights(own, t_ns, config, measured_poses(episode_dir(work, ep), g.name))
+            is_open, posterior = decode_states(t_ns, p, config.switch_per_s, config.p_floor, weights)
             states[g.name] = GripperState(frames, t_ns, p, np.full(len(own), np.nan), source, posterior, is_open)
         decoded[ep] = (rows, states)
     return score(folder, decoded, visible)

@@ -98,14 +98,27 @@ def jaw_can_show(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndar
         >= min_sight
 
 
-def finger_boxes_gripper(jaw: Jaw, width_m: float, thickness_m: float) -> tuple[BodyBounds, BodyBounds]:
+def finger_boxes_gripper(gripper: Gripper, width_m: float, thickness_m: float) -> tuple[BodyBounds, BodyBounds]:
     """The two fingers of the symmetric jaw open to ``width_m`` as boxes in the gripper frame:
     ``thickness_m`` thick outward from their inner faces and as deep, from the TCP back
-    ``finger_length_m``."""
-    y, z = np.array([-thickness_m / 2, thickness_m / 2]), np.array([-jaw.finger_length_m, 0.0])
+    ``finger_length_m``, or to the front of a blocker (the body, a declared rail) their back end
+    lies in: the fingers come out of it, and a box reaching into it would claim, past its end
+    (``thickness_m`` is a margin over the true thickness), pixels that show the blocker."""
+    jaw = gripper.jaw
+    y = np.array([-thickness_m / 2, thickness_m / 2])
     inner, outer = width_m / 2, width_m / 2 + thickness_m
-    return (BodyBounds(np.array([inner, y[0], z[0]]), np.array([outer, y[1], z[1]])),
-            BodyBounds(np.array([-outer, y[0], z[0]]), np.array([-inner, y[1], z[1]])))
+    out = []
+    for x in ((inner, outer), (-outer, -inner)):
+        lo, hi = np.array([x[0], y[0], -jaw.finger_length_m]), np.array([x[1], y[1], 0.0])
+        moved = True
+        while moved:  # a rail in front of the body: out of the body, then out of the rail
+            moved = False
+            for box in gripper.blocking_boxes():
+                overlaps = np.all(box.lo_gripper[:2] < hi[:2]) and np.all(box.hi_gripper[:2] > lo[:2])
+                if overlaps and box.lo_gripper[2] <= lo[2] < box.hi_gripper[2] < hi[2]:
+                    lo[2], moved = box.hi_gripper[2], True
+        out.append(BodyBounds(lo, hi))
+    return out[0], out[1]
 
 
 @dataclass(frozen=True, eq=False)
@@ -139,6 +152,6 @@ class JawRays:
     def fingers(self, width_m: float, thickness_m: float) -> np.ndarray:
         """(N,) bool: the ray would meet a finger of the jaw open to ``width_m`` before the body
         (:func:`finger_boxes_gripper`: where the fingers would show in the image)."""
-        right, left = finger_boxes_gripper(self.gripper.jaw, width_m, thickness_m)
+        right, left = finger_boxes_gripper(self.gripper, width_m, thickness_m)
         return self._unblocked_before(np.minimum(_slab_entry(self.origin_g, self.inv_g, right),
                                                  _slab_entry(self.origin_g, self.inv_g, left)))

@@ -4,8 +4,9 @@ model or finger tags.
 Per frame, the evidence is P(open) from one of two sources:
 - ``fingers``: where the gripper's finger tags (gripper.json's ``finger_tags``) were detected, the
   opening measured from them at the tracked pose (:mod:`fvla.tracking.fingers`);
-- ``image``: elsewhere, where the gripper was measured (its tags seen) and it has a state model,
-  the pose-normalised jaw view rendered from the frame at the detect stage's pose and classified;
+- ``image``: elsewhere, where the gripper was measured (its tags seen), the smoother trusts its
+  track and it has a state model, the pose-normalised jaw view rendered from the frame at the
+  detect stage's pose and classified;
   where the fingers cannot be in sight at that pose (behind the body, or out of the field:
   :mod:`fvla.tracking.sight`) no view is rendered and the frame's source is ``hidden``.
 The two-state HMM of :mod:`fvla.tracking.state_decode` decodes the episode, and every row of the
@@ -13,7 +14,7 @@ gripper in ``track.csv`` gets its ``open`` (frames without evidence the decoded 
 ``decoded``). Writes per episode ``state.csv`` (``frame,t_ns,gripper,p_open,width_m,p_decoded,
 open,source``: the frame's evidence, empty where it has none, the measured opening in metres,
 empty where no finger tag gave one, the HMM's posterior, the state, and its source: ``fingers``,
-``image``, ``hidden`` or ``decoded``, no measured pose), rewrites
+``image``, ``hidden`` or ``decoded``: no measured pose, or a distrusted track), rewrites
 ``track.csv`` with the ``open`` column filled, and last ``state.json``, which also counts the
 classified frames seen from sides the model's labelled clip did not show
 (:mod:`fvla.tracking.coverage`).
@@ -50,8 +51,9 @@ from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import StateModel
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 7  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
-# 5: the finger tags' held thresholds; 6: the frames outside the clip's views; 7: the open place against the scene
+VERSION = 8  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
+# 5: the finger tags' held thresholds; 6: the frames outside the clip's views; 7: the open place against the scene;
+# 8: no views where the track is distrusted, its measured poses in the switch rate, fingers out of the rail
 
 
 @dataclass
@@ -174,12 +176,21 @@ def finger_widths(folder: Path, rows: list[dict[str, str]], measured: dict[int, 
     return out
 
 
-def track_switch_weights(rows: list[dict[str, str]], t_ns: np.ndarray, config: StateConfig) -> np.ndarray:
+def track_switch_weights(rows: list[dict[str, str]], t_ns: np.ndarray, config: StateConfig,
+                         measured: dict[int, np.ndarray]) -> np.ndarray:
     """The HMM's switch-rate weights between one gripper's track.csv ``rows`` (at ``t_ns``) from
-    its tracked speed (:func:`~fvla.tracking.state_decode.still_weights`)."""
-    positions = np.array([row_pose(r)[:3, 3] if r["status"] != "lost" else np.full(3, np.nan) for r in rows])
-    return still_weights(t_ns, positions.reshape(-1, 3), config.speed_window_s, config.still_speed_mps,
-                         config.still_switch_boost)
+    its tracked speed (:func:`~fvla.tracking.state_decode.still_weights`). Where the track has
+    no pose (the smoother distrusts it: a fast or far frame's sigma past its bounds), the detect
+    stage's ``measured`` pose stands in: its error is millimetres, and the speed is the motion
+    over half a second. A hand often pauses to grasp exactly where it went fast and far, and
+    without those poses that pause would not count as still."""
+    positions = np.full((len(rows), 3), np.nan)
+    for k, r in enumerate(rows):
+        if r["status"] != "lost":
+            positions[k] = row_pose(r)[:3, 3]
+        elif int(r["frame"]) in measured:
+            positions[k] = measured[int(r["frame"])][:3, 3]
+    return still_weights(t_ns, positions, config.speed_window_s, config.still_speed_mps, config.still_switch_boost)
 
 
 def decode_gripper(t_ns: np.ndarray, p_open: np.ndarray, fitted: dict[int, FingerWidth], gripper: Gripper,
@@ -227,7 +238,10 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
     background = read_scene(folder)
     for g in handled:
         if g.name in models:
-            poses = {k: T for k, T in measured[g.name].items() if k not in widths.get(g.name, {})}
+            # A frame whose track the smoother distrusts gets no view: its pose can be off by
+            # enough to put the open fingers' place on the rail or the body.
+            distrusted = {int(r["frame"]) for r in rows if r["gripper"] == g.name and r["status"] == "lost"}
+            poses = {k: T for k, T in measured[g.name].items() if k not in widths.get(g.name, {}) and k not in distrusted}
             hidden[g.name] = {k for k, T in poses.items() if not jaw_can_show(camera, g, T, config.jaw_min_sight)}
             judged = background is not None and models[g.name].scene_threshold is not None
             requests[g.name] = ViewRequests(JawRenderer(camera, g, models[g.name].view),
@@ -271,7 +285,8 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             states[name] = GripperState(frames, t_ns, p, width, source, np.full(len(own), np.nan),
                                         np.zeros(len(own), bool), outside, empty)
             continue
-        is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, track_switch_weights(own, t_ns, config))
+        weights = track_switch_weights(own, t_ns, config, measured[name])
+        is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, weights)
         states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open, outside, empty)
     return rows, states
 
