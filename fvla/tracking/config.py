@@ -170,6 +170,9 @@ class StateConfig:
     scene_min_share: float = 0.4  # ... and at least this (the fingers' places are boxes: around real
     # fingers, seen from sides the clip did not show, part of them shows the scene) is not open:
     scene_p_open: float = 0.05  # its P(open) is held to at most this (1: the test off)
+    change_window_s: float = 0.25  # with the test, a decoded change moves at most this far, to where the
+    # open place's share levels off as the fingers stop on what they hold (tracking/state_timing.py) ...
+    change_level_tolerance: float = 0.05  # ... within this of the closed stretch's share (0 s: off)
 
     # -- finger tags (gripper.json's finger_tags): the opening measured, used where they are seen --
     finger_open_fraction: float = 0.75  # the first decoding counts the jaw open above this share of
@@ -200,6 +203,8 @@ class StateConfig:
                 or self.scene_margin < 0 or not 0 <= self.scene_min_share < 1 or not 0 < self.scene_p_open <= 1:
             raise ValueError("need scene_tolerance in [0, 1), scene_min_px >= 1, scene_open_quantile in (0, 1], "
                              "scene_margin >= 0, scene_min_share in [0, 1) and scene_p_open in (0, 1]")
+        if self.change_window_s < 0 or self.change_level_tolerance < 0:
+            raise ValueError("change_window_s and change_level_tolerance must be >= 0")
         if not self.switch_per_s > 0 or not 0 < self.p_floor < 0.5:
             raise ValueError("switch_per_s must be positive and p_floor in (0, 0.5)")
         if self.still_switch_boost < 0 or not self.still_speed_mps > 0 or not self.speed_window_s > 0:

@@ -9,7 +9,9 @@ Per frame, the evidence is P(open) from one of two sources:
   detect stage's pose and classified;
   where the fingers cannot be in sight at that pose (behind the body, or out of the field:
   :mod:`fvla.tracking.sight`) no view is rendered and the frame's source is ``hidden``.
-The two-state HMM of :mod:`fvla.tracking.state_decode` decodes the episode, and every row of the
+The two-state HMM of :mod:`fvla.tracking.state_decode` decodes the episode (with the open-place
+test, each change then moves to where the fingers stop on what they hold or leave it:
+:mod:`fvla.tracking.state_timing`), and every row of the
 gripper in ``track.csv`` gets its ``open`` (frames without evidence the decoded state, source
 ``decoded``). Writes per episode ``state.csv`` (``frame,t_ns,gripper,p_open,width_m,p_decoded,
 open,source``: the frame's evidence, empty where it has none, the measured opening in metres,
@@ -49,11 +51,13 @@ from fvla.tracking.jaw import JawRenderer
 from fvla.tracking.sight import jaw_can_show
 from fvla.tracking.state_decode import decode_states, still_weights, transitions
 from fvla.tracking.state_model import StateModel
+from fvla.tracking.state_timing import changes_at_the_grasp
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
 VERSION = 8  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
 # 5: the finger tags' held thresholds; 6: the frames outside the clip's views; 7: the open place against the scene;
-# 8: no views where the track is distrusted, its measured poses in the switch rate, fingers out of the rail
+# 8: no views where the track is distrusted, its measured poses in the switch rate, fingers out of the rail,
+# changes at the grasp
 
 
 @dataclass
@@ -152,6 +156,19 @@ class GripperState:
     # (N,) bool: the open fingers' place showed the scene behind the grippers, so the frame's P(open)
     # was held down (None: no background.png, or the model's clip gave no threshold)
     open_place_empty: np.ndarray | None = None
+
+
+def grasp_timed(is_open: np.ndarray, t_ns: np.ndarray, open_place: list[tuple[float, int] | None], threshold: float,
+                config: StateConfig) -> np.ndarray:
+    """The decoded states with each change moved to where the fingers stop on what they hold or
+    leave it (:func:`fvla.tracking.state_timing.changes_at_the_grasp`), from each frame's open
+    place ``(share, pixels)`` (None: not judged)."""
+    share = np.array([o[0] if o is not None and o[1] >= config.scene_min_px else np.nan for o in open_place])
+    dt_s = float(np.median(np.diff(t_ns))) * 1e-9 if len(t_ns) > 1 else 0.0
+    window = int(round(config.change_window_s / dt_s)) if dt_s > 0 else 0
+    if window < 1:
+        return is_open
+    return changes_at_the_grasp(is_open, share, threshold, window, config.change_level_tolerance)
 
 
 def finger_widths(folder: Path, rows: list[dict[str, str]], measured: dict[int, np.ndarray], camera: FisheyeCamera,
@@ -287,6 +304,9 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             continue
         weights = track_switch_weights(own, t_ns, config, measured[name])
         is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, weights)
+        if empty is not None and not fitted:  # the finger tags place their own changes
+            is_open = grasp_timed(is_open, t_ns, [r.open_place.get(int(f)) for f in frames], models[name].scene_threshold,
+                                  config)
         states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open, outside, empty)
     return rows, states
 
@@ -381,7 +401,7 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
                         "or declare finger_tags in the gripper.json (see the README's open/closed state section)")
     decoding = {k: v for k, v in asdict(config).items()
                 if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s",
-                         "jaw_min_sight", "clip_views_deg") or k.startswith(("finger_", "scene_"))}
+                         "jaw_min_sight", "clip_views_deg") or k.startswith(("finger_", "scene_", "change_"))}
     fingers = {g.name: [f.to_dict() for f in g.finger_tags] for g in grippers if g.finger_tags}
     timer = ViewTimer()
 
