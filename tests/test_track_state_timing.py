@@ -1,0 +1,60 @@
+"""Where a decoded change goes when the open place's share shows the fingers moving: on the
+frame they stop on what they hold, or the frame they leave it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fvla.tracking.state_decode import transitions
+from fvla.tracking.state_timing import changes_at_the_grasp
+
+# The share of the open fingers' place showing the scene as a jaw closes on an object at frame 30
+# (the fingers leave their open place from frame 26 on) and lets go at frame 70 (they reach the
+# open place again at frame 73), as the bench's synthetic grippers do.
+SHARE = np.concatenate([np.full(26, 0.02), [0.12, 0.37, 0.64, 0.89], np.full(40, 0.94),
+                        [0.94, 0.78, 0.55, 0.24], np.full(26, 0.15)])
+TRUTH = np.ones(len(SHARE), bool)
+TRUTH[30:70] = False
+
+
+def decoded(*changes: int) -> np.ndarray:
+    out = np.ones(len(SHARE), bool)
+    out[changes[0]:changes[1]] = False
+    return out
+
+
+def test_a_change_moves_to_where_the_fingers_stop_on_the_object_and_where_they_leave_it():
+    # the open-place test turned closed two frames early and open three frames late
+    moved = changes_at_the_grasp(decoded(28, 73), SHARE, 0.4, 8, 0.05)
+    # the first frame level with the closed stretch (0.89: within 0.05 of 0.94, a frame before the
+    # grasp), and the first frame off it (a frame after the fingers let go)
+    assert transitions(moved).tolist() == [29, 71]
+    assert np.sum(moved != TRUTH) == 2 < np.sum(decoded(28, 73) != TRUTH)
+    # a change already there stays
+    assert transitions(changes_at_the_grasp(decoded(29, 71), SHARE, 0.4, 8, 0.05)).tolist() == [29, 71]
+
+
+def test_a_change_stays_without_shares_or_where_the_closed_place_does_not_show_the_scene():
+    states = decoded(28, 73)
+    assert np.array_equal(changes_at_the_grasp(states, np.full(len(SHARE), np.nan), 0.4, 8, 0.05), states)
+    few = np.full(len(SHARE), np.nan)
+    few[27:29] = SHARE[27:29]  # two shares: too few to tell a level
+    assert np.array_equal(changes_at_the_grasp(states, few, 0.4, 8, 0.05), states)
+    # an object in front of the open place: the closed stretch's share stays under the threshold
+    assert np.array_equal(changes_at_the_grasp(states, SHARE * 0.4, 0.4, 8, 0.05), states)
+    assert np.array_equal(changes_at_the_grasp(states, SHARE, 0.4, 0, 0.05), states)  # no window: off
+
+
+def test_a_change_moves_only_where_its_window_sees_the_level_and_never_past_half_way_to_the_next():
+    # a window too short to reach the closed stretch's level leaves the changes where they are
+    assert transitions(changes_at_the_grasp(decoded(24, 76), SHARE, 0.4, 3, 0.05)).tolist() == [24, 76]
+    # a closed blip two frames long: half way to each other leaves its changes no room to move
+    blip = np.ones(len(SHARE), bool)
+    blip[50:52] = False
+    share = np.full(len(SHARE), 0.94)
+    share[50] = 0.5
+    assert np.array_equal(changes_at_the_grasp(blip, share, 0.4, 8, 0.05), blip)
+    # one dip of the share inside a long closed stretch, far from the change, moves nothing
+    dipped = SHARE.copy()
+    dipped[50] = 0.3
+    assert transitions(changes_at_the_grasp(decoded(28, 73), dipped, 0.4, 8, 0.05)).tolist() == [29, 71]
