@@ -234,7 +234,7 @@ METHODS = ("ours", "baseline", "ours_tag_box", "ours_body_only")  # what --metho
 
 
 def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,
-                      label_gap: int, methods_wanted: str = "all") -> dict:
+                      label_gap: int, methods_wanted: tuple[str, ...] = METHODS) -> dict:
     d = detected_session(cache / jaw, setup, episodes, 0.0, "work", seed=SEED, hands=2, **JAWS[jaw])
     smooth(d.work, d.camera, d.grippers, SmoothConfig())
     names = [r.episode for r in read_index(d.work)]
@@ -247,9 +247,8 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
     variants = {"ours_tag_box": lambda g: replace(g, body=None)}
     if any(g.occluders for g in d.grippers):
         variants["ours_body_only"] = lambda g: replace(g, occluders=())
-    methods = {"ours": "jaw", "baseline": "crop", **{name: "jaw" for name in variants}}
-    if methods_wanted != "all":
-        methods = {m: kind for m, kind in methods.items() if m in methods_wanted.split(",")}
+    kinds = {"ours": "jaw", "baseline": "crop", **{name: "jaw" for name in variants}}
+    methods = {m: kind for m, kind in kinds.items() if m in methods_wanted}
     models: dict[str, dict] = {m: {} for m in methods}
     training = {}
     for g in d.grippers:
@@ -295,7 +294,8 @@ def main_bench_state(episodes: int, cache: Path, setups: str = "1944px-220deg-30
     chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
     if not chosen:
         raise FvlaError(f"no bench setup named {setups!r}; choose from {', '.join(s.name for s in SETUPS)}")
-    unknown = set(methods.split(",")) - set(METHODS) if methods != "all" else set()
+    wanted = METHODS if methods == "all" else tuple(methods.split(","))
+    unknown = set(wanted) - set(METHODS)
     if unknown:  # before any session is made
         raise FvlaError(f"no bench-state method named {', '.join(sorted(unknown))}; choose from {', '.join(METHODS)}")
     jaw_names = [j for j in JAWS if jaws == "all" or j in jaws.split(",")]
@@ -304,7 +304,7 @@ def main_bench_state(episodes: int, cache: Path, setups: str = "1944px-220deg-30
     result = {"bench": "track-state", "cpu_cores": os.cpu_count(), "seed": SEED, "label_gap_frames": label_gap,
               "targets": {"accuracy_tracked": 0.995, "transitions_within_2": 1.0, "ms_per_frame": 3.0,
                           "fewer_errors_than_baseline": True},
-              **{f"{s.name}/{j}": bench_state_setup(s, j, episodes, cache, config, label_gap, methods)
+              **{f"{s.name}/{j}": bench_state_setup(s, j, episodes, cache, config, label_gap, wanted)
                  for s in chosen for j in jaw_names}}
     print(json.dumps(result), flush=True)
     return result
