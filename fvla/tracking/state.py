@@ -199,7 +199,7 @@ def track_switch_weights(rows: list[dict[str, str]], t_ns: np.ndarray, config: S
     its tracked speed (:func:`~fvla.tracking.state_decode.still_weights`). Where the track has
     no pose (the smoother distrusts it: a fast or far frame's sigma past its bounds), the detect
     stage's ``measured`` pose stands in: its error is millimetres, and the speed is the motion
-    over half a second. A hand often pauses to grasp exactly where it went fast and far, and
+    over ``speed_window_s``. A hand often pauses to grasp exactly where it went fast and far, and
     without those poses that pause would not count as still."""
     positions = np.full((len(rows), 3), np.nan)
     for k, r in enumerate(rows):
@@ -258,7 +258,8 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             # A frame whose track the smoother distrusts gets no view: its pose can be off by
             # enough to put the open fingers' place on the rail or the body.
             distrusted = {int(r["frame"]) for r in rows if r["gripper"] == g.name and r["status"] == "lost"}
-            poses = {k: T for k, T in measured[g.name].items() if k not in widths.get(g.name, {}) and k not in distrusted}
+            poses = {k: T for k, T in measured[g.name].items()
+                     if k not in widths.get(g.name, {}) and k not in distrusted}
             hidden[g.name] = {k for k, T in poses.items() if not jaw_can_show(camera, g, T, config.jaw_min_sight)}
             judged = background is not None and models[g.name].scene_threshold is not None
             requests[g.name] = ViewRequests(JawRenderer(camera, g, models[g.name].view),
@@ -305,8 +306,8 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
         weights = track_switch_weights(own, t_ns, config, measured[name])
         is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, weights)
         if empty is not None and not fitted:  # the finger tags place their own changes
-            is_open = grasp_timed(is_open, t_ns, [r.open_place.get(int(f)) for f in frames], models[name].scene_threshold,
-                                  config)
+            open_place = [r.open_place.get(int(f)) for f in frames]
+            is_open = grasp_timed(is_open, t_ns, open_place, models[name].scene_threshold, config)
         states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open, outside, empty)
     return rows, states
 

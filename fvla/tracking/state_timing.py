@@ -8,8 +8,8 @@ reach it, a few frames after they let go. The share of the open place that shows
 follows the fingers: it rises while they close and levels off where they stop, at the grasp
 (the object, or the other finger), and, opening, it stays level until they start to move. So a
 change into closed goes to the first frame from which the share stays level with the closed
-stretch's, and a change into open to the frame after the last one still level with the closed
-stretch before it. A change with too few shares around it, or whose closed stretch's share does
+stretch's, and a change into open to the first frame off the level of the closed stretch before
+it. A change with too few shares around it, or whose closed stretch's share does
 not pass the test's threshold (its open place never shows the scene), stays where the HMM put it.
 """
 
