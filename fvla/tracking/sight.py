@@ -20,7 +20,7 @@ viewpoints the labelled clip never had.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -121,6 +121,12 @@ def finger_boxes_gripper(gripper: Gripper, width_m: float, thickness_m: float) -
     return out[0], out[1]
 
 
+@lru_cache(maxsize=64)
+def _finger_boxes(gripper: Gripper, width_m: float, thickness_m: float) -> tuple[BodyBounds, BodyBounds]:
+    # In the gripper frame, so the same for every view of it; finding them costs a tenth of a view.
+    return finger_boxes_gripper(gripper, width_m, thickness_m)
+
+
 @dataclass(frozen=True, eq=False)
 class JawRays:
     """A view's rays (any length: unit rays are not needed) cast at a gripper: which can show
@@ -152,6 +158,6 @@ class JawRays:
     def fingers(self, width_m: float, thickness_m: float) -> np.ndarray:
         """(N,) bool: the ray would meet a finger of the jaw open to ``width_m`` before the body
         (:func:`finger_boxes_gripper`: where the fingers would show in the image)."""
-        right, left = finger_boxes_gripper(self.gripper, width_m, thickness_m)
+        right, left = _finger_boxes(self.gripper, width_m, thickness_m)
         return self._unblocked_before(np.minimum(_slab_entry(self.origin_g, self.inv_g, right),
                                                  _slab_entry(self.origin_g, self.inv_g, left)))
