@@ -234,8 +234,10 @@ METHODS = ("ours", "baseline", "ours_tag_box", "ours_body_only")  # what --metho
 
 
 def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config: StateConfig,
-                      label_gap: int, methods_wanted: tuple[str, ...] = METHODS) -> dict:
-    d = detected_session(cache / jaw, setup, episodes, 0.0, "work", seed=SEED, hands=2, **JAWS[jaw])
+                      label_gap: int, methods_wanted: tuple[str, ...] = METHODS, seed: int = SEED) -> dict:
+    # another seed's session is kept beside the bench's own, which it would otherwise replace
+    d = detected_session(cache / (jaw if seed == SEED else f"{jaw}-seed{seed}"), setup, episodes, 0.0, "work",
+                         seed=seed, hands=2, **JAWS[jaw])
     smooth(d.work, d.camera, d.grippers, SmoothConfig())
     names = [r.episode for r in read_index(d.work)]
     clip, tests = names[0], names[1:]
@@ -290,7 +292,8 @@ def bench_state_setup(setup: Setup, jaw: str, episodes: int, cache: Path, config
 
 
 def main_bench_state(episodes: int, cache: Path, setups: str = "1944px-220deg-30mm", jaws: str = "all",
-                     config: StateConfig = StateConfig(), label_gap: int = 2, methods: str = "all") -> dict:
+                     config: StateConfig = StateConfig(), label_gap: int = 2, methods: str = "all",
+                     seed: int = SEED) -> dict:
     chosen = [s for s in SETUPS if setups == "all" or s.name in setups.split(",")]
     if not chosen:
         raise FvlaError(f"no bench setup named {setups!r}; choose from {', '.join(s.name for s in SETUPS)}")
@@ -301,10 +304,10 @@ def main_bench_state(episodes: int, cache: Path, setups: str = "1944px-220deg-30
     jaw_names = [j for j in JAWS if jaws == "all" or j in jaws.split(",")]
     if not jaw_names:
         raise FvlaError(f"no bench jaw named {jaws!r}; choose from {', '.join(JAWS)}")
-    result = {"bench": "track-state", "cpu_cores": os.cpu_count(), "seed": SEED, "label_gap_frames": label_gap,
+    result = {"bench": "track-state", "cpu_cores": os.cpu_count(), "seed": seed, "label_gap_frames": label_gap,
               "targets": {"accuracy_tracked": 0.995, "transitions_within_2": 1.0, "ms_per_frame": 3.0,
                           "fewer_errors_than_baseline": True},
-              **{f"{s.name}/{j}": bench_state_setup(s, j, episodes, cache, config, label_gap, wanted)
+              **{f"{s.name}/{j}": bench_state_setup(s, j, episodes, cache, config, label_gap, wanted, seed)
                  for s in chosen for j in jaw_names}}
     print(json.dumps(result), flush=True)
     return result

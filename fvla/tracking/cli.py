@@ -6,7 +6,7 @@
     fvla-track bench [--episodes N] [--seconds S] [--setups NAMES] [--baseline-every K] [--camera-mbps M] [--config F] [--set name=value ...]
     fvla-track view WORK/EPISODE --camera camera.json --gripper G.json [...] [--out F.rrd | --spawn]
     fvla-track bench-smooth [--episodes N] [--seconds S] [--setups NAMES] [--config F] [--set name=value ...]
-    fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--methods NAMES] [--config F] [--set name=value ...]
+    fvla-track bench-state [--episodes N] [--setups NAMES] [--jaws NAMES] [--methods NAMES] [--seed S] [--config F] [--set name=value ...]
     fvla-track bench-corners [--tags N] [--seed S] [--config F] [--set name=value ...]
 
 ``detect`` ingests RAW into WORK on the way (only what changed), then finds every gripper's tags
@@ -91,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the oracle always runs")
     t.add_argument("--cache", type=Path, default=Path("out/bench-state"),
                    help="where the synthetic episodes are kept between runs")
+    t.add_argument("--seed", type=int, default=None,
+                   help="the synthetic session's seed (default: the bench's own, 13; another gives a session no "
+                        "setting was tuned on, cached beside it)")
     add_config_arguments(t, "StateConfig")
     c = sub.add_parser("bench-corners", help="tag corners, pupil's and fitted, against ray-cast truth; prints JSON")
     c.add_argument("--tags", type=int, default=100, help="tags per surround (black, grey, white)")
@@ -157,11 +160,12 @@ def run(args: argparse.Namespace) -> None:
                           load_config(SmoothConfig, args.config, args.set))
     elif args.command == "bench-state":
         from fvla.config import load_config
-        from fvla.tracking.bench_state import main_bench_state
+        from fvla.tracking.bench_state import SEED, main_bench_state
         from fvla.tracking.config import StateConfig
 
         main_bench_state(args.episodes, args.cache, args.setups, args.jaws,
-                         load_config(StateConfig, args.config, args.set), args.label_gap, args.methods)
+                         load_config(StateConfig, args.config, args.set), args.label_gap, args.methods,
+                         SEED if args.seed is None else args.seed)
     elif args.command == "bench-corners":
         from fvla.config import load_config
         from fvla.tracking.bench_corners import main_bench_corners
