@@ -23,7 +23,7 @@ from fvla.collect.motion import min_jerk
 from fvla.collect.synth import SynthConfig, scaled_camera, synth
 from fvla.collect.world import World
 from fvla.errors import FvlaError
-from fvla.trackfile import TRACK_COLUMNS, read_track, track_row
+from fvla.trackfile import POSE_COLUMNS, TRACK_COLUMNS, read_track, track_row
 from fvla.tracking.background import cover_mask, read_scene, scene_gain
 from fvla.tracking.cli import main as track_main
 from fvla.tracking.config import StateConfig
@@ -331,7 +331,7 @@ def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
     distrusted = sorted(poses)[20:40]
     for r in all_rows:
         if r["gripper"] == name and int(r["frame"]) in distrusted:
-            r.update({c: "" for c in TRACK_COLUMNS[3:10]}, status="lost")
+            r.update({c: "" for c in POSE_COLUMNS}, status="lost")
     with open(track, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=TRACK_COLUMNS)
         writer.writeheader()

@@ -98,6 +98,8 @@ def jaw_can_show(camera: FisheyeCamera, gripper: Gripper, T_cam_gripper: np.ndar
         >= min_sight
 
 
+# In the gripper frame, so the same for every view of a gripper; finding them costs a tenth of a view.
+@lru_cache(maxsize=64)
 def finger_boxes_gripper(gripper: Gripper, width_m: float, thickness_m: float) -> tuple[BodyBounds, BodyBounds]:
     """The two fingers of the symmetric jaw open to ``width_m`` as boxes in the gripper frame:
     ``thickness_m`` thick outward from their inner faces and as deep, from the TCP back
@@ -119,12 +121,6 @@ def finger_boxes_gripper(gripper: Gripper, width_m: float, thickness_m: float) -
                     lo[2], moved = box.hi_gripper[2], True
         out.append(BodyBounds(lo, hi))
     return out[0], out[1]
-
-
-@lru_cache(maxsize=64)
-def _finger_boxes(gripper: Gripper, width_m: float, thickness_m: float) -> tuple[BodyBounds, BodyBounds]:
-    # In the gripper frame, so the same for every view of it; finding them costs a tenth of a view.
-    return finger_boxes_gripper(gripper, width_m, thickness_m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,6 +154,6 @@ class JawRays:
     def fingers(self, width_m: float, thickness_m: float) -> np.ndarray:
         """(N,) bool: the ray would meet a finger of the jaw open to ``width_m`` before the body
         (:func:`finger_boxes_gripper`: where the fingers would show in the image)."""
-        right, left = _finger_boxes(self.gripper, width_m, thickness_m)
+        right, left = finger_boxes_gripper(self.gripper, width_m, thickness_m)
         return self._unblocked_before(np.minimum(_slab_entry(self.origin_g, self.inv_g, right),
                                                  _slab_entry(self.origin_g, self.inv_g, left)))
