@@ -230,3 +230,35 @@ def test_the_open_fingers_place_starts_in_front_of_the_rail_they_slide_on():
     # (the boxes are 1.5 cm tall, the synthetic fingers 2 cm: from above, their top edge is missed)
     assert sees_fingers.sum() > 20 and predicted[sees_fingers].mean() > 0.7
     assert sees_rail[predicted].mean() < 0.05  # 0.25 with boxes reaching into the rail
+
+
+def test_the_open_place_is_judged_only_where_a_jaw_not_open_shows_the_scene():
+    """Of the pixels where open fingers would show, the open-place test counts those with nothing
+    of the gripper behind: seen from behind and aside, a finger on what it holds lines up with
+    the open one's place, and that place showed the finger, not the scene (on a fresh session the
+    classifier called such held stretches open). Checked by ray casting the synthetic gripper
+    (its fingers 2 cm deep, the boxes 1.5: a finger held wide shows a little past them)."""
+    actor = HandheldGripper(LEFT, None, held_by_hand=False)
+    railed = actor.declared_gripper(hand=False, rail=True)
+    jaw, config = LEFT.jaw, JawViewConfig()
+    uv = (pixel_grid(config.size_px, config.size_px) + 0.5) * config.supersample - 0.5
+    rng = np.random.default_rng(5)
+    eyes = [np.array([0.4, 0.1, -0.2])] + [se3.normalize(rng.normal(size=3)) * rng.uniform(0.3, 0.7) for _ in range(60)]
+    held = {"place": [0, 0], "clear": [0, 0]}  # [pixels, of which see the gripper] with the jaw closed or holding
+    for n, eye in enumerate(eyes):
+        T = looking_at(eye, [0.0, 0.0, -0.05])
+        rays = jaw_view(T, jaw, config).view.rays_cam(uv).reshape(-1, 3)
+        cast = JawRays.cast(rays, railed, T)
+        place = cast.fingers(jaw.open_width_m, config.finger_thickness_m)
+        clear = place & cast.clear_of_gripper(config.finger_thickness_m)
+        for w in (jaw.closed_width_m, 0.03, 0.05):
+            sees_gripper = np.isfinite(np.stack([s.hit(rays) for s in actor.shapes(T, w)[0]]).min(axis=0))
+            if n == 0 and w < 0.04:  # behind and aside: the held finger lines up with the open one's place
+                assert sees_gripper[place].mean() > 0.4 and clear.sum() >= 20 and not sees_gripper[clear].any(), w
+            for name, m in (("place", place), ("clear", clear)):
+                held[name][0] += int(m.sum())
+                held[name][1] += int((sees_gripper & m).sum())
+        if clear.sum() >= 20:  # open, the place still shows the fingers
+            opened = np.isfinite(np.stack([s.hit(rays) for s in actor.shapes(T, jaw.open_width_m)[0]]).min(axis=0))
+            assert opened[clear].mean() > 0.6, eye
+    assert held["clear"][1] < 0.05 * held["clear"][0] and held["place"][1] > 0.2 * held["place"][0], held

@@ -140,10 +140,11 @@ class JawRenderer:
     def render_with_scene(self, grey: np.ndarray, scene: np.ndarray, T_cam_gripper: np.ndarray,
                           tolerance: float, gain: float = 1.0) -> tuple[np.ndarray, float, int]:
         """The view (as :meth:`render`), and how much of the place where the open fingers would
-        show, in sight, shows the ``scene`` behind the grippers (:mod:`fvla.tracking.background`)
-        at the frame's exposure (``gain`` times the scene's): the share of those pixels within
-        ``tolerance`` (grey, in [0, 1]) of it, and how many pixels that place has. A "jaw" view
-        with priors only."""
+        show, and nothing of the gripper would were they not open
+        (:meth:`~fvla.tracking.sight.JawRays.clear_of_gripper`), shows the ``scene`` behind the
+        grippers (:mod:`fvla.tracking.background`) at the frame's exposure (``gain`` times the
+        scene's): the share of those pixels within ``tolerance`` (grey, in [0, 1]) of it, and how
+        many pixels that place has. A "jaw" view with priors only."""
         if self.config.kind != "jaw" or not self.config.priors:
             raise ValueError("the open place is known only in jaw views with priors")
         return self._render(grey, T_cam_gripper, (scene, tolerance, gain))
@@ -175,8 +176,9 @@ class JawRenderer:
                 planes += [rays.fingers(w, c.finger_thickness_m).reshape(shape).astype(np.float32)
                            for w in (self.jaw.closed_width_m, self.jaw.open_width_m)]
             if scene is not None:
-                # The scene's unknown pixels (0) never read as empty.
-                place = (planes[2] > 0.5) & sight
+                # The open place's pixels with nothing of the gripper behind them: there alone a
+                # jaw that is not open shows the scene. Its unknown pixels (0) never read as empty.
+                place = (planes[2] > 0.5) & rays.clear_of_gripper(c.finger_thickness_m).reshape(shape)
                 shows_scene = (np.abs(out - small[1] * scene[2]) <= scene[1]) & (small[1] > 0)
                 place_px = int(place.sum())
                 empty = float((shows_scene & place).sum() / place_px) if place_px else float("nan")

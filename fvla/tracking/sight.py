@@ -123,6 +123,15 @@ def finger_boxes_gripper(gripper: Gripper, width_m: float, thickness_m: float) -
     return out[0], out[1]
 
 
+def jaw_inside_gripper(jaw: Jaw, thickness_m: float) -> BodyBounds:
+    """The space between the open fingers' inner faces, as deep as a finger (``thickness_m``, as
+    :func:`finger_boxes_gripper`'s) and from the TCP back along the fingers: where they are
+    whenever the jaw is not wide open (closed, or on what they hold)."""
+    half = jaw.open_width_m / 2
+    return BodyBounds(np.array([-half, -thickness_m / 2, -jaw.finger_length_m]),
+                      np.array([half, thickness_m / 2, 0.0]))
+
+
 @dataclass(frozen=True, eq=False)
 class JawRays:
     """A view's rays (any length: unit rays are not needed) cast at a gripper: which can show
@@ -157,3 +166,13 @@ class JawRays:
         right, left = finger_boxes_gripper(self.gripper, width_m, thickness_m)
         return self._unblocked_before(np.minimum(_slab_entry(self.origin_g, self.inv_g, right),
                                                  _slab_entry(self.origin_g, self.inv_g, left)))
+
+    def clear_of_gripper(self, thickness_m: float) -> np.ndarray:
+        """(N,) bool: the ray meets neither the body nor an occluder, nor the space between the
+        open fingers' inner faces (:func:`jaw_inside_gripper`), where closed or holding fingers
+        would be: of the pixels where open fingers would show (:meth:`fingers`), these alone
+        show the scene behind the gripper whenever the jaw is not open. Seen from behind and
+        aside, a held finger lines up with the open one's place, and seen from the front the
+        body stands behind it."""
+        inside = _slab_entry(self.origin_g, self.inv_g, jaw_inside_gripper(self.gripper.jaw, thickness_m))
+        return ~np.isfinite(self._blocked_t) & ~np.isfinite(inside)
