@@ -29,8 +29,8 @@ from fvla.tracking.coverage import ClipViews
 from fvla.tracking.jaw import JawViewConfig
 
 FORMAT = "fvla-state"
-VERSION = 4  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels;
-# 4: features pooled inside those places
+VERSION = 5  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels;
+# 4: features pooled inside those places; 5: the scene threshold over the open place's pixels clear of the gripper
 
 
 class JawNet(nn.Module):
