@@ -164,7 +164,8 @@ class StateConfig:
 
     # -- the open place against the scene behind the grippers (the detect stage's background.png) --
     scene_tolerance: float = 0.04  # a pixel within this of the scene (grey, in [0, 1]) shows the scene
-    scene_min_px: int = 20  # the open fingers' place needs this many view pixels in sight to be judged
+    scene_min_px: int = 20  # the open fingers' place needs this many view pixels with nothing of the
+    # gripper behind them (tracking/sight.py's clear_of_gripper) to be judged
     scene_open_quantile: float = 0.99  # a frame whose open place shows the scene on a larger share than
     scene_margin: float = 0.05  # this quantile of the clip's open frames' shares, plus this, ...
     scene_min_share: float = 0.4  # ... and at least this (the fingers' places are boxes: around real

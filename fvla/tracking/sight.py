@@ -14,7 +14,9 @@ before the body's show the state; the rest show the body's tags, the hand or the
 change with the viewpoint and not with the state, so the classifier is given the former alone
 (:meth:`JawRays.in_sight`), with the pixels where the fingers would show, closed and open
 (:meth:`JawRays.fingers`), so that it can tell the fingers' presence from their absence at
-viewpoints the labelled clip never had.
+viewpoints the labelled clip never had. Of the open fingers' pixels, those with nothing of the
+gripper behind them (:meth:`JawRays.clear_of_gripper`) show the scene whenever the jaw is not
+open: the open-place test (:mod:`fvla.tracking.background`) counts those.
 """
 
 from __future__ import annotations
