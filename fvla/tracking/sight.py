@@ -28,6 +28,7 @@ import numpy as np
 
 from fvla.calibrate.camera import FisheyeCamera
 from fvla.calibrate.gripper import BodyBounds, Gripper, Jaw
+from fvla.tracking.sight_kernel import slab_entry
 
 
 def finger_points_gripper(jaw: Jaw, width_m: float, samples: int = 5) -> np.ndarray:
@@ -38,17 +39,10 @@ def finger_points_gripper(jaw: Jaw, width_m: float, samples: int = 5) -> np.ndar
 
 
 def _slab_entry(origin: np.ndarray, inv: np.ndarray, box: BodyBounds) -> np.ndarray:
-    """The slab test, one axis at a time (ten times faster than over (N, 3) arrays): ``inv``
-    (3, N) holds 1 / direction per axis."""
-    enter = np.zeros(inv.shape[1])
-    leave = np.full(inv.shape[1], np.inf)
-    for k in range(3):
-        t1 = (box.lo_gripper[k] - origin[k]) * inv[k]
-        t2 = (box.hi_gripper[k] - origin[k]) * inv[k]
-        np.maximum(enter, np.minimum(t1, t2), out=enter)
-        np.minimum(leave, np.maximum(t1, t2), out=leave)
-    enter[leave < enter] = np.inf
-    return enter
+    """(N,) where each ray, ``inv`` (3, N) holding 1 / its direction per axis, enters ``box``
+    (:func:`fvla.tracking.sight_kernel.slab_entry`)."""
+    return slab_entry(np.asarray(origin, dtype=np.float64), inv, np.asarray(box.lo_gripper, dtype=np.float64),
+                      np.asarray(box.hi_gripper, dtype=np.float64))
 
 
 def _inverse(directions: np.ndarray) -> np.ndarray:
