@@ -1,7 +1,7 @@
 """The slab test of sight.py, compiled by numba: a jaw view casts its 2304 rays at ten boxes
-(the jaw's sweep, the body and occluders, four finger boxes and the space between them), and
-in numpy each test's eighteen array operations over the rays cost 55 µs, a third of a view's
-rendering; here one pass over the rays costs a few."""
+(the jaw's sweep, the body and occluders, four finger boxes and the space between them). In
+numpy each test's eighteen array operations over the rays cost about 47 µs, a third of a
+view's rendering; here one pass over the rays costs 5."""
 
 from __future__ import annotations
 
