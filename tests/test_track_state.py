@@ -31,7 +31,7 @@ from fvla.tracking.coverage import ClipViews, view_direction_gripper
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, jaw_centre_gripper, jaw_span_m, jaw_view
 from fvla.tracking.state import (STATE_COLUMNS, ViewTimer, classify_episode, episode_frames, measured_poses,
                                  track_switch_weights)
-from fvla.tracking.state_decode import decode_states, still_weights, transitions
+from fvla.tracking.state_decode import decode_states, still_weights, tempered, transitions
 from fvla.tracking.state_model import JawNet, StateModel, load_state_model
 from fvla.tracking.state_train import read_labels
 
@@ -135,6 +135,34 @@ def test_frames_without_a_view_take_their_neighbours_state_and_the_change_sits_w
     assert 56 <= transitions(states)[0] <= 64
     assert 0.0 < posterior[60] < 1.0  # uncertain in the gap, and says so
     assert len(transitions(states)) == 1
+
+
+def test_middling_evidence_from_outside_the_clips_views_flips_nothing_but_confident_evidence_does():
+    # Nine frames at the P(open) a network gave a closed jaw with a dark sleeve passing behind its
+    # open place, seen from a side its clip never showed: counted in full they outweigh the
+    # switch prior; tempered, they do not, while a confident change still lands at once.
+    config = StateConfig()
+    p = np.full(120, 0.03)
+    run = slice(40, 49)
+    p[run] = [0.92, 0.88, 0.75, 0.67, 0.71, 0.77, 0.64, 0.82, 0.81]
+    p[90:] = 0.999
+    full, _ = decode_states(STAMPS, p, config.switch_per_s, config.p_floor)
+    assert full[run].all()
+    q = p.copy()
+    q[run], q[90:] = tempered(p[run], config.outside_evidence), tempered(p[90:], config.outside_evidence)
+    states, posterior = decode_states(STAMPS, q, config.switch_per_s, config.p_floor)
+    assert transitions(states).tolist() == [90]
+    assert posterior[run].max() < 0.5
+
+
+def test_tempering_scales_the_log_odds_and_keeps_what_it_cannot_judge():
+    p = np.array([0.02, 0.3, 0.5, 0.9, 0.999, np.nan])
+    t = tempered(p, 0.5)
+    assert np.allclose(np.log(t[:5] / (1 - t[:5])), 0.5 * np.log(p[:5] / (1 - p[:5])))
+    assert np.isnan(t[5]) and t[2] == 0.5
+    assert np.allclose(tempered(p[:5], 1.0), p[:5])
+    assert np.allclose(tempered(1 - p[:5], 0.5), 1 - t[:5])  # the states are treated alike
+    assert t[4] > 0.96  # a confident frame keeps most of its say (the floor clips it to 0.98)
 
 
 def test_decoding_follows_the_time_stamps_not_the_frame_count():

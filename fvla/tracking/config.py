@@ -160,7 +160,10 @@ class StateConfig:
     # single frame is certain enough to outweigh its neighbours
     batch_frames: int = 256  # views classified together
     clip_views_deg: float = 10.0  # a classified frame seen from farther than this from every labelled
-    # clip frame of a state is counted as outside the clip's views (tracking/coverage.py: reported, not changed)
+    # clip frame of a state is counted as outside the clip's views (tracking/coverage.py), and ...
+    outside_evidence: float = 0.5  # ... its P(open) counts with its log-odds times this (1: as any other
+    # frame's): the network's confidence there was never checked against a label, so a run of
+    # mid-confidence frames (something dark behind the open place) must not outweigh the switch prior
 
     # -- the open place against the scene behind the grippers (the detect stage's background.png) --
     scene_tolerance: float = 0.04  # a pixel within this of the scene (grey, in [0, 1]) shows the scene
@@ -200,6 +203,8 @@ class StateConfig:
             raise ValueError("holdout_block_frames must be >= 1 and holdout_every 0 or >= 2")
         if not 0 < self.clip_views_deg <= 180:
             raise ValueError("clip_views_deg must lie in (0, 180]")
+        if not 0 < self.outside_evidence <= 1:
+            raise ValueError("outside_evidence must lie in (0, 1]")
         if not 0 <= self.scene_tolerance < 1 or self.scene_min_px < 1 or not 0 < self.scene_open_quantile <= 1 \
                 or self.scene_margin < 0 or not 0 <= self.scene_min_share < 1 or not 0 < self.scene_p_open <= 1:
             raise ValueError("need scene_tolerance in [0, 1), scene_min_px >= 1, scene_open_quantile in (0, 1], "

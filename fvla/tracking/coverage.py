@@ -9,7 +9,8 @@ camera, in the gripper frame, names that side; the training's left-right flip (t
 symmetric in x) makes a direction and its mirror in x the same, so x is folded to its size.
 A classified frame is *outside the clip's views* when no labelled training frame of one of the
 states was seen from within ``max_deg`` of it: reported so that a user knows to label a clip
-from those sides, never used to change the evidence.
+from those sides, and counted for less in the decoding (``StateConfig.outside_evidence``): the
+network's confidence there was never checked against a label.
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@ empty where no finger tag gave one, the HMM's posterior, the state, and its sour
 ``image``, ``hidden`` or ``decoded``: no measured pose, or a distrusted track), rewrites
 ``track.csv`` with the ``open`` column filled, and last ``state.json``, which also counts the
 classified frames seen from sides the model's labelled clip did not show
-(:mod:`fvla.tracking.coverage`).
+(:mod:`fvla.tracking.coverage`): their P(open), in state.csv as the decoding used it, is the
+network's tempered toward 0.5 (:func:`fvla.tracking.state_decode.tempered`).
 """
 
 from __future__ import annotations
@@ -49,15 +50,16 @@ from fvla.tracking.detections import read_tags
 from fvla.tracking.fingers import FingerWidth, held_thresholds, measure_width, open_probability
 from fvla.tracking.jaw import JawRenderer
 from fvla.tracking.sight import jaw_can_show
-from fvla.tracking.state_decode import decode_states, still_weights, transitions
+from fvla.tracking.state_decode import decode_states, still_weights, tempered, transitions
 from fvla.tracking.state_model import StateModel
 from fvla.tracking.state_timing import changes_at_the_grasp
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 9  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
+VERSION = 10  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
 # 5: the finger tags' held thresholds; 6: the frames outside the clip's views; 7: the open place against the scene;
 # 8: no views where the track is distrusted, its measured poses in the switch rate, fingers out of the rail,
-# changes at the grasp; 9: the open place judged where nothing of the gripper stands behind it
+# changes at the grasp; 9: the open place judged where nothing of the gripper stands behind it;
+# 10: the evidence from outside the clip's views tempered
 
 
 @dataclass
@@ -284,6 +286,12 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             p[seen] = models[name].predict(np.concatenate([r.views[int(frames[k])] for k in seen]), config.batch_frames)
             timer.classify_s += time.perf_counter() - started
             source[seen] = "image"
+        clip_views = models[name].clip_views if name in models else None
+        outside = None if clip_views is None else np.zeros(len(own), bool)
+        if outside is not None and seen:
+            directions = [view_direction_gripper(measured[name][int(frames[k])], g.jaw) for k in seen]
+            outside[seen] = clip_views.outside(np.array(directions), config.clip_views_deg)
+            p[outside] = tempered(p[outside], config.outside_evidence)
         empty = None
         if r is not None and r.scene is not None:
             empty = np.zeros(len(own), bool)
@@ -291,11 +299,6 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
                 share, px = r.open_place[int(frames[k])]
                 empty[k] = px >= config.scene_min_px and share > models[name].scene_threshold
             p[empty] = np.minimum(p[empty], config.scene_p_open)
-        clip_views = models[name].clip_views if name in models else None
-        outside = None if clip_views is None else np.zeros(len(own), bool)
-        if outside is not None and seen:
-            directions = [view_direction_gripper(measured[name][int(frames[k])], g.jaw) for k in seen]
-            outside[seen] = clip_views.outside(np.array(directions), config.clip_views_deg)
         fitted = {k: widths[name][int(f)] for k, f in enumerate(frames) if int(f) in widths.get(name, {})}
         for k, m in fitted.items():
             width[k], source[k] = m.width_m, "fingers"
@@ -402,7 +405,7 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
                         "or declare finger_tags in the gripper.json (see the README's open/closed state section)")
     decoding = {k: v for k, v in asdict(config).items()
                 if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s",
-                         "jaw_min_sight", "clip_views_deg") or k.startswith(("finger_", "scene_", "change_"))}
+                         "jaw_min_sight", "clip_views_deg", "outside_evidence") or k.startswith(("finger_", "scene_", "change_"))}
     fingers = {g.name: [f.to_dict() for f in g.finger_tags] for g in grippers if g.finger_tags}
     timer = ViewTimer()
 

@@ -9,7 +9,8 @@ no frame shows (the jaw hidden) is placed in the hidden stretch's pause, not whe
 to zero between two moves. A frame's P(open) is its emission, clipped to
 ``[p_floor, 1 - p_floor]`` so that no single frame outweighs its neighbours (one blurred frame
 cannot flip the state, a few consistent ones can); a frame with no evidence (jaw hidden, tags
-lost) emits nothing. Viterbi gives the states, forward-backward the posterior P(open) per frame.
+lost) emits nothing, and a classifier's frame from a side its labelled clip did not show counts
+for less (:func:`tempered`). Viterbi gives the states, forward-backward the posterior P(open) per frame.
 """
 
 from __future__ import annotations
@@ -29,6 +30,16 @@ def _emissions(p_open: np.ndarray, p_floor: float) -> np.ndarray:
     e = np.stack([1.0 - p, p], axis=1)
     e[~np.isfinite(p)] = 0.5
     return e
+
+
+def tempered(p_open: np.ndarray, weight: float) -> np.ndarray:
+    """``p_open`` with its log-odds times ``weight`` (a power likelihood, ``p^w / (p^w + (1-p)^w)``):
+    evidence counted as ``weight`` of a frame, for a classifier whose confidence was not checked
+    where it spoke. A confident frame keeps most of its say (0.999 at 0.5 becomes 0.97, against
+    ``p_floor``'s 0.98) and still moves the state; a run of middling ones moves it less."""
+    p = np.clip(np.asarray(p_open, dtype=np.float64), 1e-12, 1.0 - 1e-12)
+    log_odds = weight * (np.log(p) - np.log1p(-p))
+    return np.where(np.isfinite(p_open), 1.0 / (1.0 + np.exp(-log_odds)), np.nan)
 
 
 def decode_states(t_ns: np.ndarray, p_open: np.ndarray, switch_per_s: float, p_floor: float,
