@@ -405,7 +405,8 @@ def state(work: str | Path, camera: FisheyeCamera, grippers: list[Gripper], mode
                         "or declare finger_tags in the gripper.json (see the README's open/closed state section)")
     decoding = {k: v for k, v in asdict(config).items()
                 if k in ("switch_per_s", "p_floor", "still_switch_boost", "still_speed_mps", "speed_window_s",
-                         "jaw_min_sight", "clip_views_deg", "outside_evidence") or k.startswith(("finger_", "scene_", "change_"))}
+                         "jaw_min_sight", "clip_views_deg", "outside_evidence")
+                or k.startswith(("finger_", "scene_", "change_"))}
     fingers = {g.name: [f.to_dict() for f in g.finger_tags] for g in grippers if g.finger_tags}
     timer = ViewTimer()
 

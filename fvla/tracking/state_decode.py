@@ -37,9 +37,8 @@ def tempered(p_open: np.ndarray, weight: float) -> np.ndarray:
     evidence counted as ``weight`` of a frame, for a classifier whose confidence was not checked
     where it spoke. A confident frame keeps most of its say (0.999 at 0.5 becomes 0.97, against
     ``p_floor``'s 0.98) and still moves the state; a run of middling ones moves it less."""
-    p = np.clip(np.asarray(p_open, dtype=np.float64), 1e-12, 1.0 - 1e-12)
-    log_odds = weight * (np.log(p) - np.log1p(-p))
-    return np.where(np.isfinite(p_open), 1.0 / (1.0 + np.exp(-log_odds)), np.nan)
+    p = np.clip(np.asarray(p_open, dtype=np.float64), 1e-12, 1.0 - 1e-12)  # NaN (no evidence) stays NaN
+    return 1.0 / (1.0 + np.exp(-weight * (np.log(p) - np.log1p(-p))))
 
 
 def decode_states(t_ns: np.ndarray, p_open: np.ndarray, switch_per_s: float, p_floor: float,
