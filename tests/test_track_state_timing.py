@@ -46,8 +46,11 @@ def test_a_change_stays_without_shares_or_where_the_closed_place_does_not_show_t
 
 
 def test_a_change_moves_only_where_its_window_sees_the_level_and_never_past_half_way_to_the_next():
-    # a window too short to reach the closed stretch's level leaves the changes where they are
-    assert transitions(changes_at_the_grasp(decoded(24, 76), SHARE, 0.4, 3, 0.05)).tolist() == [24, 76]
+    # a window too short to reach the closed stretch's level leaves a closing where it is; an
+    # opening reads its level from the three frames before its window, already partway down the
+    # fingers' departure (0.78), so it moves back only to where the share falls below that
+    assert transitions(changes_at_the_grasp(decoded(24, 76), SHARE, 0.4, 3, 0.05)).tolist() == [24, 72]
+    assert transitions(changes_at_the_grasp(decoded(24, 76), SHARE, 0.4, 2, 0.05)).tolist() == [24, 76]
     # a closed blip two frames long: half way to each other leaves its changes no room to move
     blip = np.ones(len(SHARE), bool)
     blip[50:52] = False
@@ -58,3 +61,21 @@ def test_a_change_moves_only_where_its_window_sees_the_level_and_never_past_half
     dipped = SHARE.copy()
     dipped[50] = 0.3
     assert transitions(changes_at_the_grasp(decoded(28, 73), dipped, 0.4, 8, 0.05)).tolist() == [29, 71]
+
+
+def test_an_opening_the_open_place_test_held_late_moves_back_to_where_the_fingers_left():
+    # The jaw opens at frame 31: the share leaves the closed level (0.97) at once, falls under the
+    # threshold for a frame, then hovers above it for four while the fingers travel (the test holds
+    # those down), so the HMM turns the state only at 41, ten frames late: farther back than the
+    # window, but the level read before it finds where the departure began.
+    share = np.concatenate([np.full(20, 0.6), np.full(11, 0.97),
+                            [0.85, 0.59, 0.49, 0.16, np.nan, np.nan, 0.56, 0.59, 0.52, 0.51],
+                            np.full(18, 0.02)])
+    late = np.zeros(len(share), bool)
+    late[41:] = True
+    moved = changes_at_the_grasp(late, share, 0.4, 8, 0.05)
+    assert transitions(moved).tolist() == [31]
+    # with no shares before the window, its own (the departure's) give the level: the change stays
+    cut = share.copy()
+    cut[:33] = np.nan
+    assert transitions(changes_at_the_grasp(late, cut, 0.4, 8, 0.05)).tolist() == [41]

@@ -174,8 +174,9 @@ class StateConfig:
     scene_min_share: float = 0.4  # ... and at least this (the fingers' places are boxes: around real
     # fingers, seen from sides the clip did not show, part of them shows the scene) is not open:
     scene_p_open: float = 0.05  # its P(open) is held to at most this (1: the test off)
-    change_window_s: float = 0.25  # with the test, a decoded change moves at most this far, to where the
-    # open place's share levels off as the fingers stop on what they hold (tracking/state_timing.py) ...
+    change_window_s: float = 0.25  # with the test, a decoded change moves at most this far (into open, up to
+    # twice this back), to where the open place's share levels off as the fingers stop on what they
+    # hold or leaves the level as they let go (tracking/state_timing.py) ...
     change_level_tolerance: float = 0.05  # ... within this of the closed stretch's share (0 s: off)
 
     # -- finger tags (gripper.json's finger_tags): the opening measured, used where they are seen --

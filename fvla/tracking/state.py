@@ -55,11 +55,12 @@ from fvla.tracking.state_model import StateModel
 from fvla.tracking.state_timing import changes_at_the_grasp
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 10  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
+VERSION = 11  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
 # 5: the finger tags' held thresholds; 6: the frames outside the clip's views; 7: the open place against the scene;
 # 8: no views where the track is distrusted, its measured poses in the switch rate, fingers out of the rail,
 # changes at the grasp; 9: the open place judged where nothing of the gripper stands behind it;
-# 10: the evidence from outside the clip's views tempered
+# 10: the evidence from outside the clip's views tempered; 11: a change into open moved over the fingers'
+# whole departure
 
 
 @dataclass
