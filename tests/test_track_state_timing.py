@@ -46,11 +46,8 @@ def test_a_change_stays_without_shares_or_where_the_closed_place_does_not_show_t
 
 
 def test_a_change_moves_only_where_its_window_sees_the_level_and_never_past_half_way_to_the_next():
-    # a window too short to reach the closed stretch's level leaves a closing where it is; an
-    # opening reads its level from the three frames before its window, already partway down the
-    # fingers' departure (0.78), so it moves back only to where the share falls below that
-    assert transitions(changes_at_the_grasp(decoded(24, 76), SHARE, 0.4, 3, 0.05)).tolist() == [24, 72]
-    assert transitions(changes_at_the_grasp(decoded(24, 76), SHARE, 0.4, 2, 0.05)).tolist() == [24, 76]
+    # a window too short to reach the closed stretch's level leaves the changes where they are
+    assert transitions(changes_at_the_grasp(decoded(24, 76), SHARE, 0.4, 3, 0.05)).tolist() == [24, 76]
     # a closed blip two frames long: half way to each other leaves its changes no room to move
     blip = np.ones(len(SHARE), bool)
     blip[50:52] = False
@@ -75,7 +72,10 @@ def test_an_opening_the_open_place_test_held_late_moves_back_to_where_the_finger
     late[41:] = True
     moved = changes_at_the_grasp(late, share, 0.4, 8, 0.05)
     assert transitions(moved).tolist() == [31]
-    # with no shares before the window, its own (the departure's) give the level: the change stays
-    cut = share.copy()
-    cut[:33] = np.nan
-    assert transitions(changes_at_the_grasp(late, cut, 0.4, 8, 0.05)).tolist() == [41]
+    # A closed share that drifts lower farther back (the view changing as the hand moves: 0.91,
+    # then 0.80 for the twelve frames before the fingers leave) is not the departure: the level is
+    # read from the frames just before the change, and the change stays where the fingers left.
+    drift = np.concatenate([np.full(20, 0.91), np.full(12, 0.80), [0.45, 0.1], np.full(10, 0.01)])
+    change = np.zeros(len(drift), bool)
+    change[32:] = True
+    assert transitions(changes_at_the_grasp(change, drift, 0.4, 8, 0.05)).tolist() == [32]

@@ -8,11 +8,11 @@ reach it, a few frames after they let go. The share of the open place that shows
 follows the fingers: it rises while they close and levels off where they stop, at the grasp
 (the object, or the other finger), and, opening, it stays level until they start to move. So a
 change into closed goes to the first frame from which the share stays level with the closed
-stretch's, and a change into open to the first frame of the run off the level of the closed
-stretch before it that reaches the change. Opening, the fingers may travel back into the test's
-reach for a few frames (the share falls, then hovers above the threshold), so the HMM can put the
-change late by most of the window: the closed level is read from the frames before the window
-where it has enough shares, and the change may move back that far. A change with too few shares
+stretch's, and a change into open to the first frame off the level of the closed frames before
+it. Opening, the fingers may travel back into the test's reach for a few frames (the share falls,
+then hovers above the threshold), so the HMM can put the change late by most of the window, with
+that window's level partway down the departure: so an opening is moved again from where it
+lands, while that moves it back, reading the level anew each time. A change with too few shares
 around it, or whose closed stretch's share does not pass the test's threshold (its open place
 never shows the scene), stays where the HMM put it.
 """
@@ -34,38 +34,60 @@ def changes_at_the_grasp(is_open: np.ndarray, share: np.ndarray, threshold: floa
     above ``threshold``."""
     out = np.asarray(is_open, dtype=bool).copy()
     share = np.asarray(share, dtype=np.float64)
-    judged = np.isfinite(share)
     changes = transitions(out)
     n = len(out)
     for i, c in enumerate(changes):
         first = (changes[i - 1] + c) // 2 + 1 if i else 0  # half way to the neighbours
         last = (c + changes[i + 1]) // 2 if i + 1 < len(changes) else n
-        lo, hi = max(c - window, first), min(c + window, last)
-        closing = not out[c]
-        if closing:
-            closed_part = share[c:hi]
+        hi = min(c + window, last)
+        if out[c]:
+            new = _where_the_fingers_left(share, c, max(c - 2 * window, first), hi, window, threshold,
+                                          level_tolerance, min_shares)
         else:
-            earlier = max(c - 2 * window, first)
-            if judged[earlier:lo].sum() >= min_shares:  # the level from before the fingers' departure
-                closed_part, lo = share[earlier:lo], earlier
-            else:
-                closed_part = share[lo:c]
-        closed_part = closed_part[np.isfinite(closed_part)]
-        if len(closed_part) < min_shares or np.median(closed_part) <= threshold:
-            continue
-        level = np.median(closed_part) - level_tolerance
-        off = np.flatnonzero(judged[lo:hi] & (share[lo:hi] < level)) + lo  # the fingers away from it
-        if len(off) == 0:
-            continue
-        if closing:  # the first frame after the last one off the level
-            new = int(off[-1]) + 1
-        else:  # the first frame of the run off the level that reaches the change (or starts after it)
-            at = np.flatnonzero(judged[lo:hi] & (share[lo:hi] >= level)) + lo
-            at = at[at < max(c, int(off[0]))]
-            new = int(at[-1]) + 1 if len(at) else int(off[0])
+            new = _where_the_fingers_stopped(share, c, max(c - window, first), hi, threshold, level_tolerance,
+                                             min_shares)
         before, after = out[c - 1], out[c]
         if new > c:
             out[c:new] = before
         else:
             out[new:c] = after
     return out
+
+
+def _level(closed_share: np.ndarray, threshold: float, level_tolerance: float, min_shares: int) -> float | None:
+    """The share under which the fingers are away from where they closed, or None where the closed
+    frames hold too few shares, or too low a one to tell."""
+    closed_share = closed_share[np.isfinite(closed_share)]
+    if len(closed_share) < min_shares or np.median(closed_share) <= threshold:
+        return None
+    return float(np.median(closed_share)) - level_tolerance
+
+
+def _off_level(share: np.ndarray, lo: int, hi: int, level: float) -> np.ndarray:
+    return np.flatnonzero(np.isfinite(share[lo:hi]) & (share[lo:hi] < level)) + lo
+
+
+def _where_the_fingers_stopped(share: np.ndarray, c: int, lo: int, hi: int, threshold: float,
+                               level_tolerance: float, min_shares: int) -> int:
+    """A change into closed at ``c``: the first frame after the last one in ``[lo, hi)`` off the
+    level of the closed frames ``[c, hi)``."""
+    level = _level(share[c:hi], threshold, level_tolerance, min_shares)
+    off = _off_level(share, lo, hi, level) if level is not None else []
+    return int(off[-1]) + 1 if len(off) else c
+
+
+def _where_the_fingers_left(share: np.ndarray, c: int, reach: int, hi: int, window: int, threshold: float,
+                            level_tolerance: float, min_shares: int) -> int:
+    """A change into open at ``c``: the first frame off the level of the ``window`` closed frames
+    before it, and again from there while that moves it back (not past ``reach``), so that it
+    follows the fingers' whole departure even where the test held part of it closed; the level
+    is read anew before each step, so a closed share that drifts lower, farther back, does not
+    count as the departure."""
+    new = c
+    while True:
+        lo = max(new - window, reach)
+        level = _level(share[lo:new], threshold, level_tolerance, min_shares)
+        off = _off_level(share, lo, hi, level) if level is not None else []
+        if len(off) == 0 or off[0] == new or (new != c and off[0] > new):
+            return new
+        new = int(off[0])
