@@ -63,8 +63,9 @@ def test_a_change_moves_only_where_its_window_sees_the_level_and_never_past_half
 def test_an_opening_the_open_place_test_held_late_moves_back_to_where_the_fingers_left():
     # The jaw opens at frame 31: the share leaves the closed level (0.97) at once, falls under the
     # threshold for a frame, then hovers above it for four while the fingers travel (the test holds
-    # those down), so the HMM turns the state only at 41, ten frames late: farther back than the
-    # window, but the level read before it finds where the departure began.
+    # those down), so the HMM turns the state only at 41, ten frames late, and the window before
+    # it reads a level partway down the departure; moved again from where it lands, the level
+    # read anew each time, it reaches where the departure began.
     share = np.concatenate([np.full(20, 0.6), np.full(11, 0.97),
                             [0.85, 0.59, 0.49, 0.16, np.nan, np.nan, 0.56, 0.59, 0.52, 0.51],
                             np.full(18, 0.02)])

@@ -58,9 +58,10 @@ def _level(closed_share: np.ndarray, threshold: float, level_tolerance: float, m
     """The share under which the fingers are away from where they closed, or None where the closed
     frames hold too few shares, or too low a one to tell."""
     closed_share = closed_share[np.isfinite(closed_share)]
-    if len(closed_share) < min_shares or np.median(closed_share) <= threshold:
+    if len(closed_share) < min_shares:
         return None
-    return float(np.median(closed_share)) - level_tolerance
+    median = float(np.median(closed_share))
+    return median - level_tolerance if median > threshold else None
 
 
 def _off_level(share: np.ndarray, lo: int, hi: int, level: float) -> np.ndarray:
