@@ -32,7 +32,7 @@ from fvla.tracking.jaw import JawRenderer, JawViewConfig, jaw_centre_gripper, ja
 from fvla.tracking.state import (STATE_COLUMNS, ViewTimer, classify_episode, episode_frames, measured_poses,
                                  track_switch_weights)
 from fvla.tracking.state_decode import decode_states, still_weights, tempered, transitions
-from fvla.tracking.state_model import JawNet, StateModel, load_state_model
+from fvla.tracking.state_model import JawEnsemble, JawNet, StateModel, load_state_model
 from fvla.tracking.state_train import read_labels
 
 JAW = Jaw()
@@ -201,13 +201,18 @@ def test_labels_are_read_per_frame_and_bad_ranges_are_refused(tmp_path):
 
 def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
     seen = ClipViews(np.array([[0.6, 0.0, -0.8]]), np.array([[0.0, 0.6, -0.8], [0.8, 0.0, -0.6]]))
-    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawNet(channels=JawViewConfig().channels), {"note": 1},
-                                   seen)
+    torch.manual_seed(0)
+    nets = [JawNet(channels=JawViewConfig().channels).eval() for _ in range(2)]
+    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawEnsemble(nets), {"note": 1}, seen)
     path = tmp_path / "left.state"
     model.save(path)
     back = load_state_model(path)
     views = np.random.default_rng(0).random((5, 3, 48, 48), dtype=np.float32)
     np.testing.assert_allclose(back.predict(views), model.predict(views), atol=1e-6)
+    with torch.inference_mode():  # the ensemble's logit is its networks' mean
+        logits = [net(torch.from_numpy(views)).numpy() for net in nets]
+    np.testing.assert_allclose(back.predict(views), 1 / (1 + np.exp(-np.mean(logits, axis=0))), atol=1e-6)
+    assert abs(logits[0] - logits[1]).max() > 1e-3 and len(back.net.members) == 2
     assert back.gripper == "left" and back.view == JawViewConfig() and back.summary == {"note": 1}
     np.testing.assert_allclose(back.clip_views.closed, seen.closed)
     np.testing.assert_allclose(back.clip_views.open, seen.open)
@@ -307,9 +312,10 @@ def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
     model = root / f"{name}.state"
     assert calibrate_main(["state", str(raw / "ep000.mp4"), "--camera", str(raw / "camera.json"), "--gripper",
                            str(gripper), "--labels", str(root / "labels.csv"), "--out", str(model),
-                           "--set", "augment_copies=2", "epochs=8"]) == 0
+                           "--set", "augment_copies=2", "epochs=8", "ensemble=2"]) == 0
     trained = json.loads(capsys.readouterr().out.strip().splitlines()[-1].split(": ", 1)[1])
     assert trained["gripper"] == name and trained["labelled_tracked_frames"]["closed"] >= 10
+    assert trained["networks"] == 2 and len(load_state_model(model).net.members) == 2
     assert 0.0 <= trained["holdout_accuracy"] <= 1.0
     assert model.exists() and not list(root.glob(".state-clip.*"))  # its temporary tracking is gone
     args = ["run", str(raw), "--camera", str(raw / "camera.json"), "--gripper", str(gripper), "--out", str(work),

@@ -148,6 +148,8 @@ class StateConfig:
     holdout_every: int = 5  # to measure the model on frames it did not see (0: train on all)
     min_frames_per_state: int = 10  # labelled, tracked frames each state needs in the clip
     seed: int = 0
+    ensemble: int = 3  # networks trained (from seeds seed, seed + 1, ...) and their logits averaged: outside
+    # the clip's views one network's errors depend on its seed (on a bench session 9, 57 and 9 frame errors)
 
     # -- temporal decoding (a two-state HMM) -----------------------------------------------------
     switch_per_s: float = 0.2  # the prior rate of open/closed changes while the hand moves ...
@@ -198,8 +200,10 @@ class StateConfig:
         if self.augment_copies < 1 or min(self.augment_pos_mm, self.augment_rot_deg, self.augment_gain,
                                           self.augment_noise) < 0:
             raise ValueError("augment_copies must be >= 1 and the augmentation sizes >= 0")
-        if min(self.epochs, self.batch_size, self.min_frames_per_state, self.batch_frames) < 1 or self.learning_rate <= 0:
-            raise ValueError("epochs, batch_size, min_frames_per_state, batch_frames and learning_rate must be positive")
+        if min(self.epochs, self.batch_size, self.min_frames_per_state, self.batch_frames, self.ensemble) < 1 \
+                or self.learning_rate <= 0:
+            raise ValueError("epochs, batch_size, min_frames_per_state, batch_frames, ensemble and learning_rate must "
+                             "be positive")
         if self.holdout_block_frames < 1 or self.holdout_every < 0 or self.holdout_every == 1:
             raise ValueError("holdout_block_frames must be >= 1 and holdout_every 0 or >= 2")
         if not 0 < self.clip_views_deg <= 180:

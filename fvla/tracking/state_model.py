@@ -1,10 +1,11 @@
-"""The open/closed classifier of one gripper (``G.state``): a small CNN on jaw views, the views'
-settings it was trained with, and the gripper it belongs to.
+"""The open/closed classifier of one gripper (``G.state``): a few small CNNs on jaw views (an
+ensemble, their logits averaged), the views' settings they were trained with, and the gripper
+they belong to.
 
 ``G.state`` is a torch file holding only tensors and plain values (it loads with
 ``weights_only=True``): the format and version, the gripper's name, tag ids and jaw, the
 boxes (body, occluders) its views were masked with, the
-:class:`~fvla.tracking.jaw.JawViewConfig`, the network's weights, the training summary and the
+:class:`~fvla.tracking.jaw.JawViewConfig`, the networks' count and weights, the training summary and the
 directions the clip's labelled frames were seen from (:mod:`fvla.tracking.coverage`) and the
 share of the open fingers' place showing the scene above which a frame is not open
 (:mod:`fvla.tracking.background`); models saved before those two were kept load without them.
@@ -29,8 +30,9 @@ from fvla.tracking.coverage import ClipViews
 from fvla.tracking.jaw import JawViewConfig
 
 FORMAT = "fvla-state"
-VERSION = 5  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels;
-# 4: features pooled inside those places; 5: the scene threshold over the open place's pixels clear of the gripper
+VERSION = 6  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels;
+# 4: features pooled inside those places; 5: the scene threshold over the open place's pixels clear of the gripper;
+# 6: an ensemble of networks
 
 
 class JawNet(nn.Module):
@@ -80,6 +82,21 @@ class JawNet(nn.Module):
         return self.head(torch.cat(pooled, dim=1))[:, 0]
 
 
+class JawEnsemble(nn.Module):
+    """Several :class:`JawNet` trained from different seeds, their logits averaged. On frames seen
+    from sides the labelled clip did not show, one network's errors depend on its seed (on one
+    bench session 9, 57 and 9 frame errors for seeds 0-2); the average makes no such draw."""
+
+    def __init__(self, members: list[JawNet]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("an ensemble needs at least one network")
+        self.members = nn.ModuleList(members)
+
+    def forward(self, views: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m(views) for m in self.members]).mean(dim=0)
+
+
 @dataclass(frozen=True, eq=False)
 class StateModel:
     """A trained classifier and what it was trained for."""
@@ -88,7 +105,7 @@ class StateModel:
     tag_ids: tuple[int, ...]
     jaw: dict
     view: JawViewConfig
-    net: JawNet = field(repr=False)
+    net: JawEnsemble = field(repr=False)
     summary: dict = field(default_factory=dict)
     # The body's and the occluders' boxes the views were masked with, [[lo, hi], ...] in metres
     # (None: a model saved before they were recorded).
@@ -99,7 +116,7 @@ class StateModel:
     scene_threshold: float | None = None
 
     @classmethod
-    def for_gripper(cls, gripper: Gripper, view: JawViewConfig, net: JawNet, summary: dict,
+    def for_gripper(cls, gripper: Gripper, view: JawViewConfig, net: JawEnsemble, summary: dict,
                     clip_views: ClipViews | None = None, scene_threshold: float | None = None) -> StateModel:
         return cls(gripper.name, tuple(gripper.tag_ids), asdict(gripper.jaw), view, net, summary, _blocking_m(gripper),
                    clip_views, scene_threshold)
@@ -132,7 +149,8 @@ class StateModel:
     def save(self, path: str | Path) -> None:
         buf = io.BytesIO()
         torch.save({"format": FORMAT, "version": VERSION, "gripper": self.gripper, "tag_ids": list(self.tag_ids),
-                    "jaw": self.jaw, "view": asdict(self.view), "weights": self.net.state_dict(),
+                    "jaw": self.jaw, "view": asdict(self.view), "members": len(self.net.members),
+                    "weights": self.net.state_dict(),
                     "summary": self.summary, "blocking_m": self.blocking_m,
                     "clip_views": self.clip_views.to_dict() if self.clip_views is not None else None,
                     "scene_threshold": self.scene_threshold}, buf)
@@ -153,7 +171,7 @@ def load_state_model(path: str | Path) -> StateModel:
         raise FvlaError(f"{path}: state model version {data.get('version')} is not {VERSION}; recalibrate it")
     try:
         view = JawViewConfig(**data["view"])
-        net = JawNet(channels=view.channels)
+        net = JawEnsemble([JawNet(channels=view.channels) for _ in range(int(data["members"]))])
         net.load_state_dict(data["weights"])
         clip_views = ClipViews.from_dict(data["clip_views"]) if data.get("clip_views") is not None else None
         scene_threshold = None if data.get("scene_threshold") is None else float(data["scene_threshold"])

@@ -5,8 +5,8 @@ every labelled frame where the gripper was measured and its fingers can be in si
 (:mod:`fvla.tracking.sight`: a view of the body's back teaches the network nothing it could
 use) gives ``augment_copies`` jaw views at its
 pose jittered by the tracker's noise (the frame's sigma from the smoother, at least the
-configured floor), and the network is fitted to them. Blocks of frames are held out to report
-how it does on frames it did not see.
+configured floor), and ``ensemble`` networks, each from its own seed, are fitted to them. Blocks
+of frames are held out to report how their average does on frames it did not see.
 
 ``labels.csv``: ``start_frame,end_frame,state`` with inclusive frame ranges, state ``open`` or
 ``closed``; frames in no range are unlabelled.
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
@@ -33,7 +34,7 @@ from fvla.tracking.coverage import ClipViews, view_direction_gripper
 from fvla.tracking.jaw import JawRenderer, JawViewConfig, crop_side_px
 from fvla.tracking.sight import jaw_can_show
 from fvla.tracking.state import ViewRequests, ViewTimer, episode_frames, measured_poses, render_requested
-from fvla.tracking.state_model import StateModel, train_net
+from fvla.tracking.state_model import JawEnsemble, StateModel, train_net
 
 LABEL_COLUMNS = ("start_frame", "end_frame", "state")
 LABEL_STATES = {"closed": 0, "open": 1}
@@ -123,7 +124,14 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
     train = [k for k in frames if k not in held_set]
     x = np.concatenate([req.views[k] for k in train])
     y = np.concatenate([np.full(len(req.views[k]), labels[k]) for k in train])
-    net, summary = train_net(x, y, config)
+    members, summary = [], {}
+    for k in range(config.ensemble):
+        net, summary_k = train_net(x, y, replace(config, seed=config.seed + k))
+        members.append(net)
+        summary = {**summary_k, "final_loss": max(summary_k["final_loss"], summary.get("final_loss", 0.0)),
+                   "train_seconds": round(summary_k["train_seconds"] + summary.get("train_seconds", 0.0), 1)}
+    net = JawEnsemble(members)
+    summary["networks"] = len(members)
     seen = {s: np.array([view_direction_gripper(usable[k], gripper.jaw) for k in train if labels[k] == v]).reshape(-1, 3)
             for s, v in LABEL_STATES.items()}
     threshold, scene_summary = scene_threshold(req, labels, config)
