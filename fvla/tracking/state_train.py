@@ -124,14 +124,10 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
     train = [k for k in frames if k not in held_set]
     x = np.concatenate([req.views[k] for k in train])
     y = np.concatenate([np.full(len(req.views[k]), labels[k]) for k in train])
-    members, summary = [], {}
-    for k in range(config.ensemble):
-        net, summary_k = train_net(x, y, replace(config, seed=config.seed + k))
-        members.append(net)
-        summary = {**summary_k, "final_loss": max(summary_k["final_loss"], summary.get("final_loss", 0.0)),
-                   "train_seconds": round(summary_k["train_seconds"] + summary.get("train_seconds", 0.0), 1)}
-    net = JawEnsemble(members)
-    summary["networks"] = len(members)
+    nets, summaries = zip(*(train_net(x, y, replace(config, seed=config.seed + k)) for k in range(config.ensemble)))
+    net = JawEnsemble(list(nets))
+    summary = {**summaries[0], "networks": len(nets), "final_loss": max(s["final_loss"] for s in summaries),
+               "train_seconds": round(sum(s["train_seconds"] for s in summaries), 1)}
     seen = {s: np.array([view_direction_gripper(usable[k], gripper.jaw) for k in train if labels[k] == v]).reshape(-1, 3)
             for s, v in LABEL_STATES.items()}
     threshold, scene_summary = scene_threshold(req, labels, config)
