@@ -42,11 +42,11 @@ def _write_truth(folder, episode, open_by_frame):
     (folder / "truth" / f"{episode}.truth.csv").write_text("\n".join(lines) + "\n")
 
 
-def _state(p_open, decoded, source, held=None):
+def _state(p_open, decoded, source, held=None, held_up=None):
     n = len(decoded)
     return GripperState(np.arange(n), np.arange(n) * 33_000_000, np.asarray(p_open, float), np.full(n, np.nan),
                         np.asarray(source, dtype=object), np.asarray(decoded, float), np.asarray(decoded, bool),
-                        None, held)
+                        None, held, held_up)
 
 
 def test_score_counts_frame_errors_on_tracked_frames_and_the_held_frames(tmp_path):
@@ -59,9 +59,11 @@ def test_score_counts_frame_errors_on_tracked_frames_and_the_held_frames(tmp_pat
     rows = [{"gripper": "right", "frame": str(k), "status": s} for k, s in enumerate(status)]
     held = np.zeros(12, bool)
     held[[8, 9]] = True  # frames whose open place showed the scene: both truly closed
+    held_up = np.zeros(12, bool)
+    held_up[[2, 6]] = True  # frames with something in the open place: one truly open, one not
     visible = {("ep001", "right", k): k != 7 for k in range(12)}
 
-    out = score(tmp_path, {"ep001": (rows, {"right": _state(p, decoded, source, held)})}, visible)
+    out = score(tmp_path, {"ep001": (rows, {"right": _state(p, decoded, source, held, held_up)})}, visible)
     assert out["frames_tracked"] == 11  # the lost frame is left out
     assert out["frame_errors_tracked"] == 1  # frame 6, decoded open while truly closed
     assert out["frames_and_errors_by_source"] == {"hidden": [1, 0], "image": [10, 1]}
@@ -69,7 +71,9 @@ def test_score_counts_frame_errors_on_tracked_frames_and_the_held_frames(tmp_pat
     assert out["transition_errors_frames"] == [1]
     assert out["transitions_within_2"] == 1.0
     assert out["frames_open_place_empty_and_truly_closed"] == [2, 2]
+    assert out["frames_open_place_occupied_and_truly_open"] == [2, 1]
 
     # a method without the open-place test (the baseline, the oracle) reports no held frames at all
     out = score(tmp_path, {"ep001": (rows, {"right": _state(p, decoded, source)})}, visible)
     assert "frames_open_place_empty_and_truly_closed" not in out
+    assert "frames_open_place_occupied_and_truly_open" not in out

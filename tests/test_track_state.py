@@ -203,7 +203,7 @@ def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
     seen = ClipViews(np.array([[0.6, 0.0, -0.8]]), np.array([[0.0, 0.6, -0.8], [0.8, 0.0, -0.6]]))
     torch.manual_seed(0)
     nets = [JawNet(channels=JawViewConfig().channels).eval() for _ in range(2)]
-    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawEnsemble(nets), {"note": 1}, seen)
+    model = StateModel.for_gripper(LEFT, JawViewConfig(), JawEnsemble(nets), {"note": 1}, seen, 0.45, 0.3)
     path = tmp_path / "left.state"
     model.save(path)
     back = load_state_model(path)
@@ -214,6 +214,7 @@ def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
     np.testing.assert_allclose(back.predict(views), 1 / (1 + np.exp(-np.mean(logits, axis=0))), atol=1e-6)
     assert abs(logits[0] - logits[1]).max() > 1e-3 and len(back.net.members) == 2
     assert back.gripper == "left" and back.view == JawViewConfig() and back.summary == {"note": 1}
+    assert (back.scene_threshold, back.occupied_threshold) == (0.45, 0.3)
     np.testing.assert_allclose(back.clip_views.closed, seen.closed)
     np.testing.assert_allclose(back.clip_views.open, seen.open)
     back.check_gripper(LEFT)
@@ -340,6 +341,7 @@ def test_calibrate_on_one_clip_and_classify_another_episode(session, capsys):
     # The detect stage's scene behind the grippers is the frames' own pixels wherever no gripper covers them.
     scene = read_scene(work / "ep001")
     assert trained["scene_threshold"] is not None and 0 <= record["open_place_empty"] <= record["classified"]
+    assert record["open_place_empty"] + record["open_place_occupied"] <= record["classified"]  # never both
     poses = measured_poses(work / "ep001", name)
     camera = load_camera(raw / "camera.json")
     grippers = [load_gripper(raw / f"{g}.gripper.json") for g in (name,)]

@@ -15,7 +15,8 @@ The samples' exposures differ (auto-exposure); the median is the scene at a typi
 each frame is compared with it scaled by :func:`scene_gain`.
 
 Pixels that no sampled frame showed free are 0 in the image (the scene's own pixels are 1..255),
-which reads as "not known".
+which reads as "not known"; so are those where the samples that showed it free disagree with the
+median (the scene changed during the episode: an object was put down or taken away).
 """
 
 from __future__ import annotations
@@ -89,12 +90,13 @@ class SceneSampler:
         self.covered.append(covered)
         self._due = max(self._due + self.every, index + 1)  # a frame passed over does not push the rest back
 
-    def scene(self, min_samples: int) -> np.ndarray | None:
-        """The median scene (uint8, UNKNOWN where no sample showed it free), None with fewer
-        than ``min_samples`` samples."""
+    def scene(self, min_samples: int, tolerance: float, agreement: float) -> np.ndarray | None:
+        """The median scene (uint8, UNKNOWN where no sample showed it free, or too few of those
+        that did agreed with it: :func:`settled`), None with fewer than ``min_samples`` samples."""
         if len(self.images) < max(min_samples, 1):
             return None
-        return masked_median(np.stack(self.images), np.stack(self.covered))
+        images, covered = np.stack(self.images), np.stack(self.covered)
+        return settled(images, covered, masked_median(images, covered), tolerance, agreement)
 
 
 def masked_median(images: np.ndarray, covered: np.ndarray, rows: int = 128) -> np.ndarray:
@@ -110,6 +112,25 @@ def masked_median(images: np.ndarray, covered: np.ndarray, rows: int = 128) -> n
         if free.any():
             med[free] = np.nanmedian(band[:, free], axis=0)
         out[a:a + rows] = np.where(free, np.clip(np.rint(med), 1, 255), UNKNOWN).astype(np.uint8)
+    return out
+
+
+def settled(images: np.ndarray, covered: np.ndarray, scene: np.ndarray, tolerance: float, agreement: float,
+            rows: int = 128) -> np.ndarray:
+    """``scene`` with UNKNOWN where fewer than ``agreement`` of the samples that showed a pixel
+    free lie within ``tolerance`` (grey, in [0, 1]) of it, each at its own exposure: the scene
+    there changed during the episode (an object put down or taken away), so frames from before or
+    after the change would read the difference as something in front of it."""
+    gains = np.array([scene_gain(image, scene) for image in images], np.float32)[:, None, None]
+    out = scene.copy()
+    h = scene.shape[0]
+    for a in range(0, h, rows):
+        band = images[:, a:a + rows].astype(np.float32)
+        free = ~covered[:, a:a + rows]
+        near = np.abs(band - gains * scene[a:a + rows].astype(np.float32)) <= tolerance * 255.0
+        shown = free.sum(axis=0)
+        agreed = (near & free).sum(axis=0)
+        out[a:a + rows][(shown > 0) & (agreed < agreement * shown)] = UNKNOWN
     return out
 
 

@@ -181,6 +181,7 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
     tracked, every, raw, seen_ok, seen_raw, errors = [], [], [], [], [], []
     by_views: dict[str, list[bool]] = {}  # "inside" / "outside" the clip's views -> the classifier right
     held: list[bool] = []  # frames whose open place showed the scene (P(open) held down): truly closed
+    held_up: list[bool] = []  # frames whose open place had something in it (P(open) held up): truly open
     scene_tested = False  # whether any gripper had the open-place test (the baseline and the oracle have none)
     by_source: dict[str, list[int]] = {}  # source -> [tracked frames, errors among them]
     misses = spurious = 0
@@ -212,6 +213,8 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
                         by_views.setdefault("outside" if s.outside_clip_views[k] else "inside", []).append(right)
                     if s.open_place_empty is not None and s.open_place_empty[k]:
                         held.append(not t[k])
+                    if s.open_place_occupied is not None and s.open_place_occupied[k]:
+                        held_up.append(bool(t[k]))
             e, m, sp = transition_errors(t, s.open, MATCH_FRAMES)
             errors += e
             misses += m
@@ -224,7 +227,8 @@ def score(folder: Path, decoded: dict[str, tuple[list[dict[str, str]], dict[str,
             "classifier_accuracy_jaw_visible": _rate(seen_raw), "frames_jaw_visible": len(seen_ok),
             **({"classifier_frames_and_accuracy_by_clip_views": {k: [len(v), _rate(v)] for k, v in sorted(by_views.items())}}
                if by_views else {}),
-            **({"frames_open_place_empty_and_truly_closed": [len(held), int(sum(held))]} if scene_tested else {}),
+            **({"frames_open_place_empty_and_truly_closed": [len(held), int(sum(held))],
+                "frames_open_place_occupied_and_truly_open": [len(held_up), int(sum(held_up))]} if scene_tested else {}),
             "transitions": len(errors) + misses, "transition_errors_frames": sorted(errors, key=abs),
             "transitions_within_2": _rate([bool(a <= 2) for a in abs_e] + [False] * misses),
             "transitions_missed": misses, "spurious_transitions": spurious}

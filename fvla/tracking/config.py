@@ -77,6 +77,10 @@ class DetectConfig:
     background_min_frames: int = 5  # fewer samples than this: no background.png
     background_pad_m: float = 0.02  # the grippers' boxes left out of each sample are grown by this: the
     # pose's error, and the open fingers' thickness beyond the jaw's inner faces (open_width_m)
+    background_agreement: float = 0.75  # a pixel is known where at least this share of the samples that
+    background_tolerance: float = 0.04  # show it free lie within this of their median (grey, in [0, 1];
+    # StateConfig.scene_tolerance's): elsewhere the scene changed during the episode (6 in 10,000 pixels of a
+    # synthetic episode's is under 0.75)
 
     def __post_init__(self) -> None:
         if self.min_decision_margin < 0 or self.max_hamming not in (0, 1, 2):
@@ -99,8 +103,10 @@ class DetectConfig:
             raise ValueError("unseen_pad_deg_per_s, unseen_grace_s and unseen_pad_max_deg must be >= 0")
         if self.detector_threads < 1 or self.refine_iterations < 1:
             raise ValueError("detector_threads and refine_iterations must be >= 1")
-        if self.background_frames < 0 or self.background_min_frames < 1 or self.background_pad_m < 0:
-            raise ValueError("background_frames must be >= 0, background_min_frames >= 1 and background_pad_m >= 0")
+        if self.background_frames < 0 or self.background_min_frames < 1 or self.background_pad_m < 0 \
+                or not 0 <= self.background_agreement <= 1 or not 0 <= self.background_tolerance < 1:
+            raise ValueError("background_frames must be >= 0, background_min_frames >= 1, background_pad_m >= 0, "
+                             "background_agreement in [0, 1] and background_tolerance in [0, 1)")
         decimate = self.view_quad_decimate
         if not (decimate == 1.5 or (decimate >= 1 and float(decimate).is_integer())):
             raise ValueError("view_quad_decimate must be 1 (no decimation), 1.5 or a whole number: "
@@ -175,7 +181,13 @@ class StateConfig:
     scene_margin: float = 0.05  # this quantile of the clip's open frames' shares, plus this, ...
     scene_min_share: float = 0.4  # ... and at least this (the fingers' places are boxes: around real
     # fingers, seen from sides the clip did not show, part of them shows the scene) is not open:
-    scene_p_open: float = 0.05  # its P(open) is held to at most this (1: the test off)
+    scene_p_open: float = 0.05  # its P(open) is held to at most this (1: the test off) ...
+    scene_closed_quantile: float = 0.01  # ... and a frame whose share is under this quantile of the clip's
+    # closed frames' shares, less scene_margin (and under the threshold above), has something in the open
+    # fingers' place, seen from a side the clip did not show: its P(open) is held to at least 1 - scene_p_open
+    # (0: the test off) ...
+    scene_occupied_min_s: float = 0.5  # ... where such frames last this long: a hand passing in front of a
+    # closed jaw is gone sooner than the jaw could open and close again
     change_window_s: float = 0.25  # with the test, a decoded change moves at most this far (into open, up to
     # twice this back), to where the open place's share levels off as the fingers stop on what they
     # hold or leaves the level as they let go (tracking/state_timing.py) ...
@@ -211,9 +223,11 @@ class StateConfig:
         if not 0 < self.outside_evidence <= 1:
             raise ValueError("outside_evidence must lie in (0, 1]")
         if not 0 <= self.scene_tolerance < 1 or self.scene_min_px < 1 or not 0 < self.scene_open_quantile <= 1 \
-                or self.scene_margin < 0 or not 0 <= self.scene_min_share < 1 or not 0 < self.scene_p_open <= 1:
+                or self.scene_margin < 0 or not 0 <= self.scene_min_share < 1 or not 0 < self.scene_p_open <= 1 \
+                or not 0 <= self.scene_closed_quantile < 1 or self.scene_occupied_min_s < 0:
             raise ValueError("need scene_tolerance in [0, 1), scene_min_px >= 1, scene_open_quantile in (0, 1], "
-                             "scene_margin >= 0, scene_min_share in [0, 1) and scene_p_open in (0, 1]")
+                             "scene_margin >= 0, scene_min_share in [0, 1), scene_p_open in (0, 1] and "
+                             "scene_closed_quantile in [0, 1), scene_occupied_min_s >= 0")
         if self.change_window_s < 0 or self.change_level_tolerance < 0:
             raise ValueError("change_window_s and change_level_tolerance must be >= 0")
         if not self.switch_per_s > 0 or not 0 < self.p_floor < 0.5:

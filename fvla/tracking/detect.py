@@ -34,7 +34,7 @@ from fvla.tracking.config import DetectConfig
 from fvla.tracking.detections import COVERAGE_COLUMNS, TAG_COLUMNS
 from fvla.tracking.tracker import REASONS, GripperFrame, GripperTracker, check_disjoint
 
-VERSION = 2  # 2: background.png
+VERSION = 3  # 2: background.png; 3: its pixels that changed during the episode unknown
 FILES = ("tags.csv", "coverage.csv", "poses.csv", "track.csv")  # and background.png, where there are enough frames
 
 
@@ -144,7 +144,7 @@ def detect_episode(work: Path, record: EpisodeRecord, camera: FisheyeCamera, gri
         frames = ((f.index, f.t_ns, f.image) for f in reader)
         results, tracker, error = track_frames(frames, stamps, camera, grippers, config, progress, sampler)
         scene_started = time.perf_counter()
-        scene = sampler.scene(config.background_min_frames)
+        scene = sampler.scene(config.background_min_frames, config.background_tolerance, config.background_agreement)
         scene_seconds = time.perf_counter() - scene_started
     seconds = time.perf_counter() - started
     write_outputs(folder, stamps, results)

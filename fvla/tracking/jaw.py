@@ -144,7 +144,8 @@ class JawRenderer:
         (:meth:`~fvla.tracking.sight.JawRays.clear_of_gripper`), shows the ``scene`` behind the
         grippers (:mod:`fvla.tracking.background`) at the frame's exposure (``gain`` times the
         scene's): the share of those pixels within ``tolerance`` (grey, in [0, 1]) of it, and how
-        many pixels that place has. A "jaw" view with priors only."""
+        many pixels that place has where the scene is known (NaN and 0 where it has none). A
+        "jaw" view with priors only."""
         if self.config.kind != "jaw" or not self.config.priors:
             raise ValueError("the open place is known only in jaw views with priors")
         return self._render(grey, T_cam_gripper, (scene, tolerance, gain))
@@ -161,8 +162,9 @@ class JawRenderer:
             return out[None].astype(np.float32) / 255.0, float("nan"), 0
         jv = jaw_view(T_cam_gripper, self.jaw, c)
         images = (grey,) if scene is None else (grey, scene[0])
+        patches = self._renderer.local_view_of_images(images, jv.view)
         small = [cv2.resize(patch, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-                 for patch in self._renderer.local_view_of_images(images, jv.view)]
+                 for patch in patches]
         out = small[0]
         planes = [out]
         empty, place_px = float("nan"), 0
@@ -177,9 +179,13 @@ class JawRenderer:
                            for w in (self.jaw.closed_width_m, self.jaw.open_width_m)]
             if scene is not None:
                 # The open place's pixels with nothing of the gripper behind them: there alone a
-                # jaw that is not open shows the scene. Its unknown pixels (0) never read as empty.
-                place = (planes[2] > 0.5) & rays.clear_of_gripper(c.finger_thickness_m).reshape(shape)
-                shows_scene = (np.abs(out - small[1] * scene[2]) <= scene[1]) & (small[1] > 0)
+                # jaw that is not open shows the scene. Where the scene is not known (0) the place
+                # tells neither way: judged there, it would read as something standing in it.
+                # (eroded by a pixel: the sampling blends an unknown neighbour into the edge's values)
+                known = cv2.erode((patches[1] > 0).astype(np.float32), np.ones((3, 3), np.uint8))
+                known = cv2.resize(known, (c.size_px, c.size_px), interpolation=cv2.INTER_AREA) > 1.0 - 1e-6
+                place = (planes[2] > 0.5) & rays.clear_of_gripper(c.finger_thickness_m).reshape(shape) & known
+                shows_scene = np.abs(out - small[1] * scene[2]) <= scene[1]
                 place_px = int(place.sum())
                 empty = float((shows_scene & place).sum() / place_px) if place_px else float("nan")
             if c.mask:

@@ -20,7 +20,9 @@ empty where no finger tag gave one, the HMM's posterior, the state, and its sour
 ``track.csv`` with the ``open`` column filled, and last ``state.json``, which also counts the
 classified frames seen from sides the model's labelled clip did not show
 (:mod:`fvla.tracking.coverage`): their P(open), in state.csv as the decoding used it, is the
-network's tempered toward 0.5 (:func:`fvla.tracking.state_decode.tempered`).
+network's tempered toward 0.5 (:func:`fvla.tracking.state_decode.tempered`). Where the detect
+stage kept the scene behind the grippers, a classified frame's P(open) is also held by what the
+open fingers' place shows (:func:`open_place_held`).
 """
 
 from __future__ import annotations
@@ -55,12 +57,12 @@ from fvla.tracking.state_model import StateModel
 from fvla.tracking.state_timing import changes_at_the_grasp
 
 STATE_COLUMNS = ("frame", "t_ns", "gripper", "p_open", "width_m", "p_decoded", "open", "source")
-VERSION = 11  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
+VERSION = 12  # 2: finger tags, and state.csv's width_m; 3: the still hand's switch rate; 4: hidden jaws;
 # 5: the finger tags' held thresholds; 6: the frames outside the clip's views; 7: the open place against the scene;
 # 8: no views where the track is distrusted, its measured poses in the switch rate, fingers out of the rail,
 # changes at the grasp; 9: the open place judged where nothing of the gripper stands behind it;
 # 10: the evidence from outside the clip's views tempered; 11: a change into open moved over the fingers'
-# whole departure
+# whole departure; 12: something in the open place, outside the clip's views, holds P(open) up
 
 
 @dataclass
@@ -159,6 +161,9 @@ class GripperState:
     # (N,) bool: the open fingers' place showed the scene behind the grippers, so the frame's P(open)
     # was held down (None: no background.png, or the model's clip gave no threshold)
     open_place_empty: np.ndarray | None = None
+    # (N,) bool: something stood in the open fingers' place, so the frame's P(open) was held up
+    # (None: as above)
+    open_place_occupied: np.ndarray | None = None
 
 
 def grasp_timed(is_open: np.ndarray, t_ns: np.ndarray, open_place: list[tuple[float, int] | None], threshold: float,
@@ -172,6 +177,43 @@ def grasp_timed(is_open: np.ndarray, t_ns: np.ndarray, open_place: list[tuple[fl
     if window < 1:
         return is_open
     return changes_at_the_grasp(is_open, share, threshold, window, config.change_level_tolerance)
+
+
+def open_place_held(p_open: np.ndarray, t_ns: np.ndarray, open_place: list[tuple[float, int] | None],
+                    outside: np.ndarray | None, model: StateModel, config: StateConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Hold each frame's P(open) (in place) by what its open place shows, ``(share, pixels)``
+    (None: not judged): the scene on more than the model's ``scene_threshold`` says "not open",
+    from any side. Less than its ``occupied_threshold`` says something stands where the open
+    fingers would, "not closed", but only from the sides the clip did not show (``outside``):
+    there the network was never checked, and where it was it knows the clip's closed fingers
+    better than the test knows what else may stand there. And only over a run of such frames
+    that lasts ``scene_occupied_min_s``: a jaw does not open and close again that fast, while a
+    hand or an object passing in front of a closed jaw is gone in a few frames (frames without
+    evidence neither break a run nor count). Returns the frames held down and those held up."""
+    n = len(p_open)
+    share = np.array([o[0] if o is not None and o[1] >= config.scene_min_px else np.nan for o in open_place])
+    evidence = np.isfinite(p_open)
+    empty = evidence & (share > model.scene_threshold)
+    occupied = np.zeros(n, bool)
+    if model.occupied_threshold is not None and outside is not None:
+        occupied = _lasting(evidence & outside & (share < model.occupied_threshold), evidence, t_ns,
+                            config.scene_occupied_min_s)
+    p_open[empty] = np.minimum(p_open[empty], config.scene_p_open)
+    p_open[occupied] = np.maximum(p_open[occupied], 1.0 - config.scene_p_open)
+    return empty, occupied
+
+
+def _lasting(flagged: np.ndarray, counted: np.ndarray, t_ns: np.ndarray, min_s: float) -> np.ndarray:
+    """``flagged`` where its runs over the ``counted`` frames span at least ``min_s``."""
+    out = np.zeros(len(flagged), bool)
+    rows = np.flatnonzero(counted)
+    on = flagged[rows]
+    starts = np.flatnonzero(on & ~np.r_[False, on[:-1]])
+    ends = np.flatnonzero(on & ~np.r_[on[1:], False])
+    for a, b in zip(starts, ends):
+        if (t_ns[rows[b]] - t_ns[rows[a]]) * 1e-9 >= min_s:
+            out[rows[a:b + 1]] = True
+    return out
 
 
 def finger_widths(folder: Path, rows: list[dict[str, str]], measured: dict[int, np.ndarray], camera: FisheyeCamera,
@@ -293,26 +335,22 @@ def classify_episode(work: Path, episode: str, camera: FisheyeCamera, grippers: 
             directions = [view_direction_gripper(measured[name][int(frames[k])], g.jaw) for k in seen]
             outside[seen] = clip_views.outside(np.array(directions), config.clip_views_deg)
             p[outside] = tempered(p[outside], config.outside_evidence)
-        empty = None
+        empty = occupied = None
         if r is not None and r.scene is not None:
-            empty = np.zeros(len(own), bool)
-            for k in seen:
-                share, px = r.open_place[int(frames[k])]
-                empty[k] = px >= config.scene_min_px and share > models[name].scene_threshold
-            p[empty] = np.minimum(p[empty], config.scene_p_open)
+            open_place = [r.open_place.get(int(f)) for f in frames]
+            empty, occupied = open_place_held(p, t_ns, open_place, outside, models[name], config)
         fitted = {k: widths[name][int(f)] for k, f in enumerate(frames) if int(f) in widths.get(name, {})}
         for k, m in fitted.items():
             width[k], source[k] = m.width_m, "fingers"
         if not np.isfinite(p).any() and not fitted:
             states[name] = GripperState(frames, t_ns, p, width, source, np.full(len(own), np.nan),
-                                        np.zeros(len(own), bool), outside, empty)
+                                        np.zeros(len(own), bool), outside, empty, occupied)
             continue
         weights = track_switch_weights(own, t_ns, config, measured[name])
         is_open, posterior = decode_gripper(t_ns, p, fitted, g, config, weights)
         if empty is not None and not fitted:  # the finger tags place their own changes
-            open_place = [r.open_place.get(int(f)) for f in frames]
             is_open = grasp_timed(is_open, t_ns, open_place, models[name].scene_threshold, config)
-        states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open, outside, empty)
+        states[name] = GripperState(frames, t_ns, p, width, source, posterior, is_open, outside, empty, occupied)
     return rows, states
 
 
@@ -349,6 +387,8 @@ def summarise(states: dict[str, GripperState]) -> dict:
                      "jaw_hidden": int(np.sum(s.source == "hidden")),
                      "outside_clip_views": None if s.outside_clip_views is None else int(s.outside_clip_views.sum()),
                      "open_place_empty": None if s.open_place_empty is None else int(s.open_place_empty.sum()),
+                     "open_place_occupied": None if s.open_place_occupied is None
+                     else int(s.open_place_occupied.sum()),
                      "open_frames": int(s.open.sum()) if classified else None,
                      "transitions": [int(s.frames[k]) for k in transitions(s.open)] if classified else [],
                      "uncertain_frames": int(np.sum(np.abs(s.p_decoded - 0.5) < 0.4)) if classified else None}
@@ -356,8 +396,9 @@ def summarise(states: dict[str, GripperState]) -> dict:
 
 
 def _empty_note(summary: dict) -> str:
-    n = summary.get("open_place_empty")
-    return f", {n} with the open fingers' place showing the scene" if n else ""
+    n, m = summary.get("open_place_empty"), summary.get("open_place_occupied")
+    return (f", {n} with the open fingers' place showing the scene" if n else "") + \
+        (f", {m} with something in it" if m else "")
 
 
 def _outside_note(summary: dict) -> str:

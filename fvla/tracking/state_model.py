@@ -30,9 +30,9 @@ from fvla.tracking.coverage import ClipViews
 from fvla.tracking.jaw import JawViewConfig
 
 FORMAT = "fvla-state"
-VERSION = 6  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels;
+VERSION = 7  # 2: jaw views masked to the pixels that can show the fingers; 3: the fingers' places as channels;
 # 4: features pooled inside those places; 5: the scene threshold over the open place's pixels clear of the gripper;
-# 6: an ensemble of networks
+# 6: an ensemble of networks; 7: the occupied threshold
 
 
 class JawNet(nn.Module):
@@ -114,12 +114,16 @@ class StateModel:
     # A classified frame whose open fingers' place shows the scene behind the grippers on more than
     # this share is not open (tracking/background.py; None: the clip had no background, or too few open frames)
     scene_threshold: float | None = None
+    # ... and one whose share is under this is not closed: something stands in the open fingers' place
+    # (None: no background, too few closed frames judged, or the clip's closed frames showed too little scene)
+    occupied_threshold: float | None = None
 
     @classmethod
     def for_gripper(cls, gripper: Gripper, view: JawViewConfig, net: JawEnsemble, summary: dict,
-                    clip_views: ClipViews | None = None, scene_threshold: float | None = None) -> StateModel:
+                    clip_views: ClipViews | None = None, scene_threshold: float | None = None,
+                    occupied_threshold: float | None = None) -> StateModel:
         return cls(gripper.name, tuple(gripper.tag_ids), asdict(gripper.jaw), view, net, summary, _blocking_m(gripper),
-                   clip_views, scene_threshold)
+                   clip_views, scene_threshold, occupied_threshold)
 
     def check_gripper(self, gripper: Gripper, source: str = "the state model") -> None:
         """A clear error unless this model was trained for ``gripper``."""
@@ -153,7 +157,7 @@ class StateModel:
                     "weights": self.net.state_dict(),
                     "summary": self.summary, "blocking_m": self.blocking_m,
                     "clip_views": self.clip_views.to_dict() if self.clip_views is not None else None,
-                    "scene_threshold": self.scene_threshold}, buf)
+                    "scene_threshold": self.scene_threshold, "occupied_threshold": self.occupied_threshold}, buf)
         write_bytes_atomic(path, buf.getvalue())
 
 
@@ -175,10 +179,12 @@ def load_state_model(path: str | Path) -> StateModel:
         net.load_state_dict(data["weights"])
         clip_views = ClipViews.from_dict(data["clip_views"]) if data.get("clip_views") is not None else None
         scene_threshold = None if data.get("scene_threshold") is None else float(data["scene_threshold"])
+        occupied_threshold = None if data["occupied_threshold"] is None else float(data["occupied_threshold"])
     except (RuntimeError, TypeError, ValueError, KeyError) as exc:
         raise FvlaError(f"{path}: a damaged state model ({exc}); recalibrate it") from None
     return StateModel(str(data["gripper"]), tuple(int(i) for i in data["tag_ids"]), dict(data["jaw"]), view, net,
-                      dict(data.get("summary", {})), data.get("blocking_m"), clip_views, scene_threshold)
+                      dict(data.get("summary", {})), data.get("blocking_m"), clip_views, scene_threshold,
+                      occupied_threshold)
 
 
 def _blocking_m(gripper: Gripper) -> list:

@@ -130,8 +130,9 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
                "train_seconds": round(sum(s["train_seconds"] for s in summaries), 1)}
     seen = {s: np.array([view_direction_gripper(usable[k], gripper.jaw) for k in train if labels[k] == v]).reshape(-1, 3)
             for s, v in LABEL_STATES.items()}
-    threshold, scene_summary = scene_threshold(req, labels, config)
-    model = StateModel.for_gripper(gripper, view, net, summary, ClipViews(seen["closed"], seen["open"]), threshold)
+    threshold, occupied, scene_summary = scene_thresholds(req, labels, config)
+    model = StateModel.for_gripper(gripper, view, net, summary, ClipViews(seen["closed"], seen["open"]), threshold,
+                                   occupied)
     if held:
         p = model.predict(np.stack([req.views[k][0] for k in held]))
         summary["holdout_frames"] = len(held)
@@ -141,25 +142,39 @@ def train_state_model(work: Path, episode: str, camera: FisheyeCamera, gripper: 
     return model
 
 
-def scene_threshold(req: ViewRequests, labels: np.ndarray, config: StateConfig) -> tuple[float | None, dict]:
-    """The share of the open fingers' place showing the scene above which a frame is not open:
-    the ``scene_open_quantile`` of the clip's labelled open frames' shares (at their tracked
-    poses) plus ``scene_margin``, at least ``scene_min_share``; None without a scene, with
-    fewer open frames that show their place than ``min_frames_per_state``, or at 1 or more.
-    With the share of the labelled closed frames it holds down, which says how much the test
-    adds for this gripper."""
+def scene_thresholds(req: ViewRequests, labels: np.ndarray, config: StateConfig
+                     ) -> tuple[float | None, float | None, dict]:
+    """The shares of the open fingers' place showing the scene that tell a frame's state, from
+    the clip's labelled frames (at their tracked poses):
+    - above the first, a frame is not open: the ``scene_open_quantile`` of the open frames'
+      shares plus ``scene_margin``, at least ``scene_min_share``; None without a scene, with
+      fewer open frames that show their place than ``min_frames_per_state``, or at 1 or more;
+    - under the second, not closed: the ``scene_closed_quantile`` of the closed frames' shares
+      less ``scene_margin``, at most the first; None without the first, with too few closed
+      frames, or at 0 or less (the clip's closed fingers hide their open place: a wide object).
+    With the shares of the labelled frames each holds, which say how much the tests add for
+    this gripper."""
+    none = (None, None, {"scene_threshold": None, "occupied_threshold": None})
     if req.scene is None:
-        return None, {"scene_threshold": None}
+        return none
     shares = {v: np.array([share for k, (share, px) in req.open_place.items() if labels[k] == v
                            and px >= config.scene_min_px]) for v in LABEL_STATES.values()}
     opened, closed = shares[LABEL_STATES["open"]], shares[LABEL_STATES["closed"]]
     if len(opened) < config.min_frames_per_state:
-        return None, {"scene_threshold": None}
+        return none
     threshold = max(float(np.quantile(opened, config.scene_open_quantile)) + config.scene_margin, config.scene_min_share)
     if threshold >= 1.0:
-        return None, {"scene_threshold": None}
-    return threshold, {"scene_threshold": round(threshold, 4),
-                       "scene_closed_frames_held": round(float(np.mean(closed > threshold)), 4) if len(closed) else None}
+        return none
+    summary = {"scene_threshold": round(threshold, 4),
+               "scene_closed_frames_held": round(float(np.mean(closed > threshold)), 4) if len(closed) else None}
+    occupied = None
+    if config.scene_closed_quantile > 0 and len(closed) >= config.min_frames_per_state:
+        occupied = min(float(np.quantile(closed, config.scene_closed_quantile)) - config.scene_margin, threshold)
+        occupied = occupied if occupied > 0 else None
+    summary["occupied_threshold"] = None if occupied is None else round(occupied, 4)
+    if occupied is not None:
+        summary["scene_open_frames_held"] = round(float(np.mean(opened < occupied)), 4)
+    return threshold, occupied, summary
 
 
 def ingest_clip(clip: Path, camera: FisheyeCamera, camera_path: Path, work: Path,
