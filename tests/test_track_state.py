@@ -223,6 +223,11 @@ def test_a_state_model_round_trips_and_refuses_another_gripper(tmp_path):
     hand = BodyBounds(np.array([-0.03, -0.11, -0.15]), np.array([0.03, -0.04, -0.09]))
     with pytest.raises(FvlaError, match="body or occluders .* differ .* recalibrate"):
         back.check_gripper(replace(LEFT, occluders=(hand,)))  # the views would be masked otherwise
+    data = torch.load(path, weights_only=True)
+    del data["occupied_threshold"]
+    torch.save(data, tmp_path / "old.state")
+    with pytest.raises(FvlaError, match="damaged state model .*recalibrate"):
+        load_state_model(tmp_path / "old.state")
     (tmp_path / "junk.state").write_bytes(b"not a model")
     with pytest.raises(FvlaError, match="not a state model"):
         load_state_model(tmp_path / "junk.state")

@@ -79,8 +79,8 @@ class DetectConfig:
     # pose's error, and the open fingers' thickness beyond the jaw's inner faces (open_width_m)
     background_agreement: float = 0.75  # a pixel is known where at least this share of the samples that
     background_tolerance: float = 0.04  # show it free lie within this of their median (grey, in [0, 1];
-    # StateConfig.scene_tolerance's): elsewhere the scene changed during the episode (6 in 10,000 pixels of a
-    # synthetic episode's is under 0.75)
+    # StateConfig.scene_tolerance's): elsewhere the scene changed during the episode (on a synthetic
+    # episode 6 pixels in 10,000 fall under 0.75)
 
     def __post_init__(self) -> None:
         if self.min_decision_margin < 0 or self.max_hamming not in (0, 1, 2):

@@ -108,9 +108,9 @@ class StateModel:
     net: JawEnsemble = field(repr=False)
     summary: dict = field(default_factory=dict)
     # The body's and the occluders' boxes the views were masked with, [[lo, hi], ...] in metres
-    # (None: a model saved before they were recorded).
+    # (None: not recorded, and not checked against the gripper's).
     blocking_m: list | None = None
-    clip_views: ClipViews | None = None  # None: a model saved before they were recorded
+    clip_views: ClipViews | None = None  # the clip's labelled views (None: not known, no frame counts as outside)
     # A classified frame whose open fingers' place shows the scene behind the grippers on more than
     # this share is not open (tracking/background.py; None: the clip had no background, or too few open frames)
     scene_threshold: float | None = None
@@ -177,14 +177,13 @@ def load_state_model(path: str | Path) -> StateModel:
         view = JawViewConfig(**data["view"])
         net = JawEnsemble([JawNet(channels=view.channels) for _ in range(int(data["members"]))])
         net.load_state_dict(data["weights"])
-        clip_views = ClipViews.from_dict(data["clip_views"]) if data.get("clip_views") is not None else None
-        scene_threshold = None if data.get("scene_threshold") is None else float(data["scene_threshold"])
+        clip_views = None if data["clip_views"] is None else ClipViews.from_dict(data["clip_views"])
+        scene_threshold = None if data["scene_threshold"] is None else float(data["scene_threshold"])
         occupied_threshold = None if data["occupied_threshold"] is None else float(data["occupied_threshold"])
+        return StateModel(str(data["gripper"]), tuple(int(i) for i in data["tag_ids"]), dict(data["jaw"]), view, net,
+                          dict(data["summary"]), data["blocking_m"], clip_views, scene_threshold, occupied_threshold)
     except (RuntimeError, TypeError, ValueError, KeyError) as exc:
         raise FvlaError(f"{path}: a damaged state model ({exc}); recalibrate it") from None
-    return StateModel(str(data["gripper"]), tuple(int(i) for i in data["tag_ids"]), dict(data["jaw"]), view, net,
-                      dict(data.get("summary", {})), data.get("blocking_m"), clip_views, scene_threshold,
-                      occupied_threshold)
 
 
 def _blocking_m(gripper: Gripper) -> list:
