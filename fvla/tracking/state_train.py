@@ -150,8 +150,9 @@ def scene_thresholds(req: ViewRequests, labels: np.ndarray, config: StateConfig
       shares plus ``scene_margin``, at least ``scene_min_share``; None without a scene, with
       fewer open frames that show their place than ``min_frames_per_state``, or at 1 or more;
     - under the second, not closed: the ``scene_closed_quantile`` of the closed frames' shares
-      less ``scene_margin``, at most the first; None without the first, with too few closed
-      frames, or at 0 or less (the clip's closed fingers hide their open place: a wide object).
+      less ``scene_margin``, at most the first; None without the first, with the quantile 0 (the
+      test off), too few closed frames, or at 0 or less (the clip's closed fingers hide their
+      open place: a wide object).
     With the shares of the labelled frames each holds, which say how much the tests add for
     this gripper."""
     none = (None, None, {"scene_threshold": None, "occupied_threshold": None})
