@@ -166,12 +166,18 @@ class GripperState:
     open_place_occupied: np.ndarray | None = None
 
 
+def judged_shares(open_place: list[tuple[float, int] | None], min_px: int) -> np.ndarray:
+    """(N,) each frame's share of its open place showing the scene, NaN where the place was not
+    judged (None, or fewer than ``min_px`` pixels)."""
+    return np.array([o[0] if o is not None and o[1] >= min_px else np.nan for o in open_place], dtype=np.float64)
+
+
 def grasp_timed(is_open: np.ndarray, t_ns: np.ndarray, open_place: list[tuple[float, int] | None], threshold: float,
                 config: StateConfig) -> np.ndarray:
     """The decoded states with each change moved to where the fingers stop on what they hold or
     leave it (:func:`fvla.tracking.state_timing.changes_at_the_grasp`), from each frame's open
     place ``(share, pixels)`` (None: not judged)."""
-    share = np.array([o[0] if o is not None and o[1] >= config.scene_min_px else np.nan for o in open_place])
+    share = judged_shares(open_place, config.scene_min_px)
     dt_s = float(np.median(np.diff(t_ns))) * 1e-9 if len(t_ns) > 1 else 0.0
     window = int(round(config.change_window_s / dt_s)) if dt_s > 0 else 0
     if window < 1:
@@ -191,7 +197,7 @@ def open_place_held(p_open: np.ndarray, t_ns: np.ndarray, open_place: list[tuple
     hand or an object passing in front of a closed jaw is gone in a few frames (frames without
     evidence neither break a run nor count). Returns the frames held down and those held up."""
     n = len(p_open)
-    share = np.array([o[0] if o is not None and o[1] >= config.scene_min_px else np.nan for o in open_place])
+    share = judged_shares(open_place, config.scene_min_px)
     evidence = np.isfinite(p_open)
     empty = evidence & (share > model.scene_threshold)
     occupied = np.zeros(n, bool)
